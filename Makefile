@@ -1,0 +1,30 @@
+# Quick start: `make demo` (install + main job) and `make test` (install + whole test suite).
+# Both install only what is missing, so they are safe to re-run.
+PYTHON ?= python3
+# A CPU build of torch: on this project's machines `torch==2.13.0` resolves to a local CPU wheel;
+# an unpinned `torch` would pull a multi-GB CUDA build. Override for your platform, e.g.
+#   make install TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cpu"
+TORCH_SPEC ?= torch==2.13.0
+
+.PHONY: install system-deps torch demo test
+
+install: system-deps torch
+	$(PYTHON) -m pip install --quiet -e ".[test]"
+
+# open3d needs libusb at import time.
+system-deps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+		echo "installing libusb-1.0-0 (needed by open3d)"; \
+		if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; \
+	fi
+
+torch:
+	@$(PYTHON) -c "import torch" 2>/dev/null || $(PYTHON) -m pip install --quiet $(TORCH_SPEC)
+
+demo: install
+	@echo "geowizard-recon is installed. The recon-mesh command lands with the reconstruction issue;"
+	@echo "until then see README.md for the Python API (recon.normals_from_depth, recon.camera.Intrinsics)."
+
+test: install
+	$(PYTHON) -m pytest -q
