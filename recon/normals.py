@@ -30,8 +30,10 @@ __all__ = [
     "angular_error_deg",
     "convert_normals",
     "normals_from_depth",
+    "depth_planes_torch",
     "normals_from_depth_torch",
     "orient_toward_camera",
+    "planes_to_normals_torch",
 ]
 
 # Indices into the stacked window moments (see _point_moments).
@@ -118,27 +120,8 @@ def normals_from_depth_torch(
         ``depth`` (computed in float64), differentiable w.r.t. depth and K.
     valid : bool tensor of the leading shape of ``normals``
     """
-    if window < 3 or window % 2 == 0:
-        raise ValueError(f"window must be an odd integer >= 3, got {window}")
-    if max_rel_depth_jump is not None and not max_rel_depth_jump > 0:
-        raise ValueError(f"max_rel_depth_jump must be positive, got {max_rel_depth_jump}")
-    unbatched = depth.dim() == 2
-    if unbatched:
-        depth = depth[None]
-        mask = None if mask is None else mask[None]
-    check_shape(depth, "B H W", name="depth")
-    out_dtype = depth.dtype if depth.is_floating_point() else torch.float32
-    depth = depth.to(torch.float64)
-    batch, height, width = depth.shape
-
-    valid_in = torch.isfinite(depth) & (depth > 0)
-    if mask is not None:
-        check_shape(mask, "B H W", name="mask")
-        if mask.shape != depth.shape:
-            raise ShapeError(f"mask: expected shape {tuple(depth.shape)}, got {tuple(mask.shape)}")
-        valid_in &= mask.to(device=depth.device, dtype=torch.bool)
-    depth_safe = torch.where(valid_in, depth, torch.ones_like(depth))
-
+    depth_safe, valid_in, out_dtype, unbatched = _prepare_depth(depth, mask, window, max_rel_depth_jump)
+    height, width = depth_safe.shape[1:]
     radius = window // 2
     # Work in bands of rows so the ~40 temporaries stay in cache: the fit is
     # memory-bound, and whole-image temporaries run at DRAM speed (3x slower).
@@ -149,7 +132,7 @@ def normals_from_depth_torch(
     for top in range(0, height, band):
         bottom = min(height, top + band)
         lo, hi = max(0, top - radius), min(height, bottom + radius)
-        n_band, ok_band = _fit_rows(depth_safe[:, lo:hi], valid_in[:, lo:hi], K, radius, max_rel_depth_jump, lo, width)
+        n_band, ok_band = _fit_rows(depth_safe[:, lo:hi], valid_in[:, lo:hi], K, radius, max_rel_depth_jump, lo)
         normals.append(n_band[:, :, top - lo : bottom - lo])
         valid.append(ok_band[:, top - lo : bottom - lo])
     normals, valid = torch.cat(normals, dim=2), torch.cat(valid, dim=1)
@@ -202,6 +185,88 @@ def angular_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- internals
 
 
+def depth_planes_torch(
+    depth: torch.Tensor,
+    window: int = 5,
+    mask: Optional[torch.Tensor] = None,
+    max_rel_depth_jump: Optional[float] = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel plane coefficients of a depth map, independent of the intrinsics.
+
+    The window fit of :func:`normals_from_depth` in the basis described
+    below: d·(α + β·Δu + γ·Δv) = 1 over each window. Pair with
+    :func:`planes_to_normals_torch` to get normals for any K; this split lets
+    a focal-length search reuse one fit per depth map. Unbanded: meant for
+    small maps (use :func:`normals_from_depth_torch` for large ones).
+
+    Parameters
+    ----------
+    depth : (B, H, W) tensor
+        z-depth; invalid where <= 0, NaN, inf or masked out.
+    window, mask, max_rel_depth_jump
+        As in :func:`normals_from_depth_torch`.
+
+    Returns
+    -------
+    planes : (B, 3, H, W) float64 tensor
+        (α, β, γ) per pixel; differentiable w.r.t. depth.
+    valid : (B, H, W) bool tensor
+    """
+    depth_safe, valid_in, _, _ = _prepare_depth(depth, mask, window, max_rel_depth_jump)
+    planes, solved = _window_planes(depth_safe, valid_in, window // 2, max_rel_depth_jump)
+    return planes, valid_in & solved
+
+
+def planes_to_normals_torch(planes: torch.Tensor, K: Union[torch.Tensor, Intrinsics], row0: int = 0) -> torch.Tensor:
+    """Unit camera-facing normals (B, 3, H, W) from :func:`depth_planes_torch` coefficients.
+
+    n = (β·fx, γ·fy, α - β·(u - cx) - γ·(v - cy)); since n·K⁻¹[u, v, 1] = α, the
+    normal faces the camera exactly when α < 0. ``K`` is (3, 3), (B, 3, 3) or
+    an Intrinsics; ``row0`` is the image row of the first row of ``planes``.
+    Differentiable w.r.t. the planes and K.
+    """
+    if isinstance(K, Intrinsics):
+        K = torch.from_numpy(K.matrix)
+    K = K.to(device=planes.device, dtype=torch.float64)
+    if K.dim() == 2:
+        K = K.expand(planes.shape[0], 3, 3)
+    check_shape(K, "B 3 3", name="K")
+    fx, fy, cx, cy = (K[:, i, j][:, None, None] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
+    u = torch.arange(planes.shape[3], device=planes.device, dtype=torch.float64)
+    v = torch.arange(row0, row0 + planes.shape[2], device=planes.device, dtype=torch.float64)[:, None]
+    alpha, beta, gamma = planes.unbind(1)
+    nx, ny = beta * fx, gamma * fy
+    nz = alpha - beta * (u - cx) - gamma * (v - cy)
+    # Component-wise norm: a strided vector_norm over dim 1 is several times slower on CPU.
+    norm = torch.sqrt(nx * nx + ny * ny + nz * nz)
+    scale = torch.where(alpha > 0, -1.0, 1.0) / torch.where(norm > 0, norm, torch.ones_like(norm))
+    return torch.stack([nx * scale, ny * scale, nz * scale], dim=1)
+
+
+def _prepare_depth(
+    depth: torch.Tensor, mask: Optional[torch.Tensor], window: int, max_rel_depth_jump: Optional[float]
+) -> tuple[torch.Tensor, torch.Tensor, torch.dtype, bool]:
+    """Validate arguments; return float64 (B, H, W) depth with 1 at invalid pixels, validity, dtype, unbatched."""
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd integer >= 3, got {window}")
+    if max_rel_depth_jump is not None and not max_rel_depth_jump > 0:
+        raise ValueError(f"max_rel_depth_jump must be positive, got {max_rel_depth_jump}")
+    unbatched = depth.dim() == 2
+    if unbatched:
+        depth = depth[None]
+        mask = None if mask is None else mask[None]
+    check_shape(depth, "B H W", name="depth")
+    out_dtype = depth.dtype if depth.is_floating_point() else torch.float32
+    depth = depth.to(torch.float64)
+    valid = torch.isfinite(depth) & (depth > 0)
+    if mask is not None:
+        check_shape(mask, "B H W", name="mask")
+        if mask.shape != depth.shape:
+            raise ShapeError(f"mask: expected shape {tuple(depth.shape)}, got {tuple(mask.shape)}")
+        valid &= mask.to(device=depth.device, dtype=torch.bool)
+    return torch.where(valid, depth, torch.ones_like(depth)), valid, out_dtype, unbatched
+
+
 # The fit is solved in a per-window basis that keeps the 3×3 system well
 # conditioned. With P = d·K⁻¹[u, v, 1] and (Δu, Δv) the pixel offset from the
 # window centre c, the plane n·P = 1 reads d·(α + β·Δu + γ·Δv) = 1 with
@@ -210,7 +275,7 @@ def angular_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # linear change of unknowns), but its normal equations
 #     G [α β γ]ᵀ = h,  G = Σ d² a aᵀ,  h = Σ d a,  a = [1, Δu, Δv]ᵀ
 # are in pixel units (condition ~10²) instead of the 10⁴–10⁷ of Σ P Pᵀ.
-# G and h do not depend on the intrinsics: K only enters _plane_to_normals.
+# G and h do not depend on the intrinsics: K only enters planes_to_normals_torch.
 
 
 _BAND_PIXELS = 1 << 16
@@ -223,21 +288,27 @@ def _fit_rows(
     radius: int,
     max_rel_jump: Optional[float],
     row0: int,
-    width: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Normals (B, 3, h, W) and validity (B, h, W) of rows row0 .. row0 + h of the image.
 
     Windows are cut at the slab's first and last rows, so callers pass a halo
     of ``radius`` rows around the rows they keep (none at the image border).
     """
+    planes, solved = _window_planes(depth, valid, radius, max_rel_jump)
+    normals = planes_to_normals_torch(planes, K, row0)
+    ok = valid & solved
+    return torch.where(ok[:, None], normals, torch.zeros_like(normals)), ok
+
+
+def _window_planes(
+    depth: torch.Tensor, valid: torch.Tensor, radius: int, max_rel_jump: Optional[float]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(α, β, γ) per pixel and the "well posed" flag, by box sums or the gated loop."""
     if max_rel_jump is None:
         count, gram, rhs = _box_moments(depth, valid, radius)
     else:
         count, gram, rhs = _gated_moments(depth, valid, radius, max_rel_jump)
-    plane, solved = _solve_sym3(gram, rhs, count)
-    normals = _plane_to_normals(plane, K, row0, width)
-    ok = valid & solved
-    return torch.where(ok[:, None], normals, torch.zeros_like(normals)), ok
+    return _solve_sym3(gram, rhs, count)
 
 
 def _box_sum(x: torch.Tensor, radius: int) -> torch.Tensor:
@@ -329,27 +400,3 @@ def _solve_sym3(
     ok = (count > 2.5) & (det > 1e-3 * mean_d2**3)
     solution = adj_h / torch.where(ok, det, torch.ones_like(det))[:, None]
     return solution, ok
-
-
-def _plane_to_normals(plane: torch.Tensor, K: Union[torch.Tensor, Intrinsics], row0: int, width: int) -> torch.Tensor:
-    """Unit normals (B, 3, H, W) facing the camera from per-pixel (α, β, γ).
-
-    n = (β·fx, γ·fy, α - β·fx·x̄ - γ·fy·ȳ) with x̄ = (u - cx)/fx, ȳ = (v - cy)/fy;
-    since n·K⁻¹[u, v, 1] = α, the normal faces the camera exactly when α < 0.
-    """
-    if isinstance(K, Intrinsics):
-        K = torch.from_numpy(K.matrix)
-    K = K.to(device=plane.device, dtype=torch.float64)
-    if K.dim() == 2:
-        K = K.expand(plane.shape[0], 3, 3)
-    check_shape(K, "B 3 3", name="K")
-    fx, fy, cx, cy = (K[:, i, j][:, None, None] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
-    u = torch.arange(width, device=plane.device, dtype=torch.float64)
-    v = torch.arange(row0, row0 + plane.shape[2], device=plane.device, dtype=torch.float64)[:, None]
-    alpha, beta, gamma = plane.unbind(1)
-    nx, ny = beta * fx, gamma * fy
-    nz = alpha - beta * (u - cx) - gamma * (v - cy)
-    # Component-wise norm: a strided vector_norm over dim 1 is several times slower on CPU.
-    norm = torch.sqrt(nx * nx + ny * ny + nz * nz)
-    scale = torch.where(alpha > 0, -1.0, 1.0) / torch.where(norm > 0, norm, torch.ones_like(norm))
-    return torch.stack([nx * scale, ny * scale, nz * scale], dim=1)
