@@ -176,6 +176,22 @@ class Intrinsics:
             )
         return replace(self, cx=self.cx - left, cy=self.cy - top, width=width, height=height)
 
+    def subsample(self, stride: int) -> "Intrinsics":
+        """Intrinsics of ``image[::stride, ::stride]`` (pixel (0, 0) kept, no resampling).
+
+        Sub-image pixel u' is original pixel stride·u', so cx' = cx / stride.
+        """
+        if stride < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        return Intrinsics(
+            self.fx / stride,
+            self.fy / stride,
+            self.cx / stride,
+            self.cy / stride,
+            -(-self.width // stride),
+            -(-self.height // stride),
+        )
+
     def to_half_pixel(self) -> "Intrinsics":
         """Return cx, cy in the COLMAP / nerfstudio convention (top-left pixel centre at 0.5)."""
         return replace(self, cx=self.cx + 0.5, cy=self.cy + 0.5)

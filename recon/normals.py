@@ -238,8 +238,10 @@ def planes_to_normals_torch(planes: torch.Tensor, K: Union[torch.Tensor, Intrins
     nx, ny = beta * fx, gamma * fy
     nz = alpha - beta * (u - cx) - gamma * (v - cy)
     # Component-wise norm: a strided vector_norm over dim 1 is several times slower on CPU.
-    norm = torch.sqrt(nx * nx + ny * ny + nz * nz)
-    scale = torch.where(alpha > 0, -1.0, 1.0) / torch.where(norm > 0, norm, torch.ones_like(norm))
+    # sqrt sees 1 where the vector is 0 (invalid windows), so its gradient stays finite.
+    squared = nx * nx + ny * ny + nz * nz
+    norm = torch.sqrt(torch.where(squared > 0, squared, torch.ones_like(squared)))
+    scale = torch.where(alpha > 0, -1.0, 1.0) / norm
     return torch.stack([nx * scale, ny * scale, nz * scale], dim=1)
 
 

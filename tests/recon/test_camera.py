@@ -98,3 +98,11 @@ def test_from_exif_missing_returns_none(tmp_path):
     path = tmp_path / "c.png"
     Image.new("RGB", (10, 10)).save(path)
     assert Intrinsics.from_exif(path) is None
+
+
+def test_subsample_projects_kept_pixels_exactly():
+    K = Intrinsics(500.0, 480.0, 320.2, 239.7, 641, 481)
+    sub = K.subsample(4)
+    assert (sub.width, sub.height) == (161, 121)
+    depth = np.random.default_rng(1).uniform(1, 3, (481, 641))
+    np.testing.assert_allclose(backproject(depth[::4, ::4], sub), backproject(depth, K)[::4, ::4], atol=1e-12)
