@@ -1,0 +1,106 @@
+"""Shift/scale (and focal) recovery: recon.scale_shift against GeoWizard's released grid.
+
+For each synthetic scene (rendered with exact depth and normals, depth
+affinely distorted and normalised to [0, 1] like GeoWizard's output) prints
+the relative error of t/s, the FOV error and the wall time of
+
+* ``grid``: a re-implementation of GeoWizard's ``bini/util.py`` search:
+  scale ∈ {0.1, 0.3, …, 4.9} × shift ∈ {1.1, 1.3, 1.5, 1.7}, normals of
+  scale·d + shift from a 3×3 zero-padded average pool and a 5×5 least-squares
+  fit at f = 500 px with the principal point at (W/2, H/2), scored by the
+  mean angle over all pixels (mask ignored; background given depth 1);
+* ``ours`` with the focal known, and with the focal estimated.
+
+Run alone (concurrent jobs inflate times many-fold):
+
+    python benchmarks/scale_shift.py [--size 768 576] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from recon.camera import Intrinsics
+from recon.normals import angular_error_deg, normals_from_depth
+from recon.scale_shift import fit_depth_geometry
+from recon.synthetic import Box, Plane, Sphere, render
+
+SCENES = {
+    "room": [Box((-2.5, -1.5, -1.0), (2.5, 1.2, 6.0)), Sphere((0.8, 0.6, 3.5), 0.6)],
+    "floor": [Plane((0, 1, 0), 1.0), Plane((0, 0, 1), 9.0), Sphere((-0.8, 0.4, 4.0), 0.6), Box((0.5, 0.2, 3.0), (1.5, 1.0, 4.5))],
+    "object": [Sphere((0.0, 0.0, 0.9), 0.25), Box((-0.6, 0.15, 0.7), (0.6, 0.5, 1.6))],
+}
+
+
+def grid_baseline(depth: np.ndarray, normals: np.ndarray) -> float:
+    """t/s chosen by GeoWizard's 100-cell grid (see the module docstring)."""
+    height, width = depth.shape
+    camera = Intrinsics(500.0, 500.0, width / 2.0, height / 2.0, width, height)
+    best, best_ratio = np.inf, None
+    for scale in np.arange(0.1, 5.0, 0.2):
+        for shift in (1.1, 1.3, 1.5, 1.7):
+            scaled = torch.from_numpy(depth * scale + shift)[None, None]
+            pooled = F.avg_pool2d(scaled, 3, stride=1, padding=1, count_include_pad=True)[0, 0].numpy()
+            fitted, _ = normals_from_depth(pooled, camera, 5)
+            score = angular_error_deg(fitted, normals).mean()
+            if score < best:
+                best, best_ratio = score, shift / scale
+    return best_ratio
+
+
+def rotate_by(normals: np.ndarray, degrees: float, seed: int) -> np.ndarray:
+    axis = np.random.default_rng(seed).normal(size=normals.shape)
+    axis -= (axis * normals).sum(-1, keepdims=True) * normals
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    return normals * np.cos(np.radians(degrees)) + axis * np.sin(np.radians(degrees))
+
+
+def timed(fn, repeats: int):
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - start)
+    return result, statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, nargs=2, default=(768, 576), metavar=("W", "H"))
+    parser.add_argument("--fovs", type=float, nargs="+", default=(45.0, 75.0))
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    width, height = args.size
+    print(f"{width}x{height}, torch threads {torch.get_num_threads()}, median of {args.repeats} runs for ours")
+    print(f"{'scene':<7}{'fov':>4}{'noise':>6} | {'grid t/s err':>12}{'s':>6} | {'known f: t/s err':>16}{'s':>6}"
+          f" | {'unknown f: t/s err':>18}{'fov err':>8}{'s':>6}")
+    rng = np.random.default_rng(0)
+    for fov in args.fovs:
+        K = Intrinsics.from_fov(width, height, fov)
+        for name, surfaces in SCENES.items():
+            depth, normals, hit = render(K, surfaces)
+            distorted = rng.uniform(0.3, 3.0) * depth + rng.uniform(-2.0, 2.0)
+            lo, hi = distorted[hit].min(), distorted[hit].max()
+            depth_affine = (distorted - lo) / (hi - lo)
+            true_ratio = depth[hit].min() / (depth[hit].max() - depth[hit].min())
+            for noise in (0.0, 5.0):
+                noisy = normals if noise == 0 else rotate_by(normals, noise, seed=1)
+                full_depth = np.where(hit, depth_affine, 1.0)
+                full_normals = np.where(hit[..., None], noisy, [0.0, 0.0, -1.0])
+                grid_ratio, grid_s = timed(lambda: grid_baseline(full_depth, full_normals), 1)
+                known, known_s = timed(lambda: fit_depth_geometry(depth_affine, noisy, K, mask=hit), args.repeats)
+                free, free_s = timed(lambda: fit_depth_geometry(depth_affine, noisy, None, mask=hit), args.repeats)
+                err = lambda r: 100 * abs(r / true_ratio - 1)  # noqa: E731
+                print(f"{name:<7}{fov:>4.0f}{noise:>5.0f}° | {err(grid_ratio):>11.2f}%{grid_s:>6.2f} |"
+                      f" {err(known.shift_over_scale):>15.2f}%{known_s:>6.2f} |"
+                      f" {err(free.shift_over_scale):>17.2f}%{abs(free.intrinsics.fov_x_deg - fov):>7.2f}°{free_s:>6.2f}")
+
+
+if __name__ == "__main__":
+    main()
