@@ -29,14 +29,7 @@ import torch.nn.functional as F
 from recon.camera import Intrinsics
 from recon.normals import angular_error_deg, normals_from_depth
 from recon.scale_shift import fit_depth_geometry
-from recon.synthetic import Box, Plane, Sphere, render
-
-SCENES = {
-    "room": [Box((-2.5, -1.5, -1.0), (2.5, 1.2, 6.0)), Sphere((0.8, 0.6, 3.5), 0.6)],
-    "floor": [Plane((0, 1, 0), 1.0), Plane((0, 0, 1), 9.0), Sphere((-0.8, 0.4, 4.0), 0.6), Box((0.5, 0.2, 3.0), (1.5, 1.0, 4.5))],
-    "object": [Sphere((0.0, 0.0, 0.9), 0.25), Box((-0.6, 0.15, 0.7), (0.6, 0.5, 1.6))],
-}
-
+from recon.synthetic import SCENES, render, tilt_normals
 
 def grid_baseline(depth: np.ndarray, normals: np.ndarray) -> float:
     """t/s chosen by GeoWizard's 100-cell grid (see the module docstring)."""
@@ -52,13 +45,6 @@ def grid_baseline(depth: np.ndarray, normals: np.ndarray) -> float:
             if score < best:
                 best, best_ratio = score, shift / scale
     return best_ratio
-
-
-def rotate_by(normals: np.ndarray, degrees: float, seed: int) -> np.ndarray:
-    axis = np.random.default_rng(seed).normal(size=normals.shape)
-    axis -= (axis * normals).sum(-1, keepdims=True) * normals
-    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
-    return normals * np.cos(np.radians(degrees)) + axis * np.sin(np.radians(degrees))
 
 
 def timed(fn, repeats: int):
@@ -90,7 +76,7 @@ def main() -> None:
             depth_affine = (distorted - lo) / (hi - lo)
             true_ratio = depth[hit].min() / (depth[hit].max() - depth[hit].min())
             for noise in (0.0, 5.0):
-                noisy = normals if noise == 0 else rotate_by(normals, noise, seed=1)
+                noisy = normals if noise == 0 else tilt_normals(normals, noise, seed=1)
                 full_depth = np.where(hit, depth_affine, 1.0)
                 full_normals = np.where(hit[..., None], noisy, [0.0, 0.0, -1.0])
                 grid_ratio, grid_s = timed(lambda: grid_baseline(full_depth, full_normals), 1)

@@ -133,3 +133,34 @@ def render(intrinsics: Intrinsics, surfaces: Sequence[Surface]) -> tuple[np.ndar
     facing_away = np.einsum("hwc,hwc->hw", normals, rays) > 0
     normals = np.where(facing_away[..., None], -normals, normals)
     return np.where(hit, depth, np.nan), normals, hit
+
+
+#: Scenes used by the scale/shift tests and benchmark (OpenCV frame, metres):
+#: a room seen from inside, objects on a floor before a wall, an object close to the camera.
+SCENES: dict[str, tuple[Surface, ...]] = {
+    "room": (Box((-2.5, -1.5, -1.0), (2.5, 1.2, 6.0)), Sphere((0.8, 0.6, 3.5), 0.6)),
+    "floor": (
+        Plane((0, 1, 0), 1.0),
+        Plane((0, 0, 1), 9.0),
+        Sphere((-0.8, 0.4, 4.0), 0.6),
+        Box((0.5, 0.2, 3.0), (1.5, 1.0, 4.5)),
+    ),
+    "object": (Sphere((0.0, 0.0, 0.9), 0.25), Box((-0.6, 0.15, 0.7), (0.6, 0.5, 1.6))),
+}
+
+
+def tilt_normals(normals: np.ndarray, degrees: float, seed: int) -> np.ndarray:
+    """Tilt every unit normal by exactly ``degrees`` about a random axis perpendicular to it.
+
+    Parameters
+    ----------
+    normals : (..., 3) float, unit length
+    degrees : float
+    seed : int
+        Seed of the numpy generator that draws the axes.
+    """
+    axis = np.random.default_rng(seed).normal(size=normals.shape)
+    axis -= (axis * normals).sum(-1, keepdims=True) * normals
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    angle = np.radians(degrees)
+    return normals * np.cos(angle) + axis * np.sin(angle)

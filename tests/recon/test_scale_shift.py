@@ -3,14 +3,7 @@ import pytest
 
 from recon.camera import Intrinsics
 from recon.scale_shift import DOMAIN_MEDIAN_DEPTH_M, fit_depth_geometry
-from recon.synthetic import Box, Plane, Sphere, render
-
-SCENES = {
-    "room": [Box((-2.5, -1.5, -1.0), (2.5, 1.2, 6.0)), Sphere((0.8, 0.6, 3.5), 0.6)],
-    "floor": [Plane((0, 1, 0), 1.0), Plane((0, 0, 1), 9.0), Sphere((-0.8, 0.4, 4.0), 0.6), Box((0.5, 0.2, 3.0), (1.5, 1.0, 4.5))],
-    "object": [Sphere((0.0, 0.0, 0.9), 0.25), Box((-0.6, 0.15, 0.7), (0.6, 0.5, 1.6))],
-}
-
+from recon.synthetic import SCENES, render, tilt_normals
 
 def geowizard_like(scene, fov=60.0, size=(288, 216), seed=0):
     """Render a scene, distort its depth by a random affine map and normalise it to [0, 1] over the hits."""
@@ -37,19 +30,10 @@ def test_known_focal_exact_normals_ratio_within_half_percent(scene):
     assert np.isnan(fit.error_map_deg[~hit]).all()
 
 
-def rotate_by(normals, degrees, seed):
-    """Tilt every normal by exactly ``degrees`` about a random axis perpendicular to it."""
-    axis = np.random.default_rng(seed).normal(size=normals.shape)
-    axis -= (axis * normals).sum(-1, keepdims=True) * normals
-    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
-    angle = np.radians(degrees)
-    return normals * np.cos(angle) + axis * np.sin(angle)
-
-
 @pytest.mark.parametrize("scene", SCENES)
 def test_known_focal_noisy_normals_ratio_within_3_percent(scene):
     depth_affine, normals, hit, K, _, true_ratio = geowizard_like(scene)
-    noisy = rotate_by(normals, 5.0, seed=5)
+    noisy = tilt_normals(normals, 5.0, seed=5)
     fit = fit_depth_geometry(depth_affine, noisy, K, mask=hit)
     assert abs(fit.shift_over_scale / true_ratio - 1) < 0.03
     assert 4.0 < fit.error_deg < 7.0  # the fitted normals sit about 5 degrees from the noisy ones
