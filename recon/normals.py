@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from recon.camera import Intrinsics
+from recon.camera import Intrinsics, pixel_rays
 from recon.checks import ShapeError, as_bool_mask, check_shape
 from recon.conventions import CONVENTIONS, convert_normals
 
@@ -155,8 +155,6 @@ def orient_toward_camera(normals: np.ndarray, intrinsics: Intrinsics) -> np.ndar
     (H, W, 3) float
         Same dtype; each vector is either unchanged or negated.
     """
-    from recon.camera import pixel_rays
-
     check_shape(normals, "H W 3", name="normals")
     away = np.einsum("hwc,hwc->hw", normals, pixel_rays(intrinsics)) > 0
     return np.where(away[..., None], -normals, normals).astype(normals.dtype, copy=False)

@@ -242,8 +242,7 @@ def _search(
     coarse = _Problem.subsampled(unit_depth, unit_normals, usable, intrinsics, replace(config, window=3), config.coarse_size)
     ratio, fov = grid(coarse.restricted_to_smooth(1.0), ratios, fovs)
     ratio_step = (ratios[1] / ratios[0]) ** np.linspace(-3, 3, 7)
-    fov_step = 0.0 if known_focal else (fovs[1] - fovs[0]) * np.linspace(-3, 3, 7)
-    local_fovs = np.clip(fov + fov_step, fov_lo, fov_hi) if not known_focal else fovs
+    local_fovs = fovs if known_focal else np.clip(fov + (fovs[1] - fovs[0]) * np.linspace(-3, 3, 7), fov_lo, fov_hi)
     medium = subsampled(2 * config.coarse_size).restricted_to_smooth(ratio)
     ratio, fov = grid(medium, np.clip(ratio * ratio_step, *config.ratio_range), local_fovs)
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from recon.conventions import CONVENTIONS, convert_normals
-from recon.io import atomic_output, read_depth, read_normals, write_depth, write_normals
+from recon.io import atomic_output, read_depth, write_bytes_atomic, read_normals, write_depth, write_normals
 from tests.conftest import shared_path
 
 
@@ -110,3 +110,5 @@ def test_atomic_output_leaves_nothing_on_failure(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         with atomic_output(tmp_path / "missing" / "x.bin"):
             pass
+    write_bytes_atomic(target, b"new")
+    assert target.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
