@@ -85,7 +85,8 @@ def main() -> None:
                 err = lambda r: 100 * abs(r / true_ratio - 1)  # noqa: E731
                 print(f"{name:<7}{fov:>4.0f}{noise:>5.0f}° | {err(grid_ratio):>11.2f}%{grid_s:>6.2f} |"
                       f" {err(known.shift_over_scale):>15.2f}%{known_s:>6.2f} |"
-                      f" {err(free.shift_over_scale):>17.2f}%{abs(free.intrinsics.fov_x_deg - fov):>7.2f}°{free_s:>6.2f}")
+                      f" {err(free.shift_over_scale):>17.2f}%"
+                      f"{abs(free.intrinsics.fov_x_deg - fov):>7.2f}°{free_s:>6.2f}")
 
 
 if __name__ == "__main__":

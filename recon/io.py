@@ -150,7 +150,9 @@ def read_depth(path: "str | os.PathLike[str]", *, scale: Optional[float] = None)
             raise ValueError(f"{path.name}: reading a depth PNG needs a positive scale (stored = depth * scale)")
         stored = _read_png_array(path)
         if stored.ndim != 2 or stored.dtype != np.uint16:
-            raise ValueError(f"{path.name}: depth PNGs must be single-channel 16-bit, got {stored.dtype} {stored.shape}")
+            raise ValueError(
+                f"{path.name}: depth PNGs must be single-channel 16-bit, got {stored.dtype} {stored.shape}"
+            )
         depth = np.where(stored > 0, stored / scale, np.nan)
     elif suffix == ".exr":
         OpenEXR = _import_openexr()

@@ -180,9 +180,6 @@ def angular_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(cross, np.einsum("...c,...c->...", a, b)))
 
 
-# --------------------------------------------------------------------------- internals
-
-
 def depth_planes_torch(
     depth: torch.Tensor,
     window: int = 5,
@@ -241,6 +238,9 @@ def planes_to_normals_torch(planes: torch.Tensor, K: Union[torch.Tensor, Intrins
     norm = torch.sqrt(torch.where(squared > 0, squared, torch.ones_like(squared)))
     scale = torch.where(alpha > 0, -1.0, 1.0) / norm
     return torch.stack([nx * scale, ny * scale, nz * scale], dim=1)
+
+
+# --------------------------------------------------------------------------- internals
 
 
 def _prepare_depth(
@@ -336,7 +336,8 @@ def _box_moments(
     v = (torch.arange(height, device=depth.device, dtype=depth.dtype) - height / 2)[:, None]
     d1 = depth * w
     d2 = d1 * depth
-    sums = _box_sum(torch.stack([w, d2, d2 * u, d2 * v, d2 * u * u, d2 * u * v, d2 * v * v, d1, d1 * u, d1 * v], 1), radius)
+    per_pixel = [w, d2, d2 * u, d2 * v, d2 * u * u, d2 * u * v, d2 * v * v, d1, d1 * u, d1 * v]
+    sums = _box_sum(torch.stack(per_pixel, 1), radius)
     count, s, su, sv, suu, suv, svv, t, tu, tv = sums.unbind(1)
     gram = torch.stack(
         [s, su - u * s, sv - v * s, suu - 2 * u * su + u * u * s, suv - u * sv - v * su + u * v * s,

@@ -176,6 +176,8 @@ def fit_depth_geometry(
         raise ValueError("depth is constant over the mask; its shift and scale cannot be recovered")
     unit_depth = (depth - lo) / (hi - lo)  # [0, 1] over the mask
     unit_normals = normals / np.where(length > 0, length, 1.0)[..., None]
+    # Unusable pixels never enter a loss; a fixed camera-facing placeholder keeps them finite.
+    unit_normals = np.where(usable[..., None], unit_normals, [0.0, 0.0, -1.0])
 
     ratio, focal = _search(unit_depth, unit_normals, usable, intrinsics, config)
     camera = intrinsics if intrinsics is not None else Intrinsics.from_focal(width, height, focal)
@@ -219,7 +221,7 @@ def _search(
        located to a few cells).
     3. L-BFGS-B on (log ρ, log f) at ``fine_size``, again without edges.
     """
-    height, width = unit_depth.shape
+    width = unit_depth.shape[1]
     known_focal = intrinsics is not None
     fov_lo, fov_hi = config.fov_range_deg
     ratios = np.geomspace(*config.ratio_range, config.grid_ratios)
@@ -234,13 +236,13 @@ def _search(
         i, j = np.unravel_index(np.nanargmin(losses), losses.shape)
         return float(grid_ratios[i]), float(grid_fovs[j])
 
-    def subsampled(long_side: int) -> "_Problem":
-        return _Problem.subsampled(unit_depth, unit_normals, usable, intrinsics, config, long_side)
+    def subsampled(long_side: int, window: int = config.window) -> "_Problem":
+        options = replace(config, window=window)
+        return _Problem.subsampled(unit_depth, unit_normals, usable, intrinsics, options, long_side)
 
     # At coarse resolution a window spans many pixels, so use the smallest window and
     # drop edge and crease windows (depth edges judged at the neutral ratio 1).
-    coarse = _Problem.subsampled(unit_depth, unit_normals, usable, intrinsics, replace(config, window=3), config.coarse_size)
-    ratio, fov = grid(coarse.restricted_to_smooth(1.0), ratios, fovs)
+    ratio, fov = grid(subsampled(config.coarse_size, window=3).restricted_to_smooth(1.0), ratios, fovs)
     ratio_step = (ratios[1] / ratios[0]) ** np.linspace(-3, 3, 7)
     local_fovs = fovs if known_focal else np.clip(fov + (fovs[1] - fovs[0]) * np.linspace(-3, 3, 7), fov_lo, fov_hi)
     medium = subsampled(2 * config.coarse_size).restricted_to_smooth(ratio)
@@ -262,7 +264,10 @@ def _search(
 
     # The objective is smooth up to the odd pixel whose fitted plane turns edge-on,
     # so the line search may stop early ("ABNORMAL"); the iterate is still the best seen.
-    result = minimize(objective, np.array(x0), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": config.max_refine_iterations})
+    result = minimize(
+        objective, np.array(x0), jac=True, method="L-BFGS-B", bounds=bounds,
+        options={"maxiter": config.max_refine_iterations},
+    )
     ratio = math.exp(result.x[0])
     focal = intrinsics.fx if known_focal else math.exp(result.x[1])
     return ratio, focal
@@ -287,7 +292,7 @@ class _Problem:
         stride = max(1, math.ceil(max(height, width) / long_side))
         return cls(
             torch.from_numpy(np.ascontiguousarray(depth[::stride, ::stride])),
-            torch.from_numpy(np.ascontiguousarray(np.where(usable[..., None], normals, [0.0, 0.0, -1.0])[::stride, ::stride].transpose(2, 0, 1))),
+            torch.from_numpy(np.ascontiguousarray(normals[::stride, ::stride].transpose(2, 0, 1))),
             torch.from_numpy(np.ascontiguousarray(usable[::stride, ::stride])),
             stride,
             width,
