@@ -65,7 +65,9 @@ def save_npy_atomic(path: "str | os.PathLike[str]", array: np.ndarray) -> None:
 # --------------------------------------------------------------------------- normal maps
 
 
-def read_normals(path: "str | os.PathLike[str]", convention: str) -> np.ndarray:
+def read_normals(
+    path: "str | os.PathLike[str]", convention: str, *, dtype: "np.typing.DTypeLike" = np.float32
+) -> np.ndarray:
     """Read a normal map stored in ``convention`` and return it canonical.
 
     Parameters
@@ -74,10 +76,12 @@ def read_normals(path: "str | os.PathLike[str]", convention: str) -> np.ndarray:
         ``.npy`` holding (H, W, 3), or an 8/16-bit RGB(A) ``.png``.
     convention : {'opencv', 'opengl', 'geowizard', 'omnidata', 'dsine'}
         How the file stores the vectors.
+    dtype : numpy dtype, default float32
+        Output type; PNGs are decoded as v / (2^bits - 1) * 2 - 1 in this type.
 
     Returns
     -------
-    normals : (H, W, 3) float32
+    normals : (H, W, 3) ``dtype``
         OpenCV camera frame, as decoded (no renormalisation, no reorientation).
     """
     check_convention(convention)
@@ -86,9 +90,9 @@ def read_normals(path: "str | os.PathLike[str]", convention: str) -> np.ndarray:
     if suffix == ".npy":
         stored = np.load(path)
         check_shape(stored, "H W 3", name=f"normal map {path.name}")
-        stored = stored.astype(np.float32, copy=False)
+        stored = stored.astype(dtype, copy=False)
     elif suffix == ".png":
-        unit = _read_png_unit(path)
+        unit = _read_png_unit(path, dtype)
         stored = unit if encodes_unit_range(convention) else unit * 2.0 - 1.0
     else:
         raise ValueError(f"{path.name}: normal maps must be .npy or .png, got {suffix or 'no extension'}")
@@ -220,12 +224,12 @@ def _read_png_array(path: Path) -> np.ndarray:
     return array
 
 
-def _read_png_unit(path: Path) -> np.ndarray:
-    """(H, W, 3) float32 in [0, 1] from the first three channels of an 8/16-bit PNG."""
+def _read_png_unit(path: Path, dtype: "np.typing.DTypeLike" = np.float32) -> np.ndarray:
+    """(H, W, 3) values in [0, 1] from the first three channels of an 8/16-bit PNG."""
     stored = _read_png_array(path)
     if stored.ndim != 3 or stored.shape[2] < 3:
         raise ValueError(f"{path.name}: normal PNGs need 3 colour channels, got shape {stored.shape}")
-    return stored[..., :3].astype(np.float32) / float(np.iinfo(stored.dtype).max)
+    return stored[..., :3].astype(dtype) / np.iinfo(stored.dtype).max
 
 
 def _write_png_unit(path: Path, unit: np.ndarray, bits: int) -> None:
