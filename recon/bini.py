@@ -33,7 +33,7 @@ and stops when the energy sum_r w_r (A z - b)_r² changes by less than
 The loose inner solve is part of the method: solving each step exactly
 lands in different IRLS minima (DiLiGenT mean MADE 1.61 mm instead of 1.50,
 ``../shared/specs/bini-reference.md`` §6.1). Both modes below therefore run
-this same iteration; they differ only in how it is executed.
+this same iteration; they differ only in the precision of its storage.
 """
 
 from __future__ import annotations
@@ -283,10 +283,12 @@ def integrate(
         Inner Jacobi-PCG stopping rule, ||r||_2 < cg_rtol ||rhs||_2. Part of
         the method (see the module docstring); change only knowingly.
     mode : {'fast', 'reference'}
-        'reference': float64, the reference iteration with its iteration
-        counts and energies. 'fast': the same iteration with float32
-        storage (float64 reductions); about twice as fast per CG
-        iteration, same accuracy on DiLiGenT (``benchmarks/bini_diligent.py``).
+        'reference': everything in float64; reproduces the reference
+        iteration counts and final energies. 'fast': the stencil, weights
+        and preconditioner in float32 (vectors and reductions in float64):
+        10-25% faster, DiLiGenT MADE within 0.3% of the reference, but not
+        trajectory-identical (iteration counts may differ by one or two,
+        more on large maps). See ``benchmarks/bini_diligent.py``.
     device : str or torch.device, optional
         None (default): the compiled CPU kernels (numba, both cores). A torch
         device (``"cuda"``, ``"cpu"``, ...): the same iteration with torch
