@@ -1,0 +1,108 @@
+"""GeoWizard predictor: UNet calls and wall time per image, reference schedule versus batched ensemble.
+
+Rows: the reference's one-member-at-a-time loop (batch 2 per UNet call),
+the batched path (all members in one batch of 2·N rows; same output), and
+the few-step "trailing" fast mode (a deviation from the reference). By
+default it runs the tiny random checkpoint of ``geowizard.testing`` on the
+CPU; ``--full-size`` builds the released architecture (SD2-size UNet, SD VAE,
+CLIP ViT-L/14) with random weights, for timings and peak memory on a GPU.
+Weights are random either way: only speed is measured.
+
+    python benchmarks/predictor_speed.py [--full-size] [--device cuda] [--res 768] [--ensemble 3] [--steps 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from geowizard.pipeline import GeoWizardPipeline  # noqa: E402
+from geowizard.testing import save_tiny_checkpoint  # noqa: E402
+
+
+def full_size_pipeline(device: str, dtype: torch.dtype) -> GeoWizardPipeline:
+    """The released v1 architecture with random weights (no download)."""
+    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
+
+    from geowizard.pipeline import clip_image_processor_class
+
+    unet = UNet2DConditionModel(
+        sample_size=96, in_channels=8, out_channels=4, block_out_channels=(320, 640, 1280, 1280),
+        down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
+        up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3, layers_per_block=2,
+        attention_head_dim=(5, 10, 20, 20), cross_attention_dim=768, use_linear_projection=True,
+        class_embed_type="projection", projection_class_embeddings_input_dim=10)
+    vae = AutoencoderKL(in_channels=3, out_channels=3, latent_channels=4, block_out_channels=(128, 256, 512, 512),
+                        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
+                        layers_per_block=2, sample_size=768)
+    scheduler = DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
+                              prediction_type="v_prediction", clip_sample=False, set_alpha_to_one=False,
+                              steps_offset=1)
+    vision = CLIPVisionConfig(hidden_size=1024, intermediate_size=4096, num_hidden_layers=24, num_attention_heads=16,
+                              patch_size=14, image_size=224, projection_dim=768, hidden_act="quick_gelu")
+    extractor = clip_image_processor_class()(crop_size={"height": 224, "width": 224},
+                                             image_mean=[0.48145466, 0.4578275, 0.40821073],
+                                             image_std=[0.26862954, 0.26130258, 0.27577711])
+    pipe = GeoWizardPipeline(unet, vae, scheduler, CLIPVisionModelWithProjection(vision), extractor)
+    return pipe.to(device, dtype)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--full-size", action="store_true")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", choices=["float32", "float16", "bfloat16"], default="float32")
+    parser.add_argument("--res", type=int, default=None, help="processing resolution (default: 768 full, 256 tiny)")
+    parser.add_argument("--ensemble", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    dtype = getattr(torch, args.dtype)
+    if args.full_size:
+        pipe, res = full_size_pipeline(args.device, dtype), args.res or 768
+    else:
+        folder = save_tiny_checkpoint(Path(tempfile.mkdtemp()) / "tiny")
+        pipe, res = GeoWizardPipeline.from_pretrained(folder, device=args.device, dtype=dtype), args.res or 256
+    image = (np.random.default_rng(0).random((res * 3 // 4, res, 3)) * 255).astype(np.uint8)
+    cases = [("reference loop", dict(batch_ensemble=False)), ("batched", dict(batch_ensemble=True)),
+             ("trailing, 2 steps", dict(batch_ensemble=True, steps=2, timestep_spacing="trailing"))]
+    print(f"device {args.device}, {'full-size' if args.full_size else 'tiny'} model, {args.dtype}, "
+          f"{image.shape[1]}x{image.shape[0]} at processing res {res}, ensemble {args.ensemble}, steps {args.steps}")
+    print(f"{'schedule':18s} {'UNet calls':>10s} {'rows/call':>9s} {'s/image':>8s} {'peak GPU GiB':>12s}")
+    baseline = None
+    for name, options in cases:
+        options = {"steps": args.steps, "ensemble": args.ensemble, "processing_res": res, "show_progress": False,
+                   **options}
+        pipe(image, **options)  # warm-up
+        times = []
+        if args.device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
+        for _ in range(args.repeats):
+            if args.device.startswith("cuda"):
+                torch.cuda.synchronize()
+            start = time.perf_counter()
+            prediction = pipe(image, **options)
+            if args.device.startswith("cuda"):
+                torch.cuda.synchronize()
+            times.append(time.perf_counter() - start)
+        seconds = statistics.median(times)
+        peak = torch.cuda.max_memory_allocated() / 2**30 if args.device.startswith("cuda") else float("nan")
+        rows = 2 * (args.ensemble if options["batch_ensemble"] else 1)
+        baseline = baseline or seconds
+        print(f"{name:18s} {prediction.unet_evaluations:10d} {rows:9d} {seconds:8.3f} {peak:12.2f}"
+              f"   ({baseline / seconds:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,86 @@
+"""Finding a GeoWizard checkpoint: a local folder, or the Hugging Face cache / Hub at a pinned revision.
+
+Nothing is downloaded when ``HF_HUB_OFFLINE=1`` is set; without network
+access the cache is used. When the checkpoint is in neither place the
+error says how to download it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional, Sequence
+
+#: The released checkpoint on the Hugging Face Hub.
+DEFAULT_REPO_ID = "lemonaddie/geowizard"
+#: Pinned revision of :data:`DEFAULT_REPO_ID`: the release layout with
+#: ``image_encoder/model.safetensors``. The repository's ``unet`` weights were
+#: re-uploaded after it, so later revisions give different predictions;
+#: pass ``revision="main"`` to follow the repository.
+DEFAULT_REVISION = "85be565717799bac9bfae5c3f82446b16c2a6b5b"
+#: v2 takes its VAE, scheduler, tokenizer and text encoder from Stable Diffusion 2.
+SD2_REPO_ID = "stabilityai/stable-diffusion-2"
+
+V1_FOLDERS = ("unet", "vae", "scheduler", "image_encoder", "feature_extractor")
+V2_FOLDERS = ("unet_v2",)
+SD2_FOLDERS = ("vae", "scheduler", "tokenizer", "text_encoder")
+
+
+class CheckpointNotFoundError(FileNotFoundError):
+    """The checkpoint is neither a local folder nor available from the Hugging Face cache or Hub."""
+
+
+def resolve_checkpoint(path_or_repo_id: "str | os.PathLike[str]", folders: Sequence[str], *,
+                       revision: Optional[str] = None, cache_dir: "str | os.PathLike[str] | None" = None) -> Path:
+    """Return a local folder holding ``folders`` of the checkpoint.
+
+    Parameters
+    ----------
+    path_or_repo_id : str or PathLike
+        A local folder in the released layout, or a Hub repository id.
+    folders : sequence of str
+        Sub-folders that must be present (e.g. ``V1_FOLDERS``).
+    revision : str, optional
+        Hub revision (commit hash, branch or tag); ignored for local folders.
+    cache_dir : str or PathLike, optional
+        Hugging Face cache to use instead of the default.
+    """
+    local = Path(path_or_repo_id).expanduser()
+    if local.is_dir():
+        _check_folders(local, folders, str(local))
+        return local
+    repo_id = str(path_or_repo_id)
+    if local.is_absolute() or repo_id.startswith(".") or repo_id.count("/") != 1:
+        raise CheckpointNotFoundError(f"{repo_id}: no such checkpoint folder")
+    root = _from_hub(repo_id, folders, revision, cache_dir)
+    _check_folders(root, folders, f"{repo_id}@{revision or 'main'}")
+    return root
+
+
+def _from_hub(repo_id: str, folders: Sequence[str], revision: Optional[str], cache_dir) -> Path:
+    from huggingface_hub import constants, snapshot_download
+
+    patterns = [f"{folder}/*" for folder in folders] + ["model_index.json"]
+    attempts = [True] if constants.HF_HUB_OFFLINE else [False, True]
+    for local_only in attempts:
+        try:
+            return Path(snapshot_download(repo_id, revision=revision, allow_patterns=patterns,
+                                          cache_dir=cache_dir, local_files_only=local_only))
+        except Exception:  # no network, unknown revision, not cached: try the cache, then explain
+            continue
+    raise CheckpointNotFoundError(_download_help(repo_id, revision))
+
+
+def _download_help(repo_id: str, revision: Optional[str]) -> str:
+    rev = f" --revision {revision}" if revision else ""
+    return (f"GeoWizard checkpoint {repo_id}{'@' + revision[:7] if revision else ''} is not in the Hugging Face cache "
+            f"and could not be downloaded. On a machine with internet access run "
+            f"`hf download {repo_id}{rev} --local-dir geowizard-checkpoint` and pass that folder "
+            f"(--checkpoint geowizard-checkpoint), or fill the cache with the same command without --local-dir.")
+
+
+def _check_folders(root: Path, folders: Sequence[str], label: str) -> None:
+    missing = [f for f in folders if not (root / f).is_dir()]
+    if missing:
+        raise CheckpointNotFoundError(f"{label} lacks {', '.join(missing)}: not a GeoWizard checkpoint in the "
+                                      f"released layout (expected {', '.join(folders)})")

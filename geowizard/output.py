@@ -1,0 +1,47 @@
+"""What the GeoWizard pipeline returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One image's GeoWizard prediction.
+
+    Attributes
+    ----------
+    depth : (H, W) float32
+        Affine-invariant z-depth in [0, 1], 0 = nearest, 1 = farthest (not
+        disparity), min-max normalised per image, at the input resolution.
+    normal : (H, W, 3) float32
+        Unit normals (up to resizing) in the toolkit's OpenCV camera frame
+        (x right, y down, z forward), facing the camera.
+    normal_raw : (H, W, 3) float32
+        The same normals in GeoWizard's own convention (x left, y up,
+        z toward the viewer; ``convert_normals(..., "geowizard", ...)``).
+    uncertainty : (H, W) float32 or None
+        Depth ensemble spread (median absolute deviation over the range);
+        None for a single member.
+    depth_processing, normal_raw_processing : arrays or None
+        The maps at processing resolution (8·floor(h/8) × 8·floor(w/8)),
+        when requested with ``return_processing_res=True``.
+    depth_members, normal_raw_members : arrays or None
+        (N, h, w) depth and (N, 3, h, w) raw normals of every member before
+        ensembling, at processing resolution, with ``return_members=True``.
+    unet_evaluations : int
+        UNet forward calls made for this image (batched calls count once).
+    """
+
+    depth: np.ndarray
+    normal: np.ndarray
+    normal_raw: np.ndarray
+    uncertainty: Optional[np.ndarray] = None
+    depth_processing: Optional[np.ndarray] = None
+    normal_raw_processing: Optional[np.ndarray] = None
+    depth_members: Optional[np.ndarray] = None
+    normal_raw_members: Optional[np.ndarray] = None
+    unet_evaluations: int = 0
