@@ -22,9 +22,12 @@ system-deps:
 torch:
 	@$(PYTHON) -c "import torch" 2>/dev/null || $(PYTHON) -m pip install --quiet $(TORCH_SPEC)
 
+# The main job on the built-in example: GeoWizard predicts its cues when the checkpoint is available
+# (downloaded on first use when there is network), otherwise its rendered cues are used and the
+# command says how to get the checkpoint.
 demo: install
-	@echo "geowizard-recon is installed. The recon-mesh command lands with the reconstruction issue;"
-	@echo "until then see README.md for the Python API (recon.normals_from_depth, recon.camera.Intrinsics)."
+	mkdir -p demo
+	recon-mesh --example demo/example.ply --preview demo/example_preview.png
 
 test: install
 	$(PYTHON) -m pytest -q

@@ -53,9 +53,11 @@ from recon.checks import as_bool_mask, check_same_hw, check_shape
 Mode = Literal["fast", "reference"]
 
 #: Recommended ``prior_weight`` for fusing a predicted (pseudo-metric) depth
-#: map: the normals decide the shape over a few tens of pixels, the prior
-#: decides the absolute depth and the relative placement of separate pieces.
-RECOMMENDED_PRIOR_WEIGHT = 1e-3
+#: map: the normals decide the shape over about 10 pixels, the prior decides
+#: the depth at larger scales and keeps thin parts attached (chosen on the
+#: GeoWizard crab sample: 1e-3 leaves its legs in detached pieces; the
+#: synthetic scenes of ``benchmarks/mesh_quality.py`` are insensitive to it).
+RECOMMENDED_PRIOR_WEIGHT = 1e-2
 
 
 @dataclass(frozen=True)

@@ -159,3 +159,29 @@ def geometric_consistency(
     scale, shift = align_scale_shift(depth_pred, depth_gt, valid)
     fitted, fit_ok = normals_from_depth(scale * depth_pred + shift, intrinsics, window, mask=valid)
     return normal_metrics(fitted, normals_pred, mask=fit_ok).mean
+
+
+@dataclass(frozen=True)
+class FScore:
+    """Surface reconstruction quality at distance ``tau``: precision, recall and their harmonic mean."""
+
+    precision: float
+    recall: float
+    fscore: float
+    tau: float
+
+
+def surface_fscore(pred_points: np.ndarray, gt_points: np.ndarray, tau: float) -> FScore:
+    """F-score of two point samples of surfaces (Knapitsch et al., Tanks and Temples).
+
+    Precision: fraction of ``pred_points`` within ``tau`` of ``gt_points``;
+    recall: the converse. Both (N, 3) in the same frame and units.
+    """
+    from scipy.spatial import cKDTree
+
+    check_shape(pred_points, "N 3", name="pred_points")
+    check_shape(gt_points, "M 3", name="gt_points")
+    precision = float(np.mean(cKDTree(gt_points).query(pred_points)[0] < tau))
+    recall = float(np.mean(cKDTree(pred_points).query(gt_points)[0] < tau))
+    f = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    return FScore(precision, recall, f, tau)

@@ -112,3 +112,15 @@ def test_atomic_output_leaves_nothing_on_failure(tmp_path):
             pass
     write_bytes_atomic(target, b"new")
     assert target.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+
+
+def test_atomic_writes_get_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    from recon.io import write_bytes_atomic
+
+    write_bytes_atomic(tmp_path / "f.bin", b"x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "f.bin").stat().st_mode) == 0o666 & ~mask

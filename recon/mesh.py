@@ -1,0 +1,318 @@
+"""Meshes from depth maps: grid triangulation with discontinuity cuts, cleaning, export.
+
+Vertices are back-projected pixels (OpenCV camera frame, z-depth); each
+2×2 pixel block gives two triangles split along its shorter 3-D diagonal
+(one triangle where only three corners are valid). Faces are cut where the
+surface is not continuous, by three independent tests, each with a
+documented threshold in :class:`MeshConfig`:
+
+* the BiNI discontinuity weights (an edge whose difference row was switched
+  off, where the depth also steps),
+* the relative depth range of a face (occlusion edges),
+* the angle between the predicted normals at a face's corners (creases
+  seen edge-on, mixed foreground/background pixels).
+
+Then connected pieces with too few faces are dropped. The hand-written
+triangulation is vectorised numpy (trimesh/open3d have no grid
+triangulator with these cuts).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from recon.camera import Intrinsics, backproject
+from recon.checks import check_shape
+
+Frame = Literal["opencv", "opengl"]
+MESH_SUFFIXES = (".ply", ".glb", ".obj", ".stl")
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Discontinuity thresholds and cleaning of :func:`depth_to_mesh`."""
+
+    #: Cut a face when (max - min) / min of its corner depths exceeds this.
+    max_rel_depth_jump: float = 0.08
+    #: Cut a face when two of its corners' normals differ by more than this (degrees).
+    max_normal_jump_deg: float = 60.0
+    #: Cut a face with a grid edge whose BiNI row weight is below this (0.5 = smooth, 0 = switched off) ...
+    min_bini_weight: float = 0.005
+    #: ... when its relative depth range also exceeds this (BiNI switches off many edges of thin
+    #: structures with only a small step; cutting those fragments them).
+    bini_min_rel_depth_jump: float = 0.03
+    #: Drop connected pieces with fewer faces than this fraction of all faces (and fewer than 10 faces).
+    min_component_fraction: float = 0.002
+
+
+@dataclass(frozen=True)
+class GridMesh:
+    """A triangle mesh made from a depth map.
+
+    Attributes
+    ----------
+    vertices : (V, 3) float64
+        Camera-frame points in ``frame`` (depth units).
+    faces : (F, 3) int64
+        Triangles, counter-clockwise seen from the camera.
+    pixels : (V, 2) int64
+        (row, col) of each vertex in the depth map.
+    uv : (V, 2) float64
+        Texture coordinates (origin bottom-left, pixel centres).
+    colors : (V, 3) uint8 or None
+    normals : (V, 3) float64 or None
+        Vertex normals in ``frame``, from the predicted normal map.
+    frame : {'opencv', 'opengl'}
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    pixels: np.ndarray
+    uv: np.ndarray
+    colors: Optional[np.ndarray]
+    normals: Optional[np.ndarray]
+    frame: str
+
+
+def depth_to_mesh(depth: np.ndarray, intrinsics: Intrinsics, valid: Optional[np.ndarray] = None, *,
+                  normals_cv: Optional[np.ndarray] = None, colors: Optional[np.ndarray] = None,
+                  weight_right: Optional[np.ndarray] = None, weight_up: Optional[np.ndarray] = None,
+                  frame: Frame = "opengl", config: MeshConfig = MeshConfig()) -> GridMesh:
+    """Triangulate a z-depth map.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        z-depth (metric or pseudo-metric); non-finite or <= 0 is invalid.
+    intrinsics : Intrinsics
+    valid : (H, W) bool, optional
+        Pixels to use; default all with a positive finite depth.
+    normals_cv : (H, W, 3) float, optional
+        Predicted normals (OpenCV frame): normal-jump cuts and vertex normals.
+    colors : (H, W, 3) uint8, optional
+        Vertex colours.
+    weight_right, weight_up : (H, W) float, optional
+        BiNI weights (:class:`recon.bini.BiniResult`): edge cuts.
+    frame : {'opengl', 'opencv'}, default 'opengl'
+        Output frame: OpenGL (x right, y up, z toward the viewer; what mesh
+        viewers expect) or OpenCV (x right, y down, z forward).
+    config : MeshConfig
+    """
+    check_shape(depth, "H W", name="depth")
+    height, width = depth.shape
+    ok = np.isfinite(depth) & (depth > 0)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    points = backproject(np.where(ok, depth, 1.0), intrinsics)            # (H, W, 3)
+    faces = _grid_faces(ok, points)                                          # pixel-index triangles
+    faces = faces[~_cut_faces(faces, depth, normals_cv, weight_right, weight_up, config, width)]
+    faces = _drop_small_pieces(faces, config.min_component_fraction)
+    used, faces = np.unique(faces, return_inverse=True)
+    faces = faces.reshape(-1, 3)
+    rows, cols = np.divmod(used, width)
+    vertices = points[rows, cols]
+    vertex_normals = None
+    if normals_cv is not None:
+        n = np.asarray(normals_cv, dtype=np.float64)[rows, cols]
+        vertex_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    if frame == "opengl":
+        flip = np.array([1.0, -1.0, -1.0])  # 180° about x: a rotation, so windings stay front-facing
+        vertices = vertices * flip
+        vertex_normals = None if vertex_normals is None else vertex_normals * flip
+    elif frame != "opencv":
+        raise ValueError(f"frame must be 'opengl' or 'opencv', got {frame!r}")
+    uv = np.stack([(cols + 0.5) / width, 1.0 - (rows + 0.5) / height], axis=1)
+    vertex_colors = None if colors is None else np.asarray(colors)[rows, cols, :3].astype(np.uint8)
+    return GridMesh(vertices, faces, np.stack([rows, cols], 1), uv, vertex_colors, vertex_normals, frame)
+
+
+def _grid_faces(ok: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(F, 3) flat pixel indices: two triangles per fully valid 2×2 block, one per block with 3 valid corners."""
+    height, width = ok.shape
+    index = np.arange(height * width).reshape(height, width)
+    a, b = index[:-1, :-1].ravel(), index[:-1, 1:].ravel()   # top-left, top-right
+    c, d = index[1:, :-1].ravel(), index[1:, 1:].ravel()     # bottom-left, bottom-right
+    flat_ok, flat_p = ok.ravel(), points.reshape(-1, 3)
+    va, vb, vc, vd = flat_ok[a], flat_ok[b], flat_ok[c], flat_ok[d]
+    full = va & vb & vc & vd
+    # Split along the shorter 3-D diagonal: fewer slivers across creases.
+    ad_shorter = (np.linalg.norm(flat_p[a] - flat_p[d], axis=1) <= np.linalg.norm(flat_p[b] - flat_p[c], axis=1))
+    split_ad = full & ad_shorter
+    split_bc = full & ~ad_shorter
+    triangles = [
+        np.stack([a, c, d], 1)[split_ad], np.stack([a, d, b], 1)[split_ad],
+        np.stack([a, c, b], 1)[split_bc], np.stack([b, c, d], 1)[split_bc],
+        # Blocks with exactly three valid corners keep the triangle they span.
+        np.stack([a, c, b], 1)[~vd & va & vb & vc], np.stack([b, c, d], 1)[~va & vb & vc & vd],
+        np.stack([a, d, b], 1)[~vc & va & vb & vd], np.stack([a, c, d], 1)[~vb & va & vc & vd],
+    ]
+    return np.concatenate(triangles)
+
+
+def _cut_faces(faces, depth, normals_cv, weight_right, weight_up, config: MeshConfig, width: int) -> np.ndarray:
+    """(F,) bool: faces crossing a discontinuity by any of the three tests."""
+    z = depth.ravel()[faces]
+    rel_jump = (z.max(1) - z.min(1)) / z.min(1)
+    cut = rel_jump > config.max_rel_depth_jump
+    if normals_cv is not None:
+        n = np.asarray(normals_cv, dtype=np.float64).reshape(-1, 3)[faces]
+        n = n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
+        cos_min = np.cos(np.radians(config.max_normal_jump_deg))
+        for i, j in ((0, 1), (1, 2), (0, 2)):
+            cut |= np.sum(n[:, i] * n[:, j], axis=1) < cos_min
+    if weight_right is not None and weight_up is not None:
+        cut |= _bini_cut_edges(faces, weight_right, weight_up, config.min_bini_weight, width) & (
+            rel_jump > config.bini_min_rel_depth_jump)
+    return cut
+
+
+def _bini_cut_edges(faces, weight_right, weight_up, threshold: float, width: int) -> np.ndarray:
+    """Faces with a grid edge whose BiNI difference row (from either end) has weight < threshold."""
+    wr = np.nan_to_num(weight_right, nan=0.5).ravel()
+    wu = np.nan_to_num(weight_up, nan=0.5).ravel()
+    cut = np.zeros(len(faces), dtype=bool)
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        p, q = np.minimum(faces[:, i], faces[:, j]), np.maximum(faces[:, i], faces[:, j])
+        horizontal = q - p == 1          # p left of q: p's rightward row, q's leftward row (1 - w_right)
+        vertical = q - p == width        # p above q: p's downward row (1 - w_up), q's upward row
+        cut |= horizontal & ((wr[p] < threshold) | (1 - wr[q] < threshold))
+        cut |= vertical & ((1 - wu[p] < threshold) | (wu[q] < threshold))
+    return cut
+
+
+def _drop_small_pieces(faces: np.ndarray, min_fraction: float) -> np.ndarray:
+    if len(faces) == 0:
+        return faces
+    nodes, inverse = np.unique(faces, return_inverse=True)
+    local = inverse.reshape(-1, 3)
+    edges = np.concatenate([local[:, [0, 1]], local[:, [1, 2]]])
+    graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(nodes), len(nodes)))
+    _, labels = connected_components(graph, directed=False)
+    face_label = labels[local[:, 0]]
+    sizes = np.bincount(face_label)
+    keep = sizes >= min(max(10, min_fraction * len(faces)), sizes.max())
+    return faces[keep[face_label]]
+
+
+# --------------------------------------------------------------------------- export
+
+
+def to_trimesh(mesh: GridMesh, texture: Optional[np.ndarray] = None):
+    """A ``trimesh.Trimesh`` (process=False: data kept as is), textured when ``texture`` (H, W, 3) is given."""
+    import trimesh
+    from PIL import Image
+
+    # trimesh locks the arrays it is given (read-only flags): hand it copies.
+    normals = None if mesh.normals is None else mesh.normals.copy()
+    result = trimesh.Trimesh(mesh.vertices.copy(), mesh.faces.copy(), vertex_normals=normals, process=False)
+    if texture is not None:
+        material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(np.asarray(texture)[..., :3]))
+        result.visual = trimesh.visual.TextureVisuals(uv=mesh.uv, material=material)
+    elif mesh.colors is not None:
+        result.visual = trimesh.visual.ColorVisuals(result, vertex_colors=mesh.colors.copy())
+    return result
+
+
+def export_mesh(mesh: GridMesh, path: "str | os.PathLike[str]", *, texture: Optional[np.ndarray] = None) -> list[Path]:
+    """Write ``mesh`` by extension, atomically; returns the files written.
+
+    ``.ply``: binary, vertex colours and normals. ``.glb``: textured with
+    ``texture`` when given (else vertex colours). ``.obj``: ``.mtl`` and a PNG
+    texture beside it. ``.stl``: geometry only.
+    """
+    from trimesh.exchange.ply import export_ply
+
+    from recon.io import write_bytes_atomic
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise ValueError(f"{path.name}: unknown mesh format {suffix or '(none)'}; use one of {', '.join(MESH_SUFFIXES)}")
+    if suffix == ".ply":
+        data = export_ply(to_trimesh(mesh), encoding="binary", vertex_normal=mesh.normals is not None)
+        write_bytes_atomic(path, data)
+        return [path]
+    if suffix == ".glb":
+        write_bytes_atomic(path, to_trimesh(mesh, texture).export(file_type="glb"))
+        return [path]
+    if suffix == ".stl":
+        write_bytes_atomic(path, to_trimesh(mesh).export(file_type="stl"))
+        return [path]
+    return _export_obj(mesh, path, texture)
+
+
+def _export_obj(mesh: GridMesh, path: Path, texture: Optional[np.ndarray]) -> list[Path]:
+    from PIL import Image
+
+    from recon.io import write_bytes_atomic
+
+    stem = path.stem
+    lines = [f"mtllib {stem}.mtl", "usemtl material0"] if texture is not None else []
+    lines += [f"v {x:.6g} {y:.6g} {z:.6g}" for x, y, z in mesh.vertices]
+    lines += [f"vt {u:.6g} {v:.6g}" for u, v in mesh.uv]
+    if mesh.normals is not None:
+        lines += [f"vn {x:.5g} {y:.5g} {z:.5g}" for x, y, z in mesh.normals]
+        lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in mesh.faces + 1]
+    else:
+        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in mesh.faces + 1]
+    written = []
+    if texture is not None:
+        buffer = io.BytesIO()
+        Image.fromarray(np.asarray(texture)[..., :3]).save(buffer, format="PNG")
+        write_bytes_atomic(path.with_name(f"{stem}.png"), buffer.getvalue())
+        mtl = f"newmtl material0\nKa 1 1 1\nKd 1 1 1\nmap_Kd {stem}.png\n"
+        write_bytes_atomic(path.with_suffix(".mtl"), mtl.encode())
+        written += [path.with_name(f"{stem}.png"), path.with_suffix(".mtl")]
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
+    return written + [path]
+
+
+def export_points(mesh: GridMesh, path: "str | os.PathLike[str]") -> list[Path]:
+    """Write the vertices as a coloured point cloud (with normals) to a binary ``.ply``."""
+    import trimesh
+    from trimesh.exchange.ply import export_ply
+
+    from recon.io import write_bytes_atomic
+
+    path = Path(path)
+    if path.suffix.lower() != ".ply":
+        raise ValueError(f"{path.name}: point clouds are written as .ply")
+    cloud = trimesh.Trimesh(mesh.vertices.copy(), np.zeros((0, 3), dtype=np.int64),
+                            vertex_normals=None if mesh.normals is None else mesh.normals.copy(),
+                            vertex_colors=None if mesh.colors is None else mesh.colors.copy(), process=False)
+    write_bytes_atomic(path, export_ply(cloud, encoding="binary", vertex_normal=mesh.normals is not None))
+    return [path]
+
+
+def poisson_mesh(mesh: GridMesh, *, depth: int = 9, density_quantile: float = 0.02) -> GridMesh:
+    """Watertight surface by screened Poisson reconstruction (open3d) from the oriented vertices.
+
+    Vertices in the lowest ``density_quantile`` of Poisson density (the
+    extrapolated far side) are removed. UVs and pixels do not exist for the
+    new vertices (zeros).
+    """
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))
+    if mesh.normals is None:
+        raise ValueError("Poisson reconstruction needs vertex normals")
+    cloud.normals = o3d.utility.Vector3dVector(mesh.normals)
+    if mesh.colors is not None:
+        cloud.colors = o3d.utility.Vector3dVector(mesh.colors / 255.0)
+    surface, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=depth)
+    density = np.asarray(density)
+    surface.remove_vertices_by_mask(density < np.quantile(density, density_quantile))
+    vertices = np.asarray(surface.vertices)
+    colors = (np.clip(np.asarray(surface.vertex_colors), 0, 1) * 255).astype(np.uint8) if mesh.colors is not None else None
+    surface.compute_vertex_normals()
+    zeros = np.zeros((len(vertices), 2))
+    return GridMesh(vertices, np.asarray(surface.triangles, dtype=np.int64), zeros.astype(np.int64), zeros,
+                    colors, np.asarray(surface.vertex_normals), mesh.frame)

@@ -1,0 +1,255 @@
+"""From a photo (and/or its depth and normal cues) to a mesh: the toolkit's main job.
+
+Stages (GeoWizard §3.3, with the toolkit's own parts):
+
+1. cues: GeoWizard's affine depth and normals, predicted or read from files;
+2. camera: given, from EXIF, or estimated with the depth-normal fitter;
+3. pseudo-metric depth: t/s (and focal) from depth-normal consistency, scale by a gauge;
+4. integration: perspective BiNI of the normals with the aligned depth as prior;
+5. mask: alpha channel, a user mask, and for outdoor scenes the sky
+   (GeoWizard puts it at the far end of the depth range, facing the camera);
+6. mesh: grid triangulation with discontinuity cuts (:mod:`recon.mesh`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal, Optional
+
+import numpy as np
+
+from recon.bini import RECOMMENDED_PRIOR_WEIGHT, BiniResult, integrate
+from recon.camera import Intrinsics
+from recon.checks import ShapeError, check_shape
+from recon.mesh import Frame, GridMesh, MeshConfig, depth_to_mesh
+from recon.scale_shift import GeometryFit, fit_depth_geometry
+
+log = logging.getLogger(__name__)
+
+DepthKind = Literal["affine", "metric"]
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig:
+    """Options of :func:`reconstruct` (the CLI's defaults come from here)."""
+
+    #: GeoWizard scene domain: 'indoor', 'outdoor' or 'object'; also picks the default median depth.
+    domain: str = "indoor"
+    #: Whether the depth cue is affine-invariant (GeoWizard, [0, 1], 0 near) or metric z-depth.
+    depth_kind: DepthKind = "affine"
+    #: Scale gauge: median depth in metres (default: per domain, see recon.scale_shift).
+    median_depth: Optional[float] = None
+    #: Scale gauge: ((row, col), metres) known distance at a pixel.
+    anchor: Optional[tuple[tuple[int, int], float]] = None
+    #: BiNI depth-prior weight (scale-free; recon.bini.RECOMMENDED_PRIOR_WEIGHT).
+    prior_weight: float = RECOMMENDED_PRIOR_WEIGHT
+    #: BiNI sigmoid sharpness.
+    k: float = 2.0
+    #: BiNI iteration limit and relative-energy tolerance.
+    bini_max_iter: int = 150
+    bini_tol: float = 1e-4
+    #: Keep the far/sky region of outdoor scenes.
+    keep_background: bool = False
+    #: Sky test (outdoor): affine depth above this ...
+    sky_min_depth: float = 0.97
+    #: ... and normal within this many degrees of facing straight down the optical axis.
+    sky_max_angle_deg: float = 20.0
+    #: Output frame of the mesh.
+    frame: Frame = "opengl"
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """Everything :func:`reconstruct` produced.
+
+    Attributes
+    ----------
+    mesh : GridMesh
+    image : (H, W, 3) uint8
+    depth : (H, W) float64
+        Integrated (BiNI) z-depth in metres under the gauge; NaN outside ``mask``.
+    depth_aligned : (H, W) float32
+        The pseudo-metric depth cue (the BiNI prior).
+    normals : (H, W, 3) float32
+        Normal cue, OpenCV frame.
+    intrinsics : Intrinsics
+    camera_source : str
+        'given', 'exif' or 'estimated'.
+    mask : (H, W) bool
+        Pixels reconstructed.
+    fit : GeometryFit or None
+        The scale/shift fit (None for metric depth with known intrinsics).
+    bini : BiniResult
+    timings : dict of str to float
+        Seconds per stage.
+    predicted : bool
+        Whether GeoWizard predicted any cue.
+    """
+
+    mesh: GridMesh
+    image: np.ndarray
+    depth: np.ndarray
+    depth_aligned: np.ndarray
+    normals: np.ndarray
+    intrinsics: Intrinsics
+    camera_source: str
+    mask: np.ndarray
+    fit: Optional[GeometryFit]
+    bini: BiniResult
+    timings: dict
+    predicted: bool
+
+
+def load_rgb(image: "str | os.PathLike[str] | np.ndarray") -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """(H, W, 3) uint8 colours and the alpha mask ((H, W) bool, alpha > 127) when the image has one."""
+    from PIL import Image
+
+    if isinstance(image, (str, os.PathLike)):
+        path = Path(image)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such image file")
+        try:
+            with Image.open(path) as pil:
+                pil.load()
+                image = pil.convert("RGBA") if "A" in pil.getbands() else pil.convert("RGB")
+        except (OSError, ValueError) as error:
+            raise ValueError(f"{path.name}: not a readable image ({error})") from None
+        array = np.asarray(image)
+    else:
+        array = np.asarray(image)
+        if array.ndim == 2:
+            array = np.repeat(array[..., None], 3, axis=2)
+        check_shape(array, "H W C", name="image")
+        if array.dtype != np.uint8:
+            raise ValueError(f"image arrays must be uint8, got {array.dtype}")
+    alpha = array[..., 3] > 127 if array.shape[2] == 4 else None
+    return np.ascontiguousarray(array[..., :3]), alpha
+
+
+def sky_mask(depth_affine: np.ndarray, normals_cv: np.ndarray, config: ReconstructionConfig) -> np.ndarray:
+    """(H, W) bool: GeoWizard's sky/far background (far end of the depth range, facing the camera axis)."""
+    facing = -normals_cv[..., 2] / np.maximum(np.linalg.norm(normals_cv, axis=-1), 1e-12)
+    return (depth_affine >= config.sky_min_depth) & (facing >= np.cos(np.radians(config.sky_max_angle_deg)))
+
+
+def reconstruct(
+    image: "str | os.PathLike[str] | np.ndarray",
+    *,
+    depth: Optional[np.ndarray] = None,
+    normal: Optional[np.ndarray] = None,
+    intrinsics: Optional[Intrinsics] = None,
+    mask: Optional[np.ndarray] = None,
+    config: ReconstructionConfig = ReconstructionConfig(),
+    predictor: Optional[Callable] = None,
+    stage: Optional[Callable[[str], None]] = None,
+) -> Reconstruction:
+    """Reconstruct a mesh from one image.
+
+    Parameters
+    ----------
+    image : path or (H, W, 3|4) uint8 array
+        Colours; an alpha channel becomes the foreground mask.
+    depth : (H, W) float, optional
+        Depth cue (``config.depth_kind`` says affine or metric); predicted when None.
+    normal : (H, W, 3) float, optional
+        Normal cue in the OpenCV frame (convert with ``recon.conventions``); predicted when None.
+    intrinsics : Intrinsics, optional
+        Known camera; else EXIF (for a path), else estimated.
+    mask : (H, W) bool, optional
+        Pixels to reconstruct (combined with the alpha mask).
+    config : ReconstructionConfig
+    predictor : callable(image, domain=...) -> Prediction, optional
+        A loaded :class:`geowizard.GeoWizardPipeline` (or anything with its
+        call signature); when a cue is missing and this is None the
+        released checkpoint is loaded.
+    stage : callable(name), optional
+        Called as each stage starts (progress reporting).
+    """
+    timings: dict[str, float] = {}
+    clock = functools.partial(_timed, timings, stage)
+    with clock("load"):
+        rgb, alpha = load_rgb(image)
+        shape = rgb.shape[:2]
+        check_cues(shape, depth, normal, mask)
+    predicted = depth is None or normal is None
+    if predicted:
+        with clock("predict"):
+            prediction = (predictor or _load_predictor())(image if isinstance(image, (str, os.PathLike)) else rgb,
+                                                          domain=config.domain)
+            depth = prediction.depth if depth is None else depth
+            normal = prediction.normal if normal is None else normal
+    depth = np.asarray(depth, dtype=np.float32)
+    normal = np.asarray(normal, dtype=np.float32)
+
+    with clock("mask"):
+        foreground = np.isfinite(depth) & np.all(np.isfinite(normal), axis=-1) & (np.linalg.norm(normal, axis=-1) > 0.5)
+        if alpha is not None:
+            foreground &= alpha
+        if mask is not None:
+            foreground &= np.asarray(mask, dtype=bool)
+        if config.domain == "outdoor" and config.depth_kind == "affine" and not config.keep_background:
+            foreground &= ~sky_mask(depth, normal, config)
+        if foreground.sum() < 16:
+            raise ValueError("fewer than 16 pixels left to reconstruct after masking")
+
+    camera_source = "given"
+    if intrinsics is None and isinstance(image, (str, os.PathLike)):
+        intrinsics = Intrinsics.from_exif(image)
+        camera_source = "exif"
+    if intrinsics is not None and intrinsics.size != (shape[1], shape[0]):
+        raise ValueError(f"intrinsics are for {intrinsics.size[0]}x{intrinsics.size[1]}, the image is {shape[1]}x{shape[0]}")
+    with clock("scale/shift"):
+        fit = None
+        if config.depth_kind == "affine" or intrinsics is None:
+            fit = fit_depth_geometry(depth, normal, intrinsics, foreground, domain=config.domain,
+                                     median_depth=config.median_depth, anchor=config.anchor)
+            if intrinsics is None:
+                camera_source = "estimated"
+            intrinsics = fit.intrinsics
+        depth_aligned = fit.depth if config.depth_kind == "affine" else depth
+    log.info("camera (%s): fx=%.1f fy=%.1f cx=%.1f cy=%.1f, horizontal FOV %.1f deg", camera_source,
+             intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.fov_x_deg)
+
+    with clock("integrate"):
+        usable = foreground & np.isfinite(depth_aligned) & (depth_aligned > 0)
+        bini = integrate(normal, usable, intrinsics, k=config.k, depth_prior=depth_aligned,
+                         prior_weight=config.prior_weight, max_iter=config.bini_max_iter, tol=config.bini_tol)
+    with clock("mesh"):
+        mesh = depth_to_mesh(bini.depth, intrinsics, usable, normals_cv=normal, colors=rgb,
+                             weight_right=bini.weight_right, weight_up=bini.weight_up, frame=config.frame,
+                             config=config.mesh)
+    return Reconstruction(mesh, rgb, bini.depth, depth_aligned, normal, intrinsics, camera_source, usable, fit,
+                          bini, timings, predicted)
+
+
+def check_cues(shape: tuple[int, int], depth=None, normal=None, mask=None) -> None:
+    """Raise ShapeError unless the given cues are (H, W), (H, W, 3) and (H, W) for an image of ``shape``."""
+    for name, cue, layout in (("depth", depth, "H W"), ("normal", normal, "H W 3"), ("mask", mask, "H W")):
+        if cue is None:
+            continue
+        check_shape(cue, layout, name=name)
+        if tuple(cue.shape[:2]) != tuple(shape):
+            raise ShapeError(f"{name} is {cue.shape[1]}x{cue.shape[0]} but the image is {shape[1]}x{shape[0]}")
+
+
+def _load_predictor():
+    from geowizard.pipeline import GeoWizardPipeline
+
+    return GeoWizardPipeline.from_pretrained()
+
+
+@contextlib.contextmanager
+def _timed(timings: dict, stage: Optional[Callable[[str], None]], name: str):
+    """Time the ``with`` block into ``timings[name]``, announcing it to ``stage`` first."""
+    if stage is not None:
+        stage(name)
+    start = time.perf_counter()
+    yield
+    timings[name] = time.perf_counter() - start

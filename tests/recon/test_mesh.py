@@ -1,0 +1,99 @@
+import numpy as np
+import pytest
+import trimesh
+
+from recon.camera import Intrinsics, backproject
+from recon.mesh import MeshConfig, depth_to_mesh, export_mesh, export_points, poisson_mesh
+from recon.synthetic import Plane, Sphere, render
+
+
+def plane_scene(width=20, height=16):
+    K = Intrinsics.from_fov(width, height, 60.0)
+    depth, normals, _ = render(K, (Plane((0.1, -0.2, 1.0), 2.0),))
+    return K, depth, normals
+
+
+def test_grid_mesh_of_a_plane_is_complete_and_faces_the_camera():
+    K, depth, normals = plane_scene()
+    for frame in ("opencv", "opengl"):
+        mesh = depth_to_mesh(depth, K, normals_cv=normals, frame=frame)
+        assert len(mesh.vertices) == 20 * 16 and len(mesh.faces) == 2 * 19 * 15
+        tri = mesh.vertices[mesh.faces]
+        face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        toward_camera = -np.einsum("fc,fc->f", face_normals, tri.mean(1))  # camera at the origin
+        assert np.all(toward_camera > 0)
+    opencv = depth_to_mesh(depth, K, frame="opencv")
+    np.testing.assert_allclose(opencv.vertices, backproject(depth, K).reshape(-1, 3))
+
+
+def test_split_along_the_shorter_diagonal():
+    K = Intrinsics.from_focal(2, 2, 100.0)
+    depth = np.array([[1.0, 1.0], [1.0, 1.5]])  # the a-d diagonal is long: split along b-c
+    mesh = depth_to_mesh(depth, K, frame="opencv", config=MeshConfig(max_rel_depth_jump=1.0))
+    edges = {tuple(sorted(e)) for f in mesh.faces for e in ((f[0], f[1]), (f[1], f[2]), (f[0], f[2]))}
+    assert (1, 2) in edges and (0, 3) not in edges
+
+
+def test_depth_jump_cuts_and_small_pieces_are_dropped():
+    K = Intrinsics.from_fov(40, 30, 60.0)
+    depth, normals, hit = render(K, (Sphere((0.0, 0.0, 2.0), 0.5), Plane((0, 0, 1), 4.0)))
+    mesh = depth_to_mesh(depth, K, normals_cv=normals, frame="opencv")
+    z = depth.ravel()[mesh.pixels[:, 0] * 40 + mesh.pixels[:, 1]]
+    corner = z[mesh.faces]
+    assert np.all(corner.max(1) - corner.min(1) <= 0.08 * corner.min(1))  # no face spans sphere and wall
+    isolated = depth.copy()
+    isolated[:] = np.nan
+    isolated[2:4, 2:4] = 1.0           # a 2x2 speck: 2 faces, dropped
+    isolated[10:30, 5:35] = 2.0        # a large piece: kept
+    mesh = depth_to_mesh(isolated, K, frame="opencv")
+    assert mesh.pixels[:, 0].min() >= 10
+
+
+def test_bini_weight_cuts():
+    K, depth, normals = plane_scene()
+    weight_right = np.full(depth.shape, 0.5)
+    weight_up = np.full(depth.shape, 0.5)
+    weight_right[:, 9] = 0.0  # the rightward rows of column 9 are switched off: no face between columns 9 and 10
+    mesh = depth_to_mesh(depth, K, weight_right=weight_right, weight_up=weight_up, frame="opencv",
+                         config=MeshConfig(min_component_fraction=0.0, bini_min_rel_depth_jump=0.0))
+    cols = mesh.pixels[mesh.faces][..., 1]
+    assert not np.any((cols.min(1) == 9) & (cols.max(1) == 10))
+    assert len(mesh.faces) == 2 * 18 * 15
+    # By default a BiNI cut also needs a depth step: this plane has none, so nothing is cut.
+    assert len(depth_to_mesh(depth, K, weight_right=weight_right, weight_up=weight_up).faces) == 2 * 19 * 15
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".glb", ".obj", ".stl"])
+def test_export_round_trips_through_trimesh(tmp_path, suffix):
+    K, depth, normals = plane_scene()
+    colors = np.random.default_rng(0).integers(0, 255, (16, 20, 3), dtype=np.uint8)
+    mesh = depth_to_mesh(depth, K, normals_cv=normals, colors=colors)
+    written = export_mesh(mesh, tmp_path / f"m{suffix}", texture=colors)
+    assert written[-1] == tmp_path / f"m{suffix}"
+    loaded = trimesh.load(tmp_path / f"m{suffix}", force="mesh", process=False)
+    assert len(loaded.faces) == len(mesh.faces)
+    if suffix == ".ply":
+        np.testing.assert_array_equal(loaded.visual.vertex_colors[:, :3], mesh.colors)
+        np.testing.assert_allclose(loaded.vertices, mesh.vertices, rtol=1e-6)
+    if suffix == ".obj":
+        assert (tmp_path / "m.mtl").is_file() and (tmp_path / "m.png").is_file()
+    assert not list(tmp_path.glob(".*"))  # no temporary files left
+
+
+def test_unknown_extension_writes_nothing(tmp_path):
+    K, depth, _ = plane_scene()
+    with pytest.raises(ValueError, match="unknown mesh format"):
+        export_mesh(depth_to_mesh(depth, K), tmp_path / "m.fbx")
+    assert not list(tmp_path.iterdir())
+
+
+def test_points_and_poisson(tmp_path):
+    K = Intrinsics.from_fov(48, 40, 50.0)
+    depth, normals, hit = render(K, (Sphere((0.0, 0.0, 2.0), 0.6),))
+    mesh = depth_to_mesh(depth, K, normals_cv=normals, colors=np.full((40, 48, 3), 200, np.uint8))
+    export_points(mesh, tmp_path / "p.ply")
+    cloud = trimesh.load(tmp_path / "p.ply", process=False)
+    assert len(cloud.vertices) == hit.sum()
+    surface = poisson_mesh(mesh, depth=6)
+    radius = np.linalg.norm(surface.vertices - np.array([0.0, 0.0, -2.0]), axis=1)  # sphere centre, OpenGL frame
+    assert len(surface.faces) > 100 and np.median(np.abs(radius - 0.6)) < 0.03

@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+
+from recon.checks import ShapeError
+from recon.example import example_scene
+from recon.quality import mesh_fscore
+from recon.reconstruct import ReconstructionConfig, reconstruct, sky_mask
+from recon.synthetic import tilt_normals
+
+
+@pytest.fixture(scope="module", params=["room", "floor", "object"])
+def scene(request):
+    return example_scene(192, 144, scene=request.param)
+
+
+def test_exact_cues_fscore_at_least_095(scene):
+    result = reconstruct(scene.image, depth=scene.depth_true, normal=scene.normals_cv, intrinsics=scene.intrinsics,
+                         config=ReconstructionConfig(domain=scene.domain, depth_kind="metric"))
+    assert result.camera_source == "given" and result.fit is None
+    assert mesh_fscore(result.mesh, result.depth, scene.depth_true, scene.intrinsics, samples=30_000).fscore >= 0.95
+
+
+@pytest.mark.parametrize("name", ["room", "floor", "object"])
+def test_degraded_cues_fscore_at_least_080_and_better_than_naive(name):
+    from recon.camera import Intrinsics
+    from recon.mesh import depth_to_mesh
+
+    # 320x240: below about 300 px wide the focal search misjudges the object scene (issue 3).
+    scene = example_scene(320, 240, scene=name)
+    noisy = tilt_normals(scene.normals_cv.astype(np.float64), 3.0, seed=1).astype(np.float32)
+    noisy[~np.isfinite(scene.depth_true)] = 0
+    result = reconstruct(scene.image, depth=scene.depth_affine, normal=noisy,
+                         config=ReconstructionConfig(domain=scene.domain))
+    assert result.camera_source == "estimated"
+    ours = mesh_fscore(result.mesh, result.depth, scene.depth_true, scene.intrinsics, samples=30_000).fscore
+    naive_depth = scene.depth_affine.astype(np.float64)
+    naive = depth_to_mesh(naive_depth, Intrinsics.from_focal(320, 240, 500.0))
+    baseline = mesh_fscore(naive, naive_depth, scene.depth_true, scene.intrinsics, samples=30_000).fscore
+    assert ours >= 0.80 and ours > baseline + 0.3
+
+
+def test_sky_is_removed_for_outdoor_scenes_only():
+    scene = example_scene(96, 72, scene="floor")
+    depth = scene.depth_affine.copy()
+    normals = scene.normals_cv.copy()
+    depth[:10] = 1.0
+    normals[:10] = (0, 0, -1)  # GeoWizard's sky: far, facing the camera
+    outdoor = reconstruct(scene.image, depth=depth, normal=normals, config=ReconstructionConfig(domain="outdoor"))
+    assert not outdoor.mask[:10].any() and outdoor.mask[20:].any()
+    kept = reconstruct(scene.image, depth=depth, normal=normals,
+                       config=ReconstructionConfig(domain="outdoor", keep_background=True))
+    assert kept.mask[:10].all()
+    assert sky_mask(depth, normals, ReconstructionConfig())[:10].all()
+
+
+def test_alpha_channel_is_the_mask():
+    scene = example_scene(64, 48, scene="object")
+    rgba = np.concatenate([scene.image, np.zeros((48, 64, 1), np.uint8)], axis=2)
+    rgba[10:40, 10:50, 3] = 255
+    result = reconstruct(rgba, depth=scene.depth_affine, normal=scene.normals_cv,
+                         config=ReconstructionConfig(domain="object"))
+    assert not result.mask[:10].any() and result.mask[10:40, 10:50].any()
+
+
+def test_mismatched_cue_sizes_fail_before_any_work():
+    scene = example_scene(64, 48)
+    with pytest.raises(ShapeError, match="depth is 32x48 but the image is 64x48"):
+        reconstruct(scene.image, depth=scene.depth_affine[:, :32], normal=scene.normals_cv)
+
+
+def test_crab_sample_reconstructs():
+    from tests.conftest import shared_path
+    from recon.conventions import convert_normals
+
+    folder = shared_path("geowizard_samples", "crab")
+    normal = convert_normals(np.load(folder / "normal_pred.npy"), "geowizard", "opencv")
+    result = reconstruct(folder / "mask.png", depth=np.load(folder / "depth_pred.npy"), normal=normal,
+                         config=ReconstructionConfig(domain="object"))
+    assert result.mask.sum() > 80_000 and len(result.mesh.faces) > 100_000
+    assert np.isfinite(result.mesh.vertices).all() and result.mesh.colors is not None
+    assert 40 < result.intrinsics.fov_x_deg < 110
