@@ -1,0 +1,42 @@
+"""Atomic writers shared by the cue formats."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from recon.io import save_npy_atomic, write_bytes_atomic
+
+
+def write_png(path: Path, pixels: np.ndarray) -> Path:
+    """(H, W, 3) uint8, (H, W) uint8 or (H, W) uint16 pixels to a PNG, atomically."""
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG")
+    write_bytes_atomic(path, buffer.getvalue())
+    return path
+
+
+def write_npy(path: Path, array: np.ndarray) -> Path:
+    save_npy_atomic(path, array)
+    return path
+
+
+def write_json(path: Path, data: dict) -> Path:
+    write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
+    return path
+
+
+def write_text(path: Path, text: str) -> Path:
+    write_bytes_atomic(path, text.encode())
+    return path
+
+
+def write_npz(path: Path, arrays: dict) -> Path:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_bytes_atomic(path, buffer.getvalue())
+    return path

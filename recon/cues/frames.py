@@ -1,0 +1,178 @@
+"""Frames with monocular cues, as the cue writers take them, and the operations they share.
+
+A :class:`CueFrame` holds one image with its cues in the toolkit's
+conventions: z-depth (metric or affine-invariant, said by the scene),
+normals in the OpenCV camera frame facing the camera, integer-centre
+intrinsics and an OpenCV camera-to-world pose. Writers convert only at the
+boundary, per ``../shared/specs/cue-formats.md`` §6.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal, Optional, Sequence
+
+import numpy as np
+from PIL import Image
+
+from recon.camera import Intrinsics, backproject
+from recon.checks import ShapeError, check_shape
+
+DepthKind = Literal["affine", "metric"]
+
+
+@dataclass(frozen=True)
+class CueFrame:
+    """One image and its cues.
+
+    Attributes
+    ----------
+    name : str
+        Image stem; frames are written in sorted order of names.
+    image : (H, W, 3) uint8
+    depth : (H, W) float32
+        z-depth; metric (scene units) or affine-invariant, see :class:`CueScene`.
+    normals : (H, W, 3) float32
+        Unit normals, OpenCV camera frame, facing the camera.
+    intrinsics : Intrinsics
+        Integer pixel centres.
+    c2w : (4, 4) float64
+        Camera-to-world, OpenCV camera axes.
+    mask : (H, W) bool or None
+        Valid pixels (None: all).
+    """
+
+    name: str
+    image: np.ndarray
+    depth: np.ndarray
+    normals: np.ndarray
+    intrinsics: Intrinsics
+    c2w: np.ndarray
+    mask: Optional[np.ndarray] = None
+
+    def __post_init__(self) -> None:
+        size = check_shape(self.image, "H W 3", name=f"{self.name}: image")
+        for label, array, layout in (("depth", self.depth, "H W"), ("normals", self.normals, "H W 3")):
+            check_shape(array, layout, name=f"{self.name}: {label}")
+            if array.shape[:2] != (size["H"], size["W"]):
+                raise ShapeError(f"{self.name}: {label} is {array.shape[1]}x{array.shape[0]} but the image is "
+                                 f"{size['W']}x{size['H']}")
+        if self.intrinsics.size != (size["W"], size["H"]):
+            raise ShapeError(f"{self.name}: intrinsics are for {self.intrinsics.size}, the image is "
+                             f"{size['W']}x{size['H']}")
+
+    @property
+    def w2c(self) -> np.ndarray:
+        return np.linalg.inv(self.c2w)
+
+
+@dataclass(frozen=True)
+class CueScene:
+    """Frames sorted by name, the kind of their depth, and optional world points (e.g. COLMAP's)."""
+
+    frames: tuple[CueFrame, ...]
+    depth_kind: DepthKind
+    points: Optional[np.ndarray] = None
+
+    @classmethod
+    def create(cls, frames: Sequence[CueFrame], depth_kind: DepthKind, points=None) -> "CueScene":
+        if depth_kind not in ("affine", "metric"):
+            raise ValueError(f"depth_kind must be 'affine' or 'metric', got {depth_kind!r}")
+        if not frames:
+            raise ValueError("no frames to export")
+        names = [f.name for f in frames]
+        if len(set(names)) != len(names):
+            raise ValueError("frame names must be unique")
+        return cls(tuple(sorted(frames, key=lambda f: f.name)), depth_kind, points)
+
+
+def resize_frame(frame: CueFrame, width: int, height: int) -> CueFrame:
+    """Resample a frame's image and cues to ``width`` x ``height`` (pixel edges kept; intrinsics follow).
+
+    Image: bicubic; depth: bilinear; normals: bilinear then renormalised;
+    mask: nearest. Resampling mixes neighbouring depths at discontinuities,
+    as any resize does; for exact cues export at the native size or crop.
+    """
+    if (width, height) == frame.intrinsics.size:
+        return frame
+    image = np.asarray(Image.fromarray(frame.image).resize((width, height), Image.BICUBIC))
+    depth = _resize_float(frame.depth, width, height)
+    normals = np.stack([_resize_float(frame.normals[..., i], width, height) for i in range(3)], axis=-1)
+    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+    mask = None
+    if frame.mask is not None:
+        mask = np.asarray(Image.fromarray(frame.mask.astype(np.uint8)).resize((width, height), Image.NEAREST)) > 0
+    return replace(frame, image=image, depth=depth, normals=normals.astype(np.float32),
+                   intrinsics=frame.intrinsics.resize(width, height), mask=mask)
+
+
+def _resize_float(values: np.ndarray, width: int, height: int) -> np.ndarray:
+    return np.asarray(Image.fromarray(values.astype(np.float32)).resize((width, height), Image.BILINEAR), np.float32)
+
+
+def crop_frame(frame: CueFrame, left: int, top: int, width: int, height: int) -> CueFrame:
+    """The sub-image ``[top:top+height, left:left+width]`` with its cues and intrinsics (exact, no resampling)."""
+    rows, cols = slice(top, top + height), slice(left, left + width)
+    return replace(frame, image=frame.image[rows, cols], depth=frame.depth[rows, cols],
+                   normals=frame.normals[rows, cols], intrinsics=frame.intrinsics.crop(left, top, width, height),
+                   mask=None if frame.mask is None else frame.mask[rows, cols])
+
+
+def center_crop_resize(frame: CueFrame, width: int, height: int) -> CueFrame:
+    """Omnidata/MonoSDF style: scale so the image covers ``width`` x ``height``, then crop the centre.
+
+    The crop comes first (at the source resolution, on whole pixels) so that
+    an export without resampling stays exact.
+    """
+    w, h = frame.intrinsics.size
+    scale = max(width / w, height / h)
+    crop_w, crop_h = min(w, round(width / scale)), min(h, round(height / scale))
+    cropped = crop_frame(frame, (w - crop_w) // 2, (h - crop_h) // 2, crop_w, crop_h)
+    return resize_frame(cropped, width, height)
+
+
+def world_points(frame: CueFrame, stride: int = 4) -> np.ndarray:
+    """(N, 3) world points of a frame's (metric) depth, every ``stride``-th pixel."""
+    valid = np.isfinite(frame.depth) & (frame.depth > 0)
+    if frame.mask is not None:
+        valid &= frame.mask
+    points = backproject(np.where(valid, frame.depth, 0.0), frame.intrinsics)[::stride, ::stride]
+    points = points[valid[::stride, ::stride]]
+    return points @ frame.c2w[:3, :3].T + frame.c2w[:3, 3]
+
+
+def scene_normalisation(scene: CueScene, *, margin: float = 1.1) -> tuple[np.ndarray, float]:
+    """(centre (3,), radius): a sphere holding the cameras and the scene geometry.
+
+    Geometry comes from the metric depth maps, else from ``scene.points``,
+    else only the cameras are used. The radius is grown by ``margin``.
+    """
+    parts = [np.array([f.c2w[:3, 3] for f in scene.frames])]
+    if scene.depth_kind == "metric":
+        parts += [world_points(f) for f in scene.frames]
+    elif scene.points is not None and len(scene.points):
+        parts.append(np.asarray(scene.points, float))
+    everything = np.concatenate(parts)
+    centre = (everything.min(0) + everything.max(0)) / 2
+    radius = float(np.linalg.norm(everything - centre, axis=1).max()) * margin
+    return centre, max(radius, 1e-6)
+
+
+def normalisation_matrix(centre: np.ndarray, radius: float) -> np.ndarray:
+    """(4, 4) mapping normalised coordinates to world: x_world = radius · x_norm + centre."""
+    matrix = np.eye(4)
+    matrix[:3, :3] *= radius
+    matrix[:3, 3] = centre
+    return matrix
+
+
+def normalised_c2w(c2w: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Camera-to-world in normalised coordinates (rotation kept, centre moved and scaled)."""
+    out = c2w.copy()
+    out[:3, 3] = (c2w[:3, 3] - centre) / radius
+    return out
+
+
+def encode_unit(normals: np.ndarray) -> np.ndarray:
+    """(n + 1) / 2, the [0, 1] encoding of Omnidata, MonoSDF and SDFStudio."""
+    return (np.clip(normals, -1.0, 1.0) + 1.0) / 2.0

@@ -1,0 +1,73 @@
+"""SDFStudio ``sdfstudio-data`` folders (``meta_data.json``; ``../shared/specs/cue-formats.md`` §3).
+
+Per frame: ``NNNNNN_rgb.png``, ``NNNNNN_depth.npy`` (H, W; metric depth in
+normalised units, affine depth as is) and
+``NNNNNN_normal.npy`` (3, H, W) in (n + 1) / 2, OpenCV camera frame (the
+parser rotates them to the world). ``camtoworld`` is the OpenCV pose in
+normalised coordinates (scene inside the unit sphere, cameras inside the
+±1 box); ``worldtogt`` maps normalised back to the input world. SDFStudio
+shifts pixel centres by 0.5 when casting rays, so the intrinsics are
+written with cx + 0.5, cy + 0.5 (the same rays as the toolkit's K).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+
+from recon.cues._io import write_json, write_npy, write_png
+from recon.cues.frames import (CueScene, center_crop_resize, encode_unit, normalisation_matrix, normalised_c2w,
+                               scene_normalisation)
+
+SceneType = Literal["indoor", "object"]
+
+
+def write_sdfstudio(scene: CueScene, out: "str | Path", *, scene_type: SceneType = "indoor",
+                    size: Optional[tuple[int, int]] = None) -> tuple[list[Path], str]:
+    """Write an sdfstudio-data folder; ``size`` = (width, height) centre crop (None: native)."""
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    frames = [center_crop_resize(f, *size) if size else f for f in scene.frames]
+    shapes = {f.intrinsics.size for f in frames}
+    if len(shapes) != 1:
+        raise ValueError(f"sdfstudio-data needs one image size for all frames, got {sorted(shapes)}; pass a size")
+    width, height = shapes.pop()
+    centre, radius = scene_normalisation(scene)
+    depth_unit = radius if scene.depth_kind == "metric" else 1.0  # metric depth in normalised units, like the poses
+    written, entries = [], []
+    has_mask = all(f.mask is not None for f in frames)
+    for i, frame in enumerate(frames):
+        stem = f"{i:06d}"
+        written.append(write_png(folder / f"{stem}_rgb.png", frame.image))
+        written.append(write_npy(folder / f"{stem}_depth.npy", (frame.depth / depth_unit).astype(np.float32)))
+        written.append(write_npy(folder / f"{stem}_normal.npy",
+                                 encode_unit(frame.normals).transpose(2, 0, 1).astype(np.float32)))
+        K = frame.intrinsics.to_half_pixel()
+        entry = {
+            "rgb_path": f"{stem}_rgb.png",
+            "camtoworld": normalised_c2w(frame.c2w, centre, radius).tolist(),
+            "intrinsics": [[K.fx, 0.0, K.cx, 0.0], [0.0, K.fy, K.cy, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+            "mono_depth_path": f"{stem}_depth.npy",
+            "mono_normal_path": f"{stem}_normal.npy",
+        }
+        if has_mask:
+            written.append(write_png(folder / f"{stem}_foreground_mask.png", frame.mask.astype(np.uint8) * 255))
+            entry["foreground_mask"] = f"{stem}_foreground_mask.png"
+        entries.append(entry)
+    box = {"aabb": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], "near": 0.05, "radius": 1.0}
+    box.update({"far": 2.5, "collider_type": "box"} if scene_type == "indoor" else {"far": 2.0, "collider_type": "near_far"})
+    meta = {
+        "camera_model": "OPENCV", "height": height, "width": width,
+        "has_mono_prior": True, "has_sensor_depth": False, "has_foreground_mask": has_mask,
+        "has_sparse_sfm_points": False, "pairs": None,
+        "worldtogt": normalisation_matrix(centre, radius).tolist(),
+        "scene_box": box, "frames": entries,
+    }
+    written.append(write_json(folder / "meta_data.json", meta))
+    inside = "True" if scene_type == "indoor" else "False"
+    next_step = (f"ns-train monosdf --pipeline.model.sdf-field.inside-outside {inside} "
+                 f"--pipeline.datamanager.train-num-images-to-sample-from 1 "
+                 f"sdfstudio-data --data {folder} --include-mono-prior True")
+    return written, next_step

@@ -1,0 +1,336 @@
+"""Cue export: a synthetic multi-view scene, written in every format and read back by readers written
+here from ``../shared/specs/cue-formats.md`` (not from the writers' code)."""
+
+import json
+
+import numpy as np
+import pytest
+import scipy.linalg
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from recon.camera import Intrinsics, backproject
+from recon.cues import CueFrame, CueScene, export_cues
+from recon.cues.cameras import cameras_from_colmap, cameras_from_transforms
+from recon.cues.cli import main as recon_cues
+from recon.synthetic import Plane, Sphere, render
+
+WIDTH, HEIGHT = 64, 48
+K = Intrinsics(fx=70.0, fy=72.0, cx=30.3, cy=25.1, width=WIDTH, height=HEIGHT)  # off-centre, fx != fy
+
+
+def look_at(centre, target):
+    """OpenCV camera-to-world looking from ``centre`` at ``target`` (world y is down)."""
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, y, z], axis=1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def surfaces_in_camera(c2w):
+    """The world scene (sphere on a floor before a wall) expressed in one camera's frame."""
+    R, C = c2w[:3, :3], c2w[:3, 3]
+    w2c_R = R.T
+
+    def plane(normal, offset):
+        n = np.asarray(normal, float)
+        return Plane(tuple(w2c_R @ n), offset - n @ C)
+
+    sphere_centre = w2c_R @ (np.array([0.0, 0.3, 4.0]) - C)
+    return (Sphere(tuple(sphere_centre), 0.7), plane((0, 1, 0), 1.0), plane((0, 0, 1), 7.0))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(0)
+    frames, truth = [], {}
+    for name, x in (("view_b", 0.0), ("view_a", -0.6), ("view_c", 0.5)):  # deliberately unsorted
+        c2w = look_at(np.array([x, -0.2, 0.0]), [0.0, 0.3, 4.0])
+        depth, normals_cam, hit = render(K, surfaces_in_camera(c2w))
+        image = (rng.random((HEIGHT, WIDTH, 3)) * 255).astype(np.uint8)
+        points = backproject(np.where(hit, depth, 0.0), K) @ c2w[:3, :3].T + c2w[:3, 3]
+        frames.append(CueFrame(name, image, depth.astype(np.float32), normals_cam.astype(np.float32), K, c2w))
+        truth[name] = dict(c2w=c2w, depth=depth, normals_cam=normals_cam, normals_world=normals_cam @ c2w[:3, :3].T,
+                           points=points, image=image, hit=hit)
+    return CueScene.create(frames, "metric"), truth
+
+
+# --------------------------------------------------------------------------- readers from the spec
+
+
+def read_monosdf(folder):
+    """SceneDatasetDN's view of a scan folder: K, normalised c2w, scale_mat, cues (spec §2)."""
+    rgb = sorted(folder.glob("*_rgb.png"))
+    depth = sorted(folder.glob("*_depth.npy"))
+    normal = sorted(folder.glob("*_normal.npy"))
+    assert [p.name[:6] for p in rgb] == [p.name[:6] for p in depth] == [p.name[:6] for p in normal]
+    cameras = np.load(folder / "cameras.npz")
+    assert sorted(cameras.files) == sorted([f"world_mat_{i}" for i in range(len(rgb))]
+                                           + [f"scale_mat_{i}" for i in range(len(rgb))])
+    frames = []
+    for i in range(len(rgb)):
+        P = (cameras[f"world_mat_{i}"] @ cameras[f"scale_mat_{i}"])[:3]
+        Kr, R = scipy.linalg.rq(P[:, :3])
+        signs = np.diag(np.sign(np.diag(Kr)))
+        Kr, R = Kr @ signs, signs @ R
+        Kr /= Kr[2, 2]
+        centre = -np.linalg.solve(P[:, :3], P[:, 3])
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = R.T, centre
+        image = np.asarray(Image.open(rgb[i]))
+        frames.append(dict(K=Kr, pose=pose, scale_mat=cameras[f"scale_mat_{i}"], image=image,
+                           depth=np.load(depth[i]), normal=np.load(normal[i])))
+    return frames
+
+
+def points_from_integer_pixels(K3, depth, c2w):
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K3).T
+    return (rays * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+# --------------------------------------------------------------------------- MonoSDF
+
+
+def test_monosdf_round_trip(scene, tmp_path):
+    cue_scene, truth = scene
+    written, next_step = export_cues(cue_scene, tmp_path / "mydata", "monosdf", size=(48, 48))  # crop only: exact
+    assert "exp_runner.py" in next_step and "--scan_id 1" in next_step
+    folder = tmp_path / "mydata" / "scan1"
+    frames = read_monosdf(folder)
+    assert len(frames) == 3
+    expected_K = K.crop(8, 0, 48, 48).matrix
+    for frame, name in zip(frames, ["view_a", "view_b", "view_c"]):  # sorted order
+        t = truth[name]
+        np.testing.assert_allclose(frame["K"], expected_K, atol=1e-9)
+        assert frame["image"].shape == (48, 48, 3) and frame["image"].dtype == np.uint8
+        np.testing.assert_array_equal(frame["image"], t["image"][:, 8:56])
+        assert frame["depth"].shape == (48, 48) and frame["normal"].shape == (3, 48, 48)
+        assert 0 <= frame["normal"].min() and frame["normal"].max() <= 1
+        # Back-project through the decomposed camera, then scale_mat: the true world points.
+        normalised = points_from_integer_pixels(frame["K"], frame["depth"], frame["pose"])
+        world = normalised @ frame["scale_mat"][:3, :3].T + frame["scale_mat"][:3, 3]
+        hit = t["hit"][:, 8:56]
+        np.testing.assert_allclose(world[hit], t["points"][:, 8:56][hit], atol=1e-3)
+        decoded = frame["normal"].transpose(1, 2, 0) * 2 - 1
+        np.testing.assert_allclose(decoded[hit], t["normals_cam"][:, 8:56][hit], atol=1e-5)
+        np.testing.assert_allclose(decoded[hit] @ frame["pose"][:3, :3].T, t["normals_world"][:, 8:56][hit], atol=1e-5)
+        # Camera centres lie inside the bounding sphere of radius 1.
+        assert np.linalg.norm(frame["pose"][:3, 3]) < 1.0
+    conf = (folder / "monosdf_dataset.conf").read_text()
+    assert "center_crop_type = no_crop" in conf and "img_res = [48, 48]" in conf
+
+
+def test_monosdf_default_size_resizes_and_adjusts_intrinsics(scene, tmp_path):
+    cue_scene, _ = scene
+    export_cues(cue_scene, tmp_path / "d", "monosdf")
+    frame = read_monosdf(tmp_path / "d" / "scan1")[0]
+    assert frame["image"].shape == (384, 384, 3)
+    expected = K.crop(8, 0, 48, 48).resize(384, 384)
+    np.testing.assert_allclose(frame["K"], expected.matrix, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- SDFStudio
+
+
+def test_sdfstudio_round_trip(scene, tmp_path):
+    cue_scene, truth = scene
+    export_cues(cue_scene, tmp_path / "s", "sdfstudio")
+    meta = json.loads((tmp_path / "s" / "meta_data.json").read_text())
+    for key in ("camera_model", "height", "width", "has_mono_prior", "worldtogt", "scene_box", "frames"):
+        assert key in meta
+    assert (meta["height"], meta["width"]) == (HEIGHT, WIDTH) and meta["has_mono_prior"] is True
+    to_world = np.array(meta["worldtogt"])
+    aabb = np.array(meta["scene_box"]["aabb"])
+    for entry, name in zip(meta["frames"], ["view_a", "view_b", "view_c"]):
+        t = truth[name]
+        c2w = np.array(entry["camtoworld"])
+        assert np.isclose(np.linalg.det(c2w[:3, :3]), 1) and np.allclose(c2w[3], [0, 0, 0, 1])
+        assert np.all(c2w[:3, 3] > aabb[0]) and np.all(c2w[:3, 3] < aabb[1])
+        intr = np.array(entry["intrinsics"])
+        # SDFStudio casts rays through (u + 0.5, v + 0.5).
+        v, u = np.mgrid[0:HEIGHT, 0:WIDTH]
+        rays = np.stack([(u + 0.5 - intr[0, 2]) / intr[0, 0], (v + 0.5 - intr[1, 2]) / intr[1, 1], np.ones(u.shape)], -1)
+        depth = np.load(tmp_path / "s" / entry["mono_depth_path"])
+        normal = np.load(tmp_path / "s" / entry["mono_normal_path"])
+        assert depth.shape == (HEIGHT, WIDTH) and normal.shape == (3, HEIGHT, WIDTH)
+        normalised = (rays * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
+        world = normalised @ to_world[:3, :3].T + to_world[:3, 3]
+        np.testing.assert_allclose(world[t["hit"]], t["points"][t["hit"]], atol=1e-3)
+        # The parser decodes, normalises and rotates by the OpenCV camtoworld: world normals.
+        n = normal.transpose(1, 2, 0) * 2 - 1
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        np.testing.assert_allclose((n @ c2w[:3, :3].T)[t["hit"]], t["normals_world"][t["hit"]], atol=1e-5)
+        assert np.asarray(Image.open(tmp_path / "s" / entry["rgb_path"])).shape == (HEIGHT, WIDTH, 3)
+
+
+# --------------------------------------------------------------------------- nerfstudio and dn-splatter
+
+
+def read_nerfstudio_points(folder, frame, depth_unit_scale_factor):
+    meta = json.loads((folder / "transforms.json").read_text())
+    entry = next(e for e in meta["frames"] if e["file_path"].endswith(f"{frame}.png"))
+    c2w = np.array(entry["transform_matrix"])  # OpenGL: the camera looks along -z
+    raw = np.asarray(Image.open(folder / entry["depth_file_path"]))
+    assert raw.dtype == np.uint16
+    depth = raw * depth_unit_scale_factor
+    v, u = np.mgrid[0:entry["h"], 0:entry["w"]]
+    x = (u + 0.5 - entry["cx"]) / entry["fl_x"]
+    y = -(v + 0.5 - entry["cy"]) / entry["fl_y"]
+    points = np.stack([x, y, -np.ones_like(x)], -1) * depth[..., None]
+    return points @ c2w[:3, :3].T + c2w[:3, 3], raw > 0, c2w
+
+
+def test_nerfstudio_round_trip(scene, tmp_path):
+    cue_scene, truth = scene
+    written, next_step = export_cues(cue_scene, tmp_path / "n", "nerfstudio")
+    assert "--depth-unit-scale-factor 0.001" in next_step
+    meta = json.loads((tmp_path / "n" / "transforms.json").read_text())
+    assert [e["file_path"] for e in meta["frames"]] == ["images/view_a.png", "images/view_b.png", "images/view_c.png"]
+    assert all(set(e) == set(meta["frames"][0]) for e in meta["frames"])
+    for name in ("view_a", "view_b", "view_c"):
+        t = truth[name]
+        world, valid, c2w = read_nerfstudio_points(tmp_path / "n", name, 1e-3)
+        np.testing.assert_array_equal(valid, t["hit"])
+        np.testing.assert_allclose(world[valid], t["points"][valid], atol=1e-3)  # mm quantisation: 0.5 mm
+        R = c2w[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        # -column 2 points toward the scene centre.
+        assert (-R[:, 2]) @ (np.array([0.0, 0.3, 4.0]) - c2w[:3, 3]) > 0
+
+
+def test_dnsplatter_normals(scene, tmp_path):
+    cue_scene, truth = scene
+    written, next_step = export_cues(cue_scene, tmp_path / "d", "dn-splatter")
+    assert "--normal-format omnidata" in next_step
+    for name in ("view_a", "view_b", "view_c"):
+        png = np.asarray(Image.open(tmp_path / "d" / "normals_from_pretrain" / f"{name}.png"))
+        assert png.shape == (HEIGHT, WIDTH, 3) and png.dtype == np.uint8
+        # dn-splatter's omnidata path: decode, then diag(1, -1, -1) into the OpenGL camera frame.
+        loaded_gl = (png / 255.0 * 2 - 1) * np.array([1.0, -1.0, -1.0])
+        expected_gl = truth[name]["normals_cam"] * np.array([1.0, -1.0, -1.0])
+        hit = truth[name]["hit"]
+        assert np.abs(loaded_gl[hit] - expected_gl[hit]).max() < 0.008
+    export_cues(cue_scene, tmp_path / "g", "dn-splatter", normal_encoding="opengl")
+    png = np.asarray(Image.open(tmp_path / "g" / "normals_from_pretrain" / "view_a.png"))
+    hit = truth["view_a"]["hit"]
+    expected_gl = truth["view_a"]["normals_cam"] * np.array([1.0, -1.0, -1.0])
+    assert np.abs((png / 255.0 * 2 - 1)[hit] - expected_gl[hit]).max() < 0.008
+
+
+def test_affine_depth_goes_to_npy_with_unit_factor_one(scene, tmp_path):
+    cue_scene, _ = scene
+    affine = CueScene.create(list(cue_scene.frames), "affine")
+    written, next_step = export_cues(affine, tmp_path / "a", "nerfstudio")
+    assert "--depth-unit-scale-factor 1" in next_step and "SPARSENERF_RANKING" in next_step
+    assert (tmp_path / "a" / "depths" / "view_a.npy").is_file()
+
+
+# --------------------------------------------------------------------------- camera sources and the CLI
+
+
+def write_colmap_text(folder, scene, truth, points_per_image=200):
+    folder.mkdir(parents=True)
+    Kh = K.to_half_pixel()
+    (folder / "cameras.txt").write_text(f"# cameras\n1 PINHOLE {WIDTH} {HEIGHT} {Kh.fx} {Kh.fy} {Kh.cx} {Kh.cy}\n")
+    lines, points, next_id = ["# images"], [], 1
+    rng = np.random.default_rng(1)
+    for i, frame in enumerate(scene.frames, start=1):
+        w2c = np.linalg.inv(truth[frame.name]["c2w"])
+        x, y, z, w = Rotation.from_matrix(w2c[:3, :3]).as_quat()
+        t = w2c[:3, 3]
+        lines.append(f"{i} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]} 1 {frame.name}.png")
+        hit_points = truth[frame.name]["points"][truth[frame.name]["hit"]]
+        chosen = hit_points[rng.choice(len(hit_points), points_per_image, replace=False)]
+        observations = []
+        for p in chosen:
+            points.append(f"{next_id} {p[0]} {p[1]} {p[2]} 128 128 128 0.1")
+            observations.append(f"0 0 {next_id}")
+            next_id += 1
+        lines.append(" ".join(observations))
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    (folder / "points3D.txt").write_text("# points\n" + "\n".join(points) + "\n")
+
+
+def test_colmap_and_transforms_camera_sources(scene, tmp_path):
+    cue_scene, truth = scene
+    write_colmap_text(tmp_path / "sparse", cue_scene, truth)
+    views, points = cameras_from_colmap(tmp_path / "sparse")
+    assert sorted(views) == ["view_a", "view_b", "view_c"] and len(points) == 600
+    for name, view in views.items():
+        assert view.intrinsics == K
+        np.testing.assert_allclose(view.c2w, truth[name]["c2w"], atol=1e-9)
+    export_cues(cue_scene, tmp_path / "n", "nerfstudio")
+    from_json = cameras_from_transforms(tmp_path / "n" / "transforms.json")
+    for name, view in from_json.items():
+        assert view.intrinsics == K
+        np.testing.assert_allclose(view.c2w, truth[name]["c2w"], atol=1e-9)
+
+
+def save_images_and_cues(scene, truth, folder, affine=False):
+    (folder / "images").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    (folder / "normal").mkdir()
+    for frame in scene.frames:
+        Image.fromarray(frame.image).save(folder / "images" / f"{frame.name}.png")
+        depth = np.where(truth[frame.name]["hit"], frame.depth, 7.5)
+        np.save(folder / "depth" / f"{frame.name}.npy", (0.2 * depth + 0.7 if affine else depth).astype(np.float32))
+        np.save(folder / "normal" / f"{frame.name}.npy", frame.normals)
+
+
+def test_cli_with_colmap_aligns_affine_depth_to_scene_units(scene, tmp_path, capsys):
+    cue_scene, truth = scene
+    write_colmap_text(tmp_path / "sparse", cue_scene, truth)
+    save_images_and_cues(cue_scene, truth, tmp_path, affine=True)
+    code = recon_cues([str(tmp_path / "images"), str(tmp_path / "out"), "--format", "sdfstudio",
+                       "--colmap", str(tmp_path / "sparse"), "--depth-dir", str(tmp_path / "depth"),
+                       "--normal-dir", str(tmp_path / "normal"), "--quiet"])
+    assert code == 0
+    meta = json.loads((tmp_path / "out" / "meta_data.json").read_text())
+    to_world = np.array(meta["worldtogt"])
+    for entry, name in zip(meta["frames"], ["view_a", "view_b", "view_c"]):
+        depth_normalised = np.load(tmp_path / "out" / entry["mono_depth_path"])
+        depth_world = depth_normalised * to_world[0, 0]  # aligned to COLMAP, written in normalised units
+        hit = truth[name]["hit"]
+        np.testing.assert_allclose(depth_world[hit], truth[name]["depth"][hit], rtol=1e-4)
+
+
+def test_cli_errors_name_the_frame(scene, tmp_path, capsys):
+    cue_scene, truth = scene
+    save_images_and_cues(cue_scene, truth, tmp_path)
+    np.save(tmp_path / "depth" / "view_b.npy", np.zeros((10, 10), np.float32))
+    args = [str(tmp_path / "images"), str(tmp_path / "out"), "--format", "monosdf", "--depth-dir",
+            str(tmp_path / "depth"), "--normal-dir", str(tmp_path / "normal"), "--depth-kind", "metric", "--quiet"]
+    assert recon_cues(args) == 2
+    assert "frame view_b: depth cue is 10x10" in capsys.readouterr().err
+    (tmp_path / "depth" / "view_b.npy").unlink()
+    assert recon_cues(args) == 2
+    assert "frame view_b: no depth cue" in capsys.readouterr().err
+
+
+def test_end_to_end_tiny_checkpoint_to_monosdf(scene, tmp_path):
+    from geowizard.testing import save_tiny_checkpoint
+
+    cue_scene, truth = scene
+    write_colmap_text(tmp_path / "sparse", cue_scene, truth)
+    (tmp_path / "images").mkdir()
+    for frame in cue_scene.frames:
+        Image.fromarray(frame.image).save(tmp_path / "images" / f"{frame.name}.png")
+    checkpoint = save_tiny_checkpoint(tmp_path / "tiny")
+    args = [str(tmp_path / "images"), str(tmp_path / "out"), "--format", "monosdf", "--colmap",
+            str(tmp_path / "sparse"), "--checkpoint", str(checkpoint), "--steps", "1", "--ensemble", "1",
+            "--processing-res", "32", "--device", "cpu", "--size", "48", "48", "--quiet"]
+    assert recon_cues(args) == 0
+    frames = read_monosdf(tmp_path / "out" / "scan1")
+    assert len(frames) == 3 and frames[0]["normal"].shape == (3, 48, 48)
+    np.testing.assert_allclose(frames[0]["K"], K.crop(8, 0, 48, 48).matrix, atol=1e-9)
+    cached = sorted(p.name for p in (tmp_path / "out" / ".cue_cache").iterdir())
+    assert len(cached) == 6
+    # Resuming: with every prediction cached, no checkpoint is needed any more.
+    args[args.index("--checkpoint") + 1] = str(tmp_path / "gone")
+    assert recon_cues(args) == 0
