@@ -183,8 +183,9 @@ class _System:
     a_right: np.ndarray
     a_left: np.ndarray
     prior_w: np.ndarray   # λ on prior pixels, else 0
-    prior_z: np.ndarray   # prior in the unknown's units (depth or log-depth)
+    prior_z: np.ndarray   # prior in the unknown's units (depth or log-depth), minus z_offset
     perspective: bool
+    z_offset: float = 0.0  # the solution is z + z_offset
 
     def isolated(self) -> np.ndarray:
         """(pixels,) bool: mask pixels with no 4-neighbour in the mask and no prior."""
@@ -222,12 +223,18 @@ def _build_system(normals: np.ndarray, mask: np.ndarray, intrinsics: Optional[In
         on = prior_mask[grid.rows, grid.cols]
         values = depth_prior[grid.rows, grid.cols]
         z = np.log(values) if intrinsics is not None else values
+        # Solve for z - offset: the normal terms do not see a constant, but the CG
+        # stopping test (relative to ||rhs||, which holds λ·z_prior) would: with log
+        # depth in mm (~7) every solve would stop at once. Same solution, unit-independent.
+        offset = float(np.median(z[on]))
         prior_w[grid.cells[on]] = lam
-        prior_z[grid.cells[on]] = z[on]
+        prior_z[grid.cells[on]] = z[on] - offset
+    else:
+        offset = 0.0
     a_v, a_h = grid.scatter(nz_v), grid.scatter(nz_h)
     return _System(grid, grid.scatter(-n[:, 1]), grid.scatter(n[:, 0]),
                    a_v * grid.has_up, a_v * grid.has_down, a_h * grid.has_right, a_h * grid.has_left,
-                   prior_w, prior_z, intrinsics is not None)
+                   prior_w, prior_z, intrinsics is not None, offset)
 
 
 # --------------------------------------------------------------------------- public API
@@ -274,7 +281,9 @@ def integrate(
         Scale-free prior weight: λ = prior_weight × mean over the mask of
         (ñz_v² + ñz_h²), so that prior_weight ≈ 1/L² lets the normals decide
         the shape over about L pixels in either camera model. See
-        :data:`RECOMMENDED_PRIOR_WEIGHT` for fusing a predicted depth.
+        :data:`RECOMMENDED_PRIOR_WEIGHT` for fusing a predicted depth. With a
+        prior the unknown is shifted by the median prior (log-)depth, so the
+        result does not depend on the prior's unit (the reference's does).
     max_iter : int, default 150
         Maximum IRLS steps.
     tol : float, default 1e-4
@@ -321,7 +330,7 @@ def integrate(
                                                backend, callback)
     z, w_up, w_right = backend.result()
     grid = system.grid
-    values = z[grid.cells]
+    values = z[grid.cells] + system.z_offset
     depth_values = np.exp(values) if system.perspective else values
     depth_values[system.isolated()] = np.nan
     shape = mask.shape

@@ -126,9 +126,20 @@ def test_prior_weight_matches_oracle_raw_lambda():
     n = normals[hit]
     cross = (K.cy - v) * -n[:, 1] + (u - K.cx) * n[:, 0]
     lam = 1e-3 * np.mean((cross + K.fy * n[:, 2]) ** 2 + (cross + K.fx * n[:, 2]) ** 2)
-    oracle = integrate_oracle(normals, hit, K.matrix, depth_prior=prior, prior_lambda=lam)
+    # integrate solves for log-depth minus the median log prior (documented): give the oracle that unit.
+    unit = np.exp(np.median(np.log(prior[hit])))
+    oracle = integrate_oracle(normals, hit, K.matrix, depth_prior=prior / unit, prior_lambda=lam)
     assert result.iterations == len(oracle.energies)
-    np.testing.assert_allclose(result.depth[hit], oracle.depth[hit], rtol=1e-8)
+    np.testing.assert_allclose(result.depth[hit], unit * oracle.depth[hit], rtol=1e-8)
+
+
+def test_prior_result_does_not_depend_on_the_depth_unit():
+    K = Intrinsics.from_fov(40, 32, 60.0)
+    depth, normals, hit = render(K, (Sphere((0.0, 0.0, 1.5), 0.4), Plane((0, 0, 1), 2.5)))
+    prior = depth * (1 + 0.01 * np.cos(np.arange(40) / 4.0))[None, :]
+    metres = integrate(normals, hit, K, depth_prior=prior, prior_weight=1e-2)
+    millimetres = integrate(normals, hit, K, depth_prior=prior * 1000, prior_weight=1e-2)
+    np.testing.assert_allclose(millimetres.depth[hit], 1000 * metres.depth[hit], rtol=1e-6)
 
 
 def test_torch_backend_matches_numba():
