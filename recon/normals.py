@@ -240,6 +240,49 @@ def planes_to_normals_torch(planes: torch.Tensor, K: Union[torch.Tensor, Intrins
     return torch.stack([nx * scale, ny * scale, nz * scale], dim=1)
 
 
+class ShiftedPlaneFit:
+    """Plane fits of ``depth + ρ`` for any shifts ρ, from one set of window sums.
+
+    With d = d̂ + ρ the normal equations of :func:`depth_planes_torch` are
+    polynomial in ρ: G(ρ) = G₂ + 2ρ·G₁ + ρ²·G₀ and h(ρ) = h₁ + ρ·h₀, where
+    G_k = Σ d̂ᵏ a aᵀ and h_k = Σ d̂ᵏ a. Computing G₀, G₁, G₂, h₀, h₁ once makes
+    each further shift a per-pixel 3×3 solve: what a search over the shift
+    of an affine depth map (``recon.scale_shift``) evaluates again and again.
+
+    Parameters
+    ----------
+    depth : (H, W) tensor
+        d̂; invalid where not finite or masked out (ρ must keep d̂ + ρ > 0).
+    window : int
+        Odd window size, as in :func:`depth_planes_torch`.
+    mask : (H, W) bool tensor, optional
+    """
+
+    def __init__(self, depth: torch.Tensor, window: int = 5, mask: Optional[torch.Tensor] = None) -> None:
+        check_shape(depth, "H W", name="depth")
+        if window < 3 or window % 2 == 0:
+            raise ValueError(f"window must be an odd integer >= 3, got {window}")
+        depth = depth.to(torch.float64)
+        valid = torch.isfinite(depth)
+        if mask is not None:
+            valid &= mask.to(device=depth.device, dtype=torch.bool)
+        d = torch.where(valid, depth, torch.zeros_like(depth))[None]
+        w = valid.to(torch.float64)[None]
+        radius = window // 2
+        self.count, self.g0, self.h0 = _weighted_moments(w, w, w, radius)
+        _, self.g1, self.h1 = _weighted_moments(w, w * d, w * d, radius)
+        _, self.g2, _ = _weighted_moments(w, w * d * d, w, radius)
+        self.valid = valid
+
+    def planes(self, shifts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(R, 3, H, W) plane coefficients and (R, H, W) validity for shifts (R,); differentiable in them."""
+        rho = shifts.to(torch.float64)[:, None, None, None]
+        gram = self.g2 + 2 * rho * self.g1 + rho * rho * self.g0
+        rhs = self.h1 + rho * self.h0
+        planes, solved = _solve_sym3(gram, rhs, self.count.expand(len(shifts), -1, -1))
+        return planes, solved & self.valid[None]
+
+
 # --------------------------------------------------------------------------- internals
 
 
@@ -324,19 +367,28 @@ def _box_sum(x: torch.Tensor, radius: int) -> torch.Tensor:
 def _box_moments(
     depth: torch.Tensor, valid: torch.Tensor, radius: int
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Window count, G (B, 6, H, W: 00 0u 0v uu uv vv) and h (B, 3, H, W) by box sums.
+    """Window count, G (B, 6, H, W: 00 0u 0v uu uv vv) and h (B, 3, H, W) by box sums."""
+    w = valid.to(depth.dtype)
+    d1 = depth * w
+    count, gram, rhs = _weighted_moments(w, d1 * depth, d1, radius)
+    return count, gram, rhs
+
+
+def _weighted_moments(
+    count_weight: torch.Tensor, gram_weight: torch.Tensor, rhs_weight: torch.Tensor, radius: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Window sums Σ c, Σ g·a aᵀ and Σ r·a for per-pixel weights c, g, r (B, H, W), a = [1, Δu, Δv].
 
     Sums are taken in pixel coordinates with the origin at the slab centre
     and re-centred on each window; in float64 the cancellation costs about
     1e-10 relative, far below what the solve or the validity test resolves.
     """
-    _, height, width = depth.shape
-    w = valid.to(depth.dtype)
-    u = torch.arange(width, device=depth.device, dtype=depth.dtype) - width / 2
-    v = (torch.arange(height, device=depth.device, dtype=depth.dtype) - height / 2)[:, None]
-    d1 = depth * w
-    d2 = d1 * depth
-    per_pixel = [w, d2, d2 * u, d2 * v, d2 * u * u, d2 * u * v, d2 * v * v, d1, d1 * u, d1 * v]
+    _, height, width = gram_weight.shape
+    dtype, device = gram_weight.dtype, gram_weight.device
+    u = torch.arange(width, device=device, dtype=dtype) - width / 2
+    v = (torch.arange(height, device=device, dtype=dtype) - height / 2)[:, None]
+    g, r = gram_weight, rhs_weight
+    per_pixel = [count_weight, g, g * u, g * v, g * u * u, g * u * v, g * v * v, r, r * u, r * v]
     sums = _box_sum(torch.stack(per_pixel, 1), radius)
     count, s, su, sv, suu, suv, svv, t, tu, tv = sums.unbind(1)
     gram = torch.stack(

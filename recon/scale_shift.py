@@ -14,9 +14,11 @@ Method (:func:`fit_depth_geometry`):
    ``fov_range_deg``) on a grid, on a map subsampled to ``coarse_size``.
    One plane fit per ρ serves every focal (the fit is K-independent, see
    :func:`recon.normals.depth_planes_torch`).
-2. Refine (log ρ, log f) from the best cell with L-BFGS-B on a map
-   subsampled to ``fine_size``, with gradients from the differentiable
-   torch fitter.
+2. Refine from the best cell on a map subsampled to ``fine_size``: a
+   bounded 1-D search over log ρ when the focal is known, Nelder-Mead over
+   (log ρ, log f) otherwise. Each evaluation is cheap because the window
+   sums of the plane fit are computed once for all ρ
+   (:class:`recon.normals.ShiftedPlaneFit`).
 
 The objective is the mean robust (Cauchy) loss of the per-pixel difference
 between fitted and predicted normals, measured in spherical coordinates
@@ -39,7 +41,7 @@ from scipy.optimize import minimize
 
 from recon.camera import Intrinsics
 from recon.checks import ShapeError, as_bool_mask, check_same_hw, check_shape
-from recon.normals import angular_error_deg, depth_planes_torch, normals_from_depth, planes_to_normals_torch
+from recon.normals import ShiftedPlaneFit, angular_error_deg, normals_from_depth, planes_to_normals_torch
 
 #: Default median depth (metres) of the masked scene per domain, used as the
 #: scale gauge when no metric hint is given: a room seen from inside, a
@@ -67,8 +69,6 @@ class ScaleShiftConfig:
     """Long side (pixels) of the map used for the global grid search."""
     fine_size: int = 192
     """Long side (pixels) of the map used for the continuous refinement."""
-    max_refine_iterations: int = 15
-    """L-BFGS-B iterations of the refinement."""
     grid_ratios: int = 32
     grid_fovs: int = 21
     edge_rel_depth: float = 0.1
@@ -219,7 +219,8 @@ def _search(
        that resolution, without edge and crease windows (at coarse
        resolution windows straddle so many edges that the minimum is only
        located to a few cells).
-    3. L-BFGS-B on (log ρ, log f) at ``fine_size``, again without edges.
+    3. Bounded 1-D search (known focal) or Nelder-Mead (unknown) at
+       ``fine_size``, again without edges.
     """
     width = unit_depth.shape[1]
     known_focal = intrinsics is not None
@@ -249,28 +250,51 @@ def _search(
     ratio, fov = grid(medium, np.clip(ratio * ratio_step, *config.ratio_range), local_fovs)
 
     fine = subsampled(config.fine_size).restricted_to_smooth(ratio)
-    x0 = [math.log(ratio)]
-    bounds = [(math.log(config.ratio_range[0]), math.log(config.ratio_range[1]))]
-    if not known_focal:
-        x0.append(math.log(focals_of(np.array([fov]))[0]))
-        bounds.append((math.log(focals_of(np.array([fov_hi]))[0]), math.log(focals_of(np.array([fov_lo]))[0])))
+    log_step = math.log(ratios[1] / ratios[0])
+    if known_focal:
+        return _refine_ratio(fine, ratio, log_step, intrinsics.fx, config), intrinsics.fx
+    return _refine_ratio_and_focal(fine, ratio, focals_of(np.array([fov]))[0], log_step,
+                                   focals_of(np.array([fov_hi]))[0], focals_of(np.array([fov_lo]))[0])
 
-    def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
-        params = torch.tensor(x, dtype=torch.float64, requires_grad=True)
-        focal = torch.tensor(intrinsics.fx, dtype=torch.float64) if known_focal else params[1].exp()
-        loss = fine.loss(params[0].exp()[None], focal[None])[0, 0]
-        loss.backward()
-        return float(loss.detach()), params.grad.numpy().copy()
 
-    # The objective is smooth up to the odd pixel whose fitted plane turns edge-on,
-    # so the line search may stop early ("ABNORMAL"); the iterate is still the best seen.
-    result = minimize(
-        objective, np.array(x0), jac=True, method="L-BFGS-B", bounds=bounds,
-        options={"maxiter": config.max_refine_iterations},
-    )
-    ratio = math.exp(result.x[0])
-    focal = intrinsics.fx if known_focal else math.exp(result.x[1])
-    return ratio, focal
+def _refine_ratio(problem: "_Problem", ratio: float, log_step: float, focal: float,
+                  config: ScaleShiftConfig) -> float:
+    """Bounded 1-D minimisation of the loss over log ρ within one grid step of ``ratio`` (no gradients)."""
+    from scipy.optimize import minimize_scalar
+
+    focal_t = torch.tensor([focal], dtype=torch.float64)
+
+    def objective(log_ratio: float) -> float:
+        with torch.no_grad():
+            return float(problem.loss(torch.tensor([math.exp(log_ratio)]), focal_t)[0, 0])
+
+    centre = math.log(ratio)
+    lo = max(centre - log_step, math.log(config.ratio_range[0]))
+    hi = min(centre + log_step, math.log(config.ratio_range[1]))
+    result = minimize_scalar(objective, bounds=(lo, hi), method="bounded", options={"xatol": 1e-4})
+    return math.exp(result.x)
+
+
+def _refine_ratio_and_focal(problem: "_Problem", ratio: float, focal: float, log_step: float, focal_lo: float,
+                            focal_hi: float) -> tuple[float, float]:
+    """Nelder-Mead on (log ρ, log f) from a simplex of one grid step (no gradients).
+
+    Forward evaluations only: about three times cheaper than a loss with its
+    gradient, and the simplex does not stall on the odd pixel whose fitted
+    plane turns edge-on (a kink that stops gradient line searches early).
+    """
+
+    def objective(x: np.ndarray) -> float:
+        with torch.no_grad():
+            value = problem.loss(torch.tensor([math.exp(x[0])]), torch.tensor([math.exp(x[1])]))[0, 0]
+        return float(value)
+
+    x0 = np.array([math.log(ratio), math.log(focal)])
+    simplex = np.array([x0, x0 + [log_step, 0.0], x0 + [0.0, log_step]])
+    bounds = [(-np.inf, np.inf), (math.log(focal_lo), math.log(focal_hi))]
+    result = minimize(objective, x0, method="Nelder-Mead", bounds=bounds,
+                      options={"initial_simplex": simplex, "xatol": 5e-4, "fatol": 1e-5, "maxfev": 80})
+    return math.exp(result.x[0]), math.exp(result.x[1])
 
 
 @dataclass
@@ -285,6 +309,7 @@ class _Problem:
     height: int
     intrinsics: Optional[Intrinsics]
     config: ScaleShiftConfig
+    _fit: Optional[ShiftedPlaneFit] = None
 
     @classmethod
     def subsampled(cls, depth, normals, usable, intrinsics, config, long_side: int) -> "_Problem":
@@ -348,8 +373,9 @@ class _Problem:
         return K
 
     def planes(self, ratio: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        shifted = self.depth[None] + ratio[:, None, None]
-        return depth_planes_torch(shifted, self.config.window, mask=self.mask.expand_as(shifted))
+        if self._fit is None:  # one set of window sums serves every ratio
+            self._fit = ShiftedPlaneFit(self.depth, self.config.window, self.mask)
+        return self._fit.planes(ratio)
 
     def loss(self, ratio: torch.Tensor, focal: torch.Tensor) -> torch.Tensor:
         """(R, F) mean robust loss for every pair of ratios (R,) and focal lengths (F,)."""

@@ -173,3 +173,20 @@ def test_geowizard_sample_convention_is_opencv_after_conversion():
         }
         best = min(errors, key=errors.get)
         assert best == (1, 1, 1), errors
+
+
+def test_shifted_plane_fit_equals_a_fresh_fit_for_every_shift():
+    import torch
+
+    from recon.normals import ShiftedPlaneFit, depth_planes_torch
+
+    rng = np.random.default_rng(3)
+    depth = torch.tensor(rng.random((30, 41)))
+    mask = torch.tensor(rng.random((30, 41)) > 0.15)
+    fit = ShiftedPlaneFit(depth, 5, mask)
+    shifts = torch.tensor([0.2, 1.0, 4.0])
+    planes, valid = fit.planes(shifts)
+    for i, shift in enumerate(shifts):
+        expected, expected_valid = depth_planes_torch((depth + shift)[None], 5, mask=mask[None])
+        torch.testing.assert_close(valid[i], expected_valid[0])
+        torch.testing.assert_close(planes[i][:, valid[i]], expected[0][:, valid[i]], rtol=1e-7, atol=1e-9)
