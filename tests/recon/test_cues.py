@@ -111,7 +111,10 @@ def test_monosdf_round_trip(scene, tmp_path):
         assert frame["image"].shape == (48, 48, 3) and frame["image"].dtype == np.uint8
         np.testing.assert_array_equal(frame["image"], t["image"][:, 8:56])
         assert frame["depth"].shape == (48, 48) and frame["normal"].shape == (3, 48, 48)
+        assert np.isfinite(frame["depth"]).all() and frame["depth"].std() > 0
         assert 0 <= frame["normal"].min() and frame["normal"].max() <= 1
+        lengths = np.linalg.norm(frame["normal"] * 2 - 1, axis=0)[t["hit"][:, 8:56]]
+        np.testing.assert_allclose(lengths, 1.0, atol=1e-5)
         # Back-project through the decomposed camera, then scale_mat: the true world points.
         normalised = points_from_integer_pixels(frame["K"], frame["depth"], frame["pose"])
         world = normalised @ frame["scale_mat"][:3, :3].T + frame["scale_mat"][:3, 3]
@@ -208,6 +211,8 @@ def test_dnsplatter_normals(scene, tmp_path):
     cue_scene, truth = scene
     written, next_step = export_cues(cue_scene, tmp_path / "d", "dn-splatter")
     assert "--normal-format omnidata" in next_step
+    stems = sorted(p.stem for p in (tmp_path / "d" / "normals_from_pretrain").glob("*.png"))
+    assert stems == sorted(p.stem for p in (tmp_path / "d" / "images").glob("*.png"))
     for name in ("view_a", "view_b", "view_c"):
         png = np.asarray(Image.open(tmp_path / "d" / "normals_from_pretrain" / f"{name}.png"))
         assert png.shape == (HEIGHT, WIDTH, 3) and png.dtype == np.uint8
