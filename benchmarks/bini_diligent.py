@@ -19,9 +19,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads BLAS
 
 import argparse  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -32,6 +30,8 @@ sys.path.insert(0, str(ROOT))
 from recon.bini import integrate, read_bini_folder  # noqa: E402
 from tests.recon.bini_oracle import integrate_oracle  # noqa: E402
 
+from _timing import timed  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 DATA = ROOT.parent / "shared" / "data" / "diligent"
 OBJECTS = ["bear", "buddha", "cat", "cow", "goblet", "harvest", "pot1", "pot2", "reading"]
 REFERENCE_MADE = [0.334, 1.098, 0.074, 0.058, 9.018, 1.838, 0.635, 0.220, 0.257]
@@ -41,15 +41,6 @@ REFERENCE_ITERATIONS = [13, 55, 11, 16, 16, 55, 28, 31, 19]
 def made(depth: np.ndarray, gt: np.ndarray) -> float:
     scale = np.nanmedian(gt / depth)
     return float(np.nanmean(np.abs(scale * depth - gt)))
-
-
-def timed(run, repeats: int):
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = run()
-        times.append(time.perf_counter() - start)
-    return result, statistics.median(times)
 
 
 def main() -> None:

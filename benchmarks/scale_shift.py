@@ -19,8 +19,6 @@ Run alone (concurrent jobs inflate times many-fold):
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
@@ -30,6 +28,8 @@ from recon.camera import Intrinsics
 from recon.normals import angular_error_deg, normals_from_depth
 from recon.scale_shift import fit_depth_geometry
 from recon.synthetic import SCENES, render, tilt_normals
+
+from _timing import timed  # benchmarks/ is on sys.path when run as a script
 
 def grid_baseline(depth: np.ndarray, normals: np.ndarray) -> float:
     """t/s chosen by GeoWizard's 100-cell grid (see the module docstring)."""
@@ -45,15 +45,6 @@ def grid_baseline(depth: np.ndarray, normals: np.ndarray) -> float:
             if score < best:
                 best, best_ratio = score, shift / scale
     return best_ratio
-
-
-def timed(fn, repeats: int):
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - start)
-    return result, statistics.median(times)
 
 
 def main() -> None:

@@ -29,7 +29,6 @@ Reductions accumulate in float64 whatever the storage type.
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit, prange
 
 _jit = njit(cache=True, fastmath=True, parallel=True)
@@ -55,7 +54,7 @@ def assemble(w_up, w_right, a_up, a_down, a_right, a_left, n_up, n_right, prior_
     C, U, D, L, R = _slices(w_up.size, W2)
     wu = w_up[C]; wu_u = w_up[U]; wu_d = w_up[D]
     wr = w_right[C]; wr_l = w_right[L]; wr_r = w_right[R]
-    au = a_up[C]; au_u = a_up[U]; au_d = a_up[D]
+    au = a_up[C]; au_d = a_up[D]
     ad = a_down[C]; ad_u = a_down[U]
     ar = a_right[C]; ar_l = a_right[L]
     al = a_left[C]; al_r = a_left[R]
@@ -176,47 +175,38 @@ def pcg(c_up, c_left, diag, inv_diag, rhs, x, rtol, max_iter, W2, r, p, q):
 
 
 @_jit
-def weight_arguments(z, a_up, a_down, a_right, a_left, k, W2, t_up, t_right):
-    """Sigmoid arguments k((A_down z)² - (A_up z)²) and k((A_left z)² - (A_right z)²)."""
-    C, U, D, L, R = _slices(z.size, W2)
-    zc = z[C]; zu = z[U]; zd = z[D]; zl = z[L]; zr = z[R]
-    au = a_up[C]
-    ad = a_down[C]
-    ar = a_right[C]
-    al = a_left[C]
-    tu = t_up[C]
-    tr = t_right[C]
-    for i in prange(zc.size):
-        d_up = au[i] * (zu[i] - zc[i])
-        d_down = ad[i] * (zc[i] - zd[i])
-        d_right = ar[i] * (zr[i] - zc[i])
-        d_left = al[i] * (zc[i] - zl[i])
-        tu[i] = k * (d_down * d_down - d_up * d_up)
-        tr[i] = k * (d_left * d_left - d_right * d_right)
+def row_differences(z, a_up, a_down, a_right, a_left, k, W2, d_up, d_down, d_right, d_left, t_up, t_right):
+    """The four scaled differences A_i z of every cell, and the sigmoid arguments of the new weights.
 
-
-@_jit
-def energy(z, a_up, a_down, a_right, a_left, n_up, n_right, W2, w_up, w_right):
-    """sum_r w_r (A z - b)_r² over the four rows of every mask cell, empty rows included.
-
-    Cells outside the mask have n = 0 and a = 0, so they add exactly 0.
+    t_up = k((A_down z)² - (A_up z)²) and t_right = k((A_left z)² - (A_right z)²).
     """
     C, U, D, L, R = _slices(z.size, W2)
     zc = z[C]; zu = z[U]; zd = z[D]; zl = z[L]; zr = z[R]
-    au = a_up[C]
-    ad = a_down[C]
-    ar = a_right[C]
-    al = a_left[C]
-    nu = n_up[C]
-    nr = n_right[C]
-    wu = w_up[C]
-    wr = w_right[C]
-    total = 0.0
+    au = a_up[C]; ad = a_down[C]; ar = a_right[C]; al = a_left[C]
+    du = d_up[C]; dd = d_down[C]; dr = d_right[C]; dl = d_left[C]
+    tu = t_up[C]; tr = t_right[C]
     for i in prange(zc.size):
-        e_up = au[i] * (zu[i] - zc[i]) + nu[i]
-        e_down = ad[i] * (zc[i] - zd[i]) + nu[i]
-        e_right = ar[i] * (zr[i] - zc[i]) + nr[i]
-        e_left = al[i] * (zc[i] - zl[i]) + nr[i]
-        total += (wu[i] * e_up * e_up + (1 - wu[i]) * e_down * e_down
-                  + wr[i] * e_right * e_right + (1 - wr[i]) * e_left * e_left)
+        up = au[i] * (zu[i] - zc[i])
+        down = ad[i] * (zc[i] - zd[i])
+        right = ar[i] * (zr[i] - zc[i])
+        left = al[i] * (zc[i] - zl[i])
+        du[i] = up; dd[i] = down; dr[i] = right; dl[i] = left
+        tu[i] = k * (down * down - up * up)
+        tr[i] = k * (left * left - right * right)
+
+
+@_jit
+def energy(d_up, d_down, d_right, d_left, n_up, n_right, w_up, w_right):
+    """sum_r w_r (A z - b)_r² over the four rows of every cell (b = -n), empty rows included.
+
+    Cells outside the mask have n = 0 and zero differences, so they add exactly 0.
+    """
+    total = 0.0
+    for i in prange(d_up.size):
+        e_up = d_up[i] + n_up[i]
+        e_down = d_down[i] + n_up[i]
+        e_right = d_right[i] + n_right[i]
+        e_left = d_left[i] + n_right[i]
+        total += (w_up[i] * e_up * e_up + (1 - w_up[i]) * e_down * e_down
+                  + w_right[i] * e_right * e_right + (1 - w_right[i]) * e_left * e_left)
     return total

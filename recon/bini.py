@@ -38,7 +38,6 @@ this same iteration; they differ only in the precision of its storage.
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -423,6 +422,7 @@ class _NumbaBackend:
         self.c_up, self.c_left, self.diag, self.inv_diag = (np.zeros(size, dtype=matrix_dtype)
                                                             for _ in range(4))
         self.rhs, self.r, self.p, self.q = (np.zeros(size) for _ in range(4))
+        self.differences = tuple(np.zeros(size) for _ in range(4))  # A_up z, A_down z, A_right z, A_left z
         self.prior_cells = np.flatnonzero(system.prior_w > 0)
 
     def shift_toward_prior(self) -> None:
@@ -452,12 +452,11 @@ class _NumbaBackend:
         """New weights from z; returns the energy with the new weights."""
         s, w2 = self.s, self.s.grid.width
         # r and q are free until the next solve: they hold the sigmoid arguments.
-        self.kernels.weight_arguments(self.z, s.a_up, s.a_down, s.a_right, s.a_left, k, w2,
-                                      self.r, self.q)
+        self.kernels.row_differences(self.z, s.a_up, s.a_down, s.a_right, s.a_left, k, w2, *self.differences,
+                                     self.r, self.q)
         _sigmoid(self.r, out=self.w_up)
         _sigmoid(self.q, out=self.w_right)
-        return self.kernels.energy(self.z, s.a_up, s.a_down, s.a_right, s.a_left, s.n_up,
-                                   s.n_right, w2, self.w_up, self.w_right)
+        return self.kernels.energy(*self.differences, s.n_up, s.n_right, self.w_up, self.w_right)
 
     def result(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(z, w_up, w_right) as float64 numpy grid vectors."""

@@ -176,3 +176,42 @@ def normalised_c2w(c2w: np.ndarray, centre: np.ndarray, radius: float) -> np.nda
 def encode_unit(normals: np.ndarray) -> np.ndarray:
     """(n + 1) / 2, the [0, 1] encoding of Omnidata, MonoSDF and SDFStudio."""
     return (np.clip(normals, -1.0, 1.0) + 1.0) / 2.0
+
+
+@dataclass(frozen=True)
+class NormalisedFrames:
+    """Frames cropped/resized to one size, and the normalisation into the unit sphere.
+
+    ``depth_unit`` divides depth so it is in the normalised units of the
+    poses (the radius for metric depth; 1 for affine depth, which has no unit).
+    """
+
+    frames: list
+    width: int
+    height: int
+    centre: np.ndarray
+    radius: float
+    depth_unit: float
+
+
+def normalised_frames(scene: CueScene, size: Optional[tuple[int, int]], consumer: str) -> NormalisedFrames:
+    """Centre-crop/resize every frame to ``size`` (None: native) and normalise the scene into the unit sphere."""
+    frames = [center_crop_resize(f, *size) if size else f for f in scene.frames]
+    shapes = {f.intrinsics.size for f in frames}
+    if len(shapes) != 1:
+        raise ValueError(f"{consumer} needs one image size for all frames, got {sorted(shapes)}; pass a size")
+    width, height = shapes.pop()
+    centre, radius = scene_normalisation(scene)
+    return NormalisedFrames(frames, width, height, centre, radius, radius if scene.depth_kind == "metric" else 1.0)
+
+
+def write_monosdf_style_cues(folder, stem: str, frame: CueFrame, depth_unit: float) -> list:
+    """``<stem>_rgb.png``, ``<stem>_depth.npy`` (H, W; depth / depth_unit) and ``<stem>_normal.npy``
+    ((3, H, W), (n + 1) / 2, OpenCV camera frame): the cue files MonoSDF and SDFStudio share."""
+    from recon.cues._io import write_npy, write_png
+
+    return [
+        write_png(folder / f"{stem}_rgb.png", frame.image),
+        write_npy(folder / f"{stem}_depth.npy", (frame.depth / depth_unit).astype(np.float32)),
+        write_npy(folder / f"{stem}_normal.npy", encode_unit(frame.normals).transpose(2, 0, 1).astype(np.float32)),
+    ]

@@ -20,8 +20,8 @@ from typing import Optional
 
 import numpy as np
 
-from recon.cues._io import write_npy, write_npz, write_png, write_text
-from recon.cues.frames import CueScene, center_crop_resize, encode_unit, normalisation_matrix, scene_normalisation
+from recon.cues._io import write_npy, write_npz, write_text
+from recon.cues.frames import CueScene, normalisation_matrix, normalised_frames, write_monosdf_style_cues
 
 #: MonoSDF's customary size (Omnidata's 384×384 centre crop).
 DEFAULT_SIZE = (384, 384)
@@ -35,21 +35,14 @@ def write_monosdf(scene: CueScene, out: "str | Path", *, scan_id: int = 1,
     """
     folder = Path(out) / f"scan{scan_id}"
     folder.mkdir(parents=True, exist_ok=True)
-    frames = [center_crop_resize(f, *size) if size else f for f in scene.frames]
-    shapes = {f.intrinsics.size for f in frames}
-    if len(shapes) != 1:
-        raise ValueError(f"MonoSDF needs one image size for all frames, got {sorted(shapes)}; pass a size")
-    width, height = shapes.pop()
-    centre, radius = scene_normalisation(scene)
-    depth_unit = radius if scene.depth_kind == "metric" else 1.0  # metric depth in normalised units, like the poses
+    prepared = normalised_frames(scene, size, "MonoSDF")
+    frames, width, height = prepared.frames, prepared.width, prepared.height
+    centre, radius, depth_unit = prepared.centre, prepared.radius, prepared.depth_unit
     scale_mat = normalisation_matrix(centre, radius)
     cameras, written = {}, []
     for i, frame in enumerate(frames):
         stem = f"{i:06d}"
-        written.append(write_png(folder / f"{stem}_rgb.png", frame.image))
-        written.append(write_npy(folder / f"{stem}_depth.npy", (frame.depth / depth_unit).astype(np.float32)))
-        written.append(write_npy(folder / f"{stem}_normal.npy",
-                                 encode_unit(frame.normals).transpose(2, 0, 1).astype(np.float32)))
+        written += write_monosdf_style_cues(folder, stem, frame, depth_unit)
         if frame.mask is not None:
             written.append(write_npy(folder / f"{stem}_mask.npy", frame.mask.astype(np.float32)))
         K4 = np.eye(4)

@@ -17,9 +17,9 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from recon.cues._io import write_json, write_npy, write_png
-from recon.cues.frames import (CueScene, center_crop_resize, encode_unit, normalisation_matrix, normalised_c2w,
-                               scene_normalisation)
+from recon.cues._io import write_json, write_png
+from recon.cues.frames import (CueScene, normalisation_matrix, normalised_c2w, normalised_frames,
+                               write_monosdf_style_cues)
 
 SceneType = Literal["indoor", "object"]
 
@@ -29,21 +29,14 @@ def write_sdfstudio(scene: CueScene, out: "str | Path", *, scene_type: SceneType
     """Write an sdfstudio-data folder; ``size`` = (width, height) centre crop (None: native)."""
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
-    frames = [center_crop_resize(f, *size) if size else f for f in scene.frames]
-    shapes = {f.intrinsics.size for f in frames}
-    if len(shapes) != 1:
-        raise ValueError(f"sdfstudio-data needs one image size for all frames, got {sorted(shapes)}; pass a size")
-    width, height = shapes.pop()
-    centre, radius = scene_normalisation(scene)
-    depth_unit = radius if scene.depth_kind == "metric" else 1.0  # metric depth in normalised units, like the poses
+    prepared = normalised_frames(scene, size, "sdfstudio-data")
+    frames, width, height = prepared.frames, prepared.width, prepared.height
+    centre, radius, depth_unit = prepared.centre, prepared.radius, prepared.depth_unit
     written, entries = [], []
     has_mask = all(f.mask is not None for f in frames)
     for i, frame in enumerate(frames):
         stem = f"{i:06d}"
-        written.append(write_png(folder / f"{stem}_rgb.png", frame.image))
-        written.append(write_npy(folder / f"{stem}_depth.npy", (frame.depth / depth_unit).astype(np.float32)))
-        written.append(write_npy(folder / f"{stem}_normal.npy",
-                                 encode_unit(frame.normals).transpose(2, 0, 1).astype(np.float32)))
+        written += write_monosdf_style_cues(folder, stem, frame, depth_unit)
         K = frame.intrinsics.to_half_pixel()
         entry = {
             "rgb_path": f"{stem}_rgb.png",

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-from PIL import Image
 
 from geowizard.ensemble import ensemble_depth, ensemble_normals, lower_median
 from geowizard.image_processing import load_image, processing_size, resize_nearest
