@@ -6,7 +6,10 @@ with nearest neighbour. k = 2, max_iter 150, tol 1e-4. The scipy baseline
 (``tests/recon/bini_oracle.py``, one BLAS thread) runs up to ``--baseline-max``.
 Our modes use both cores. Needs ../shared/data/bini_examples/Fig5_plant.
 
-    python benchmarks/bini_scaling.py [--sizes 256 512 1024] [--baseline-max 512]
+The last row is a fully masked 1024×1024 map (every pixel an unknown): the
+normals of the toolkit's synthetic "floor" scene, integrated orthographically.
+
+    python benchmarks/bini_scaling.py [--sizes 256 512 1024] [--baseline-max 512] [--full-size 1024]
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024])
     parser.add_argument("--baseline-max", type=int, default=512)
+    parser.add_argument("--full-size", type=int, default=1024, help="fully masked synthetic map (0: skip)")
     args = parser.parse_args()
     if not PLANT.is_dir():
         sys.exit(f"{PLANT} is absent: this benchmark needs the shared BiNI examples")
@@ -68,6 +72,17 @@ def main() -> None:
         for method, it, cg, energy, seconds in rows:
             print(f"{size:>5d}² {int(mask.sum()):8d} | {method:9s} {it:7d} {cg:7d} {energy:12.4f} {seconds:8.2f}",
                   flush=True)
+    if args.full_size:
+        from recon.camera import Intrinsics
+        from recon.synthetic import SCENES, render
+
+        size = args.full_size
+        _, normals, hit = render(Intrinsics.from_fov(size, size, 60.0), SCENES["floor"])
+        for mode in ("reference", "fast"):
+            result = integrate(normals, hit, mode=mode)
+            print(f"{size:>5d}² {int(hit.sum()):8d} | {mode:9s} {result.iterations:7d} "
+                  f"{int(result.cg_iterations.sum()):7d} {result.energies[-1]:12.4f} {result.seconds:8.2f}"
+                  f"  (synthetic, full mask, converged: {result.converged})", flush=True)
 
 
 if __name__ == "__main__":

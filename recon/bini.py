@@ -396,7 +396,8 @@ def _irls(system: _System, k, max_iter, tol, cg_rtol, cg_max_iter, backend, call
         energies.append(energy)
         if callback is not None:
             callback(step, energy)
-        if abs(energy - energy_prev) / energy_prev < tol:
+        # A zero energy (e.g. every normal facing straight at the camera) is converged too.
+        if energy_prev == 0 or abs(energy - energy_prev) < tol * energy_prev:
             converged = True
             break
         energy_prev = energy

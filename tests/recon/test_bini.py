@@ -239,6 +239,14 @@ def test_bad_inputs_fail_with_clear_errors():
     np.testing.assert_array_equal(integrate(bad, mask).depth, integrate(clean, mask).depth)
 
 
+def test_fronto_parallel_normals_give_a_flat_depth():
+    normals = np.zeros((12, 10, 3))
+    normals[..., 2] = -1.0  # b = 0: zero energy from the start
+    for intrinsics in (None, Intrinsics.from_fov(10, 12, 60.0)):
+        result = integrate(normals, intrinsics=intrinsics)
+        assert result.converged and np.ptp(result.depth) < 1e-12
+
+
 def test_isolated_pixels_get_nan_and_do_not_disturb_the_rest():
     _, normals = orthographic_surface(20, 20)
     mask = np.zeros((20, 20), bool)
