@@ -6,7 +6,10 @@ the few-step "trailing" fast mode (a deviation from the reference). By
 default it runs the tiny random checkpoint of ``geowizard.testing`` on the
 CPU; ``--full-size`` builds the released architecture (SD2-size UNet, SD VAE,
 CLIP ViT-L/14) with random weights, for timings and peak memory on a GPU.
-Weights are random either way: only speed is measured.
+Weights are random either way: only speed is measured. "UNet s" is the
+time inside the UNet calls; the rest (VAE, CLIP, the depth ensemble's BFGS
+alignment, which with random-weight members can take hundreds of
+evaluations) is the same work in every row.
 
     python benchmarks/predictor_speed.py [--full-size] [--device cuda] [--res 768] [--ensemble 3] [--steps 10]
 """
@@ -79,13 +82,28 @@ def main() -> None:
              ("trailing, 2 steps", dict(batch_ensemble=True, steps=2, timestep_spacing="trailing"))]
     print(f"device {args.device}, {'full-size' if args.full_size else 'tiny'} model, {args.dtype}, "
           f"{image.shape[1]}x{image.shape[0]} at processing res {res}, ensemble {args.ensemble}, steps {args.steps}")
-    print(f"{'schedule':18s} {'UNet calls':>10s} {'rows/call':>9s} {'s/image':>8s} {'peak GPU GiB':>12s}")
+    print(f"{'schedule':18s} {'UNet calls':>10s} {'rows/call':>9s} {'UNet s':>7s} {'s/image':>8s} {'peak GPU GiB':>12s}")
+    unet_seconds = [0.0]
+    denoiser = pipe._denoiser
+
+    def timed_denoiser(*a, **k):  # UNet time alone: the ensembling and VAE are the same in every row
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        out = denoiser(*a, **k)
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        unet_seconds[0] += time.perf_counter() - start
+        return out
+
+    pipe._denoiser = timed_denoiser
     baseline = None
     for name, options in cases:
         options = {"steps": args.steps, "ensemble": args.ensemble, "processing_res": res, "show_progress": False,
                    **options}
         pipe(image, **options)  # warm-up
         times = []
+        unet_seconds[0] = 0.0
         if args.device.startswith("cuda"):
             torch.cuda.reset_peak_memory_stats()
         for _ in range(args.repeats):
@@ -100,7 +118,8 @@ def main() -> None:
         peak = torch.cuda.max_memory_allocated() / 2**30 if args.device.startswith("cuda") else float("nan")
         rows = 2 * (args.ensemble if options["batch_ensemble"] else 1)
         baseline = baseline or seconds
-        print(f"{name:18s} {prediction.unet_evaluations:10d} {rows:9d} {seconds:8.3f} {peak:12.2f}"
+        unet = unet_seconds[0] / args.repeats
+        print(f"{name:18s} {prediction.unet_evaluations:10d} {rows:9d} {unet:7.3f} {seconds:8.3f} {peak:12.2f}"
               f"   ({baseline / seconds:.2f}x)")
 
 
