@@ -58,17 +58,34 @@ def resolve_checkpoint(path_or_repo_id: "str | os.PathLike[str]", folders: Seque
 
 
 def _from_hub(repo_id: str, folders: Sequence[str], revision: Optional[str], cache_dir) -> Path:
+    """The cached snapshot if there is one; else a download when the Hub can be reached."""
     from huggingface_hub import constants, snapshot_download
 
     patterns = [f"{folder}/*" for folder in folders] + ["model_index.json"]
-    attempts = [True] if constants.HF_HUB_OFFLINE else [False, True]
+    attempts = [True]  # the cache first: no network needed once downloaded
+    if not constants.HF_HUB_OFFLINE and _reachable(constants.ENDPOINT):
+        attempts.append(False)
     for local_only in attempts:
         try:
             return Path(snapshot_download(repo_id, revision=revision, allow_patterns=patterns,
                                           cache_dir=cache_dir, local_files_only=local_only))
-        except Exception:  # no network, unknown revision, not cached: try the cache, then explain
+        except Exception:  # not cached, unknown revision, network failure: try the next way, then explain
             continue
     raise CheckpointNotFoundError(_download_help(repo_id, revision))
+
+
+def _reachable(endpoint: str, timeout_s: float = 3.0) -> bool:
+    """Whether a TCP connection to the Hub opens: without one the Hub client retries for about 25 s."""
+    import socket
+    from urllib.parse import urlparse
+
+    url = urlparse(endpoint)
+    try:
+        with socket.create_connection((url.hostname, url.port or (443 if url.scheme == "https" else 80)),
+                                      timeout=timeout_s):
+            return True
+    except OSError:
+        return False
 
 
 def _download_help(repo_id: str, revision: Optional[str]) -> str:

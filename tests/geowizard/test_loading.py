@@ -62,3 +62,20 @@ def test_released_model_index_and_scheduler_config(tiny_v1_path):
     scheduler = json.loads((tiny_v1_path / "scheduler" / "scheduler_config.json").read_text())
     assert scheduler["prediction_type"] == "v_prediction" and scheduler["steps_offset"] == 1
     assert "timestep_spacing" not in scheduler  # the release relies on diffusers' default, "leading"
+
+
+def test_cache_is_used_first_and_an_unreachable_hub_fails_fast(tiny_v1_path, tmp_path, monkeypatch):
+    import time
+
+    import huggingface_hub.constants
+
+    import geowizard.loading as loading
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setattr(loading, "_reachable", lambda endpoint: False)
+    cache = fake_cache(tmp_path / "hub", tiny_v1_path)
+    assert resolve_checkpoint(DEFAULT_REPO_ID, ["unet"], revision=DEFAULT_REVISION, cache_dir=cache).is_dir()
+    start = time.perf_counter()
+    with pytest.raises(CheckpointNotFoundError, match="could not be downloaded"):
+        resolve_checkpoint(DEFAULT_REPO_ID, ["unet"], revision=DEFAULT_REVISION, cache_dir=tmp_path / "empty")
+    assert time.perf_counter() - start < 5
