@@ -339,3 +339,55 @@ def test_end_to_end_tiny_checkpoint_to_monosdf(scene, tmp_path):
     # Resuming: with every prediction cached, no checkpoint is needed any more.
     args[args.index("--checkpoint") + 1] = str(tmp_path / "gone")
     assert recon_cues(args) == 0
+
+
+def write_colmap_binary(folder, scene, truth):
+    """The same model as write_colmap_text, in COLMAP's binary layout (little-endian)."""
+    import struct
+
+    folder.mkdir(parents=True)
+    Kh = K.to_half_pixel()
+    with open(folder / "cameras.bin", "wb") as f:
+        f.write(struct.pack("<Q", 1))
+        f.write(struct.pack("<iiQQ", 1, 1, WIDTH, HEIGHT))  # camera 1, model 1 = PINHOLE
+        f.write(struct.pack("<4d", Kh.fx, Kh.fy, Kh.cx, Kh.cy))
+    points = {}
+    with open(folder / "images.bin", "wb") as f:
+        f.write(struct.pack("<Q", len(scene.frames)))
+        for i, frame in enumerate(scene.frames, start=1):
+            w2c = np.linalg.inv(truth[frame.name]["c2w"])
+            x, y, z, w = Rotation.from_matrix(w2c[:3, :3]).as_quat()
+            f.write(struct.pack("<i7di", i, w, x, y, z, *w2c[:3, 3], 1))
+            f.write(f"{frame.name}.png".encode() + b"\0")
+            hit_points = truth[frame.name]["points"][truth[frame.name]["hit"]][::37]
+            f.write(struct.pack("<Q", len(hit_points)))
+            for p in hit_points:
+                point_id = len(points) + 1
+                points[point_id] = p
+                f.write(struct.pack("<ddq", 0.0, 0.0, point_id))
+    with open(folder / "points3D.bin", "wb") as f:
+        f.write(struct.pack("<Q", len(points)))
+        for point_id, p in points.items():
+            f.write(struct.pack("<QdddBBBd", point_id, *p, 128, 128, 128, 0.5))
+            f.write(struct.pack("<Q", 1))
+            f.write(struct.pack("<ii", 1, 0))
+
+
+def test_colmap_binary_model_reads_like_the_text_one(scene, tmp_path):
+    cue_scene, truth = scene
+    write_colmap_binary(tmp_path / "bin", cue_scene, truth)
+    views, points = cameras_from_colmap(tmp_path / "bin")
+    assert sorted(views) == ["view_a", "view_b", "view_c"] and len(points) > 30
+    for name, view in views.items():
+        assert view.intrinsics == K
+        np.testing.assert_allclose(view.c2w, truth[name]["c2w"], atol=1e-9)
+        assert len(view.points) > 10
+
+
+def test_distorted_colmap_cameras_are_refused(tmp_path):
+    from recon.colmap import read_colmap_model
+
+    (tmp_path / "cameras.txt").write_text("1 OPENCV 64 48 70 72 32 24 0.1 0 0 0\n")
+    (tmp_path / "images.txt").write_text("")
+    with pytest.raises(ValueError, match="undistort"):
+        read_colmap_model(tmp_path)
