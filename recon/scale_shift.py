@@ -293,7 +293,7 @@ def _refine_ratio_and_focal(problem: "_Problem", ratio: float, focal: float, log
     simplex = np.array([x0, x0 + [log_step, 0.0], x0 + [0.0, log_step]])
     bounds = [(-np.inf, np.inf), (math.log(focal_lo), math.log(focal_hi))]
     result = minimize(objective, x0, method="Nelder-Mead", bounds=bounds,
-                      options={"initial_simplex": simplex, "xatol": 5e-4, "fatol": 1e-5, "maxfev": 80})
+                      options={"initial_simplex": simplex, "xatol": 5e-4, "fatol": 1e-5, "maxfev": 60})
     return math.exp(result.x[0]), math.exp(result.x[1])
 
 
@@ -313,12 +313,21 @@ class _Problem:
 
     @classmethod
     def subsampled(cls, depth, normals, usable, intrinsics, config, long_side: int) -> "_Problem":
+        """Block means over stride × stride blocks (only blocks whose pixels are all usable count).
+
+        Averaging, rather than keeping every stride-th pixel, uses all the
+        predicted normals: their noise averages out over the block (4× less
+        at stride 4), which is what limits the t/s accuracy on noisy normals.
+        """
         height, width = depth.shape
         stride = max(1, math.ceil(max(height, width) / long_side))
+        depth_mean, valid = _block_mean(depth, usable, stride)
+        normal_mean, _ = _block_mean(normals, usable, stride)
+        normal_mean /= np.maximum(np.linalg.norm(normal_mean, axis=-1, keepdims=True), 1e-12)
         return cls(
-            torch.from_numpy(np.ascontiguousarray(depth[::stride, ::stride])),
-            torch.from_numpy(np.ascontiguousarray(normals[::stride, ::stride].transpose(2, 0, 1))),
-            torch.from_numpy(np.ascontiguousarray(usable[::stride, ::stride])),
+            torch.from_numpy(depth_mean),
+            torch.from_numpy(np.ascontiguousarray(normal_mean.transpose(2, 0, 1))),
+            torch.from_numpy(valid),
             stride,
             width,
             height,
@@ -365,10 +374,12 @@ class _Problem:
         else:
             cx, cy, fy_over_fx = (self.width - 1) / 2.0, (self.height - 1) / 2.0, 1.0
         K = torch.zeros(focal.shape[0], 3, 3, dtype=torch.float64)
+        # Block (i, j) is centred on original pixel stride·(i, j) + (stride - 1) / 2.
+        offset = (self.stride - 1) / 2.0
         K[:, 0, 0] = focal / self.stride
         K[:, 1, 1] = focal * fy_over_fx / self.stride
-        K[:, 0, 2] = cx / self.stride
-        K[:, 1, 2] = cy / self.stride
+        K[:, 0, 2] = (cx - offset) / self.stride
+        K[:, 1, 2] = (cy - offset) / self.stride
         K[:, 2, 2] = 1.0
         return K
 
@@ -386,6 +397,22 @@ class _Problem:
             fitted = planes_to_normals_torch(planes, K[f])
             rows.append(_mean_robust_loss(fitted, self.target, valid, self.config))
         return torch.stack(rows, dim=1)
+
+
+def _block_mean(values: np.ndarray, valid: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Means of (H, W[, C]) ``values`` over stride × stride blocks, and which blocks are fully valid.
+
+    Trailing rows/columns that do not fill a block are dropped; invalid
+    pixels (whose values may be placeholders) do not enter the means.
+    """
+    h, w = valid.shape[0] // stride, valid.shape[1] // stride
+    weights = valid[:h * stride, :w * stride].reshape(h, stride, w, stride).astype(np.float64)
+    block = values[:h * stride, :w * stride].reshape(h, stride, w, stride, *values.shape[2:])
+    weights_b = weights.reshape(weights.shape + (1,) * (block.ndim - 4))
+    count = weights.sum(axis=(1, 3))
+    total = (block * weights_b).sum(axis=(1, 3))
+    mean = total / np.maximum(count, 1).reshape(count.shape + (1,) * (total.ndim - 2))
+    return np.ascontiguousarray(mean), count == stride * stride
 
 
 def _mean_robust_loss(

@@ -20,13 +20,10 @@ def test_exact_cues_fscore_at_least_095(scene):
     assert mesh_fscore(result.mesh, result.depth, scene.depth_true, scene.intrinsics, samples=30_000).fscore >= 0.95
 
 
-@pytest.mark.parametrize("name", ["room", "floor", "object"])
-def test_degraded_cues_fscore_at_least_080_and_better_than_naive(name):
+def test_degraded_cues_fscore_at_least_080_and_better_than_naive(scene):
     from recon.camera import Intrinsics
     from recon.mesh import depth_to_mesh
 
-    # 320x240: below about 300 px wide the focal search misjudges the object scene (issue 3).
-    scene = example_scene(320, 240, scene=name)
     noisy = tilt_normals(scene.normals_cv.astype(np.float64), 3.0, seed=1).astype(np.float32)
     noisy[~np.isfinite(scene.depth_true)] = 0
     result = reconstruct(scene.image, depth=scene.depth_affine, normal=noisy,
@@ -34,7 +31,7 @@ def test_degraded_cues_fscore_at_least_080_and_better_than_naive(name):
     assert result.camera_source == "estimated"
     ours = mesh_fscore(result.mesh, result.depth, scene.depth_true, scene.intrinsics, samples=30_000).fscore
     naive_depth = scene.depth_affine.astype(np.float64)
-    naive = depth_to_mesh(naive_depth, Intrinsics.from_focal(320, 240, 500.0))
+    naive = depth_to_mesh(naive_depth, Intrinsics.from_focal(192, 144, 500.0))
     baseline = mesh_fscore(naive, naive_depth, scene.depth_true, scene.intrinsics, samples=30_000).fscore
     assert ours >= 0.80 and ours > baseline + 0.3
 
