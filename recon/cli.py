@@ -333,7 +333,8 @@ def summary(result, written: list[Path], seconds: float) -> str:
 
 def main(argv: "list[str] | None" = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s")
+    # The summary reports the camera and timings; log lines would only interleave with the progress bar.
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
         return run(args)
     except InputError as error:
