@@ -19,7 +19,6 @@ skipped, and a bad image is reported at the end instead of stopping the run.
 from __future__ import annotations
 
 import argparse
-import io
 import logging
 import sys
 from pathlib import Path
@@ -76,14 +75,14 @@ def collect_images(inputs: list[Path]) -> tuple[list[Path], list[str]]:
 def write_prediction(out: Path, stem: str, prediction, normal_convention: str) -> None:
     """All output files of one image (each written atomically)."""
     from recon.conventions import convert_normals
-    from recon.io import save_npy_atomic, write_bytes_atomic, write_normals
+    from recon.io import png_bytes, save_npy_atomic, write_bytes_atomic, write_normals
 
     for folder in REFERENCE_FOLDERS:
         (out / folder).mkdir(parents=True, exist_ok=True)
     save_npy_atomic(out / f"{stem}_depth.npy", prediction.depth)
     # Affine depth includes an exact 0 (the nearest pixel), so this is not a metric depth PNG (0 = invalid).
-    write_bytes_atomic(out / f"{stem}_depth.png", _png_bytes(np.rint(prediction.depth * 65535).astype(np.uint16)))
-    colored = _png_bytes(_spectral(prediction.depth))
+    write_bytes_atomic(out / f"{stem}_depth.png", png_bytes(np.rint(prediction.depth * 65535).astype(np.uint16)))
+    colored = png_bytes(_spectral(prediction.depth))
     write_bytes_atomic(out / f"{stem}_depth_colored.png", colored)
     save_npy_atomic(out / f"{stem}_normal.npy", convert_normals(prediction.normal, "opencv", normal_convention))
     write_normals(out / f"{stem}_normal.png", prediction.normal, normal_convention, bits=16)
@@ -92,7 +91,7 @@ def write_prediction(out: Path, stem: str, prediction, normal_convention: str) -
     save_npy_atomic(out / "normal_npy" / f"{stem}_pred.npy", prediction.normal_raw)
     write_bytes_atomic(out / "depth_colored" / f"{stem}_pred_colored.png", colored)
     normal_rgb = ((prediction.normal_raw + 1.0) / 2.0 * 255.0).astype(np.uint8)  # truncation, as the reference
-    write_bytes_atomic(out / "normal_colored" / f"{stem}_pred_colored.png", _png_bytes(normal_rgb))
+    write_bytes_atomic(out / "normal_colored" / f"{stem}_pred_colored.png", png_bytes(normal_rgb))
 
 
 def _spectral(depth: np.ndarray) -> np.ndarray:
@@ -102,15 +101,6 @@ def _spectral(depth: np.ndarray) -> np.ndarray:
     lut = colormaps["Spectral"](np.linspace(0, 1, 256))[:, :3]
     index = np.clip((depth * 256).astype(np.int64), 0, 255)
     return (lut[index] * 255).astype(np.uint8)
-
-
-def _png_bytes(pixels: np.ndarray) -> bytes:
-    """PNG of (H, W, 3) uint8 or (H, W) uint16 pixels."""
-    from PIL import Image
-
-    buffer = io.BytesIO()
-    Image.fromarray(pixels).save(buffer, format="PNG")
-    return buffer.getvalue()
 
 
 def predict(args: argparse.Namespace) -> int:

@@ -277,7 +277,7 @@ def write_outputs(result, out: Path, args: argparse.Namespace) -> list[Path]:
 
 def save_cues(result, folder: Path) -> list[Path]:
     """Depth, normals (npy and 16-bit PNG), intrinsics (JSON), masks and BiNI discontinuity maps."""
-    from recon.io import save_npy_atomic, write_bytes_atomic, write_depth, write_normals
+    from recon.io import save_npy_atomic, write_bytes_atomic, write_depth, write_normals, write_png_atomic
 
     folder.mkdir(parents=True, exist_ok=True)
     files = {
@@ -286,10 +286,10 @@ def save_cues(result, folder: Path) -> list[Path]:
         "normal_opencv.npy": lambda p: save_npy_atomic(p, result.normals),
         "normal_opengl.png": lambda p: write_normals(p, np.where(result.mask[..., None], result.normals, [0, 0, -1]),
                                                      "opengl", bits=16),
-        "mask.png": lambda p: write_bytes_atomic(p, _png(result.mask.astype(np.uint8) * 255)),
+        "mask.png": lambda p: write_png_atomic(p, result.mask.astype(np.uint8) * 255),
         "bini_weight_right.npy": lambda p: save_npy_atomic(p, result.bini.weight_right.astype(np.float32)),
         "bini_weight_up.npy": lambda p: save_npy_atomic(p, result.bini.weight_up.astype(np.float32)),
-        "discontinuity.png": lambda p: write_bytes_atomic(p, _png(result.bini.discontinuity().astype(np.uint8) * 255)),
+        "discontinuity.png": lambda p: write_png_atomic(p, result.bini.discontinuity().astype(np.uint8) * 255),
         "intrinsics.json": lambda p: write_bytes_atomic(p, json.dumps(_intrinsics_record(result), indent=2).encode()),
     }
     depth_mm = np.where(result.mask, result.depth * 1000.0, np.nan)
@@ -308,16 +308,6 @@ def _intrinsics_record(result) -> dict:
             "pixel_centers": "integer (OpenCV): the top-left pixel's centre is (0, 0)",
             "source": result.camera_source, "depth_unit": "metres under the scale gauge",
             "gauge": result.fit.gauge if result.fit is not None else "metric depth cue"}
-
-
-def _png(pixels: np.ndarray) -> bytes:
-    import io
-
-    from PIL import Image
-
-    buffer = io.BytesIO()
-    Image.fromarray(pixels).save(buffer, format="PNG")
-    return buffer.getvalue()
 
 
 def summary(result, written: list[Path], seconds: float) -> str:

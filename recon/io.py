@@ -62,6 +62,23 @@ def write_bytes_atomic(path: "str | os.PathLike[str]", data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+def png_bytes(pixels: np.ndarray) -> bytes:
+    """PNG encoding (Pillow) of (H, W) uint8/uint16 or (H, W, 3) uint8 pixels."""
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.asarray(pixels)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def write_png_atomic(path: "str | os.PathLike[str]", pixels: np.ndarray) -> Path:
+    """Write (H, W) uint8/uint16 or (H, W, 3) uint8 pixels as a PNG, atomically; returns the path."""
+    write_bytes_atomic(path, png_bytes(pixels))
+    return Path(path)
+
+
 def save_npy_atomic(path: "str | os.PathLike[str]", array: np.ndarray) -> None:
     """``np.save`` through a temporary file; ``path`` must end in ``.npy``."""
     with atomic_output(path) as tmp:

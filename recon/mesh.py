@@ -19,7 +19,6 @@ triangulator with these cuts).
 
 from __future__ import annotations
 
-import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -250,9 +249,7 @@ def export_mesh(mesh: GridMesh, path: "str | os.PathLike[str]", *, texture: Opti
 
 
 def _export_obj(mesh: GridMesh, path: Path, texture: Optional[np.ndarray]) -> list[Path]:
-    from PIL import Image
-
-    from recon.io import write_bytes_atomic
+    from recon.io import write_bytes_atomic, write_png_atomic
 
     stem = path.stem
     lines = [f"mtllib {stem}.mtl", "usemtl material0"] if texture is not None else []
@@ -265,9 +262,7 @@ def _export_obj(mesh: GridMesh, path: Path, texture: Optional[np.ndarray]) -> li
         lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in mesh.faces + 1]
     written = []
     if texture is not None:
-        buffer = io.BytesIO()
-        Image.fromarray(np.asarray(texture)[..., :3]).save(buffer, format="PNG")
-        write_bytes_atomic(path.with_name(f"{stem}.png"), buffer.getvalue())
+        write_png_atomic(path.with_name(f"{stem}.png"), np.asarray(texture)[..., :3])
         mtl = f"newmtl material0\nKa 1 1 1\nKd 1 1 1\nmap_Kd {stem}.png\n"
         write_bytes_atomic(path.with_suffix(".mtl"), mtl.encode())
         written += [path.with_name(f"{stem}.png"), path.with_suffix(".mtl")]

@@ -49,12 +49,6 @@ def render_preview(mesh: GridMesh, *, intrinsics: Optional[Intrinsics] = None, s
 
 def save_preview(mesh: GridMesh, path: "str | os.PathLike[str]", **options) -> None:
     """Render with :func:`render_preview` and write a PNG atomically."""
-    import io
+    from recon.io import write_png_atomic
 
-    from PIL import Image
-
-    from recon.io import write_bytes_atomic
-
-    buffer = io.BytesIO()
-    Image.fromarray(render_preview(mesh, **options)).save(buffer, format="PNG")
-    write_bytes_atomic(path, buffer.getvalue())
+    write_png_atomic(path, render_preview(mesh, **options))

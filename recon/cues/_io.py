@@ -7,17 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
-
 from recon.io import save_npy_atomic, write_bytes_atomic
-
-
-def write_png(path: Path, pixels: np.ndarray) -> Path:
-    """(H, W, 3) uint8, (H, W) uint8 or (H, W) uint16 pixels to a PNG, atomically."""
-    buffer = io.BytesIO()
-    Image.fromarray(pixels).save(buffer, format="PNG")
-    write_bytes_atomic(path, buffer.getvalue())
-    return path
 
 
 def write_npy(path: Path, array: np.ndarray) -> Path:

@@ -208,10 +208,11 @@ def normalised_frames(scene: CueScene, size: Optional[tuple[int, int]], consumer
 def write_monosdf_style_cues(folder, stem: str, frame: CueFrame, depth_unit: float) -> list:
     """``<stem>_rgb.png``, ``<stem>_depth.npy`` (H, W; depth / depth_unit) and ``<stem>_normal.npy``
     ((3, H, W), (n + 1) / 2, OpenCV camera frame): the cue files MonoSDF and SDFStudio share."""
-    from recon.cues._io import write_npy, write_png
+    from recon.cues._io import write_npy
+    from recon.io import write_png_atomic
 
     return [
-        write_png(folder / f"{stem}_rgb.png", frame.image),
+        write_png_atomic(folder / f"{stem}_rgb.png", frame.image),
         write_npy(folder / f"{stem}_depth.npy", (frame.depth / depth_unit).astype(np.float32)),
         write_npy(folder / f"{stem}_normal.npy", encode_unit(frame.normals).transpose(2, 0, 1).astype(np.float32)),
     ]

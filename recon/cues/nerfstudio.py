@@ -20,7 +20,8 @@ from typing import Literal
 
 import numpy as np
 
-from recon.cues._io import write_json, write_npy, write_png
+from recon.cues._io import write_json, write_npy
+from recon.io import write_png_atomic
 from recon.cues.frames import CueScene, encode_unit
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])
@@ -51,7 +52,7 @@ def write_dnsplatter(scene: CueScene, out: "str | Path", *,
     for frame in scene.frames:
         normals = frame.normals if normal_encoding == "omnidata" else frame.normals @ OPENCV_TO_OPENGL
         pixels = np.round(encode_unit(normals) * 255).astype(np.uint8)
-        written.append(write_png(folder / "normals_from_pretrain" / f"{frame.name}.png", pixels))
+        written.append(write_png_atomic(folder / "normals_from_pretrain" / f"{frame.name}.png", pixels))
     normal_format = "omnidata" if normal_encoding == "omnidata" else "dsine"
     next_step = (f"ns-train dn-splatter --pipeline.model.use-normal-loss True "
                  f"--pipeline.model.normal-supervision mono normal-nerfstudio --data {folder} "
@@ -67,13 +68,13 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[list[Path], dict, 
     millimetres = scene.depth_kind == "metric" and max_depth * 1000 <= 65535
     written, entries = [], []
     for frame in scene.frames:
-        written.append(write_png(folder / "images" / f"{frame.name}.png", frame.image))
+        written.append(write_png_atomic(folder / "images" / f"{frame.name}.png", frame.image))
         valid = np.isfinite(frame.depth) & (frame.depth > 0)
         if frame.mask is not None:
             valid &= frame.mask
         if millimetres:
             stored = np.where(valid, np.rint(frame.depth * 1000), 0).astype(np.uint16)
-            depth_file = write_png(folder / "depths" / f"{frame.name}.png", stored)
+            depth_file = write_png_atomic(folder / "depths" / f"{frame.name}.png", stored)
         else:
             depth_file = write_npy(folder / "depths" / f"{frame.name}.npy",
                                    np.where(valid, frame.depth, 0).astype(np.float32))

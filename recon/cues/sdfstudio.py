@@ -17,7 +17,8 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from recon.cues._io import write_json, write_png
+from recon.cues._io import write_json
+from recon.io import write_png_atomic
 from recon.cues.frames import (CueScene, normalisation_matrix, normalised_c2w, normalised_frames,
                                write_monosdf_style_cues)
 
@@ -46,7 +47,7 @@ def write_sdfstudio(scene: CueScene, out: "str | Path", *, scene_type: SceneType
             "mono_normal_path": f"{stem}_normal.npy",
         }
         if has_mask:
-            written.append(write_png(folder / f"{stem}_foreground_mask.png", frame.mask.astype(np.uint8) * 255))
+            written.append(write_png_atomic(folder / f"{stem}_foreground_mask.png", frame.mask.astype(np.uint8) * 255))
             entry["foreground_mask"] = f"{stem}_foreground_mask.png"
         entries.append(entry)
     box = {"aabb": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], "near": 0.05, "radius": 1.0}
