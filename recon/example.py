@@ -41,7 +41,7 @@ def example_scene(width: int = 768, height: int = 576, *, scene: str = "floor", 
     depth_affine = np.where(hit, (distorted - lo) / (hi - lo), 1.0).astype(np.float32)
     image = _shade(depth, normals, hit, K, _nearest_surface(K, SCENES[scene]))
     return ExampleScene(image, depth_affine, normals.astype(np.float32), depth, K,
-                        "indoor" if scene == "room" else "object" if scene == "object" else "indoor")
+                        "object" if scene == "object" else "indoor")
 
 
 _PALETTE = np.array([[0.80, 0.78, 0.72], [0.55, 0.70, 0.85], [0.85, 0.45, 0.35], [0.45, 0.75, 0.45],

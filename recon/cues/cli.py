@@ -149,7 +149,7 @@ def make_predictor(args):
     return predict
 
 
-def build_frames(args, images, views, points):
+def build_frames(args, images, views):
     from tqdm import tqdm
 
     from recon.cues.align import align_depth_to_points
@@ -194,7 +194,7 @@ def run(args) -> int:
 
     images = list_images(args.images)
     views, points = camera_views(args, images)
-    frames, depth_kind = build_frames(args, images, views, points)
+    frames, depth_kind = build_frames(args, images, views)
     scene = CueScene.create(frames, depth_kind, points)
     options = {}
     if args.format == "monosdf":

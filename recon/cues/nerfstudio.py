@@ -36,7 +36,7 @@ def opengl_c2w(c2w_cv: np.ndarray) -> np.ndarray:
 
 def write_nerfstudio(scene: CueScene, out: "str | Path") -> tuple[list[Path], str]:
     """Write ``transforms.json``, ``images/`` and ``depths/``; returns the files and the next command."""
-    written, meta, scale_factor = _write_transforms(scene, Path(out))
+    written, scale_factor = _write_transforms(scene, Path(out))
     loss = "" if scene.depth_kind == "metric" else " --pipeline.model.depth-loss-type SPARSENERF_RANKING"
     next_step = (f"ns-train depth-nerfacto{loss} --data {out} nerfstudio-data "
                  f"--depth-unit-scale-factor {scale_factor:g}")
@@ -47,7 +47,7 @@ def write_dnsplatter(scene: CueScene, out: "str | Path", *,
                      normal_encoding: Literal["omnidata", "opengl"] = "omnidata") -> tuple[list[Path], str]:
     """nerfstudio layout plus ``normals_from_pretrain/<stem>.png`` for dn-splatter's normal-nerfstudio parser."""
     folder = Path(out)
-    written, meta, scale_factor = _write_transforms(scene, folder)
+    written, scale_factor = _write_transforms(scene, folder)
     (folder / "normals_from_pretrain").mkdir(exist_ok=True)
     for frame in scene.frames:
         normals = frame.normals if normal_encoding == "omnidata" else frame.normals @ OPENCV_TO_OPENGL
@@ -61,7 +61,8 @@ def write_dnsplatter(scene: CueScene, out: "str | Path", *,
     return written, next_step
 
 
-def _write_transforms(scene: CueScene, folder: Path) -> tuple[list[Path], dict, float]:
+def _write_transforms(scene: CueScene, folder: Path) -> tuple[list[Path], float]:
+    """Images, depths and transforms.json; returns the files and the depth unit factor nerfstudio needs."""
     for sub in ("images", "depths"):
         (folder / sub).mkdir(parents=True, exist_ok=True)
     max_depth = max(float(np.nanmax(f.depth)) for f in scene.frames)
@@ -90,4 +91,4 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[list[Path], dict, 
             "depth_unit": "millimetres (uint16 PNG, 0 = unknown)" if millimetres else
             ("metres (float32 .npy)" if scene.depth_kind == "metric" else "affine-invariant, no unit (float32 .npy)")}
     written.append(write_json(folder / "transforms.json", meta))
-    return written, meta, 1e-3 if millimetres else 1.0
+    return written, 1e-3 if millimetres else 1.0
