@@ -14,17 +14,24 @@ Method (:func:`fit_depth_geometry`):
    ``fov_range_deg``) on a grid, on a map subsampled to ``coarse_size``.
    One plane fit per ρ serves every focal (the fit is K-independent, see
    :func:`recon.normals.depth_planes_torch`).
-2. Refine from the best cell on a map subsampled to ``fine_size``: a
-   bounded 1-D search over log ρ when the focal is known, Nelder-Mead over
-   (log ρ, log f) otherwise. Each evaluation is cheap because the window
-   sums of the plane fit are computed once for all ρ
-   (:class:`recon.normals.ShiftedPlaneFit`).
+2. Refine from the best cell by Newton steps on (log ρ, log f) (only
+   log ρ when the focal is known): first on a map subsampled to
+   ``fine_size``, then at full resolution (up to ``refine_size``). The
+   last stage matters: on a subsampled map a window spans several pixels,
+   and on curved surfaces seen near grazing that biases the fitted
+   normals enough to move t/s by 1–15 % when the focal is free (a close
+   object at 75°: 1.3 % at 192 px, 0.4 % at 384 px, 0.12 % at 768 px).
+   A compiled kernel (:mod:`recon._scale_shift_kernels`) evaluates the
+   loss with its Gauss-Newton terms in one pass, so a full-resolution
+   step costs about 25 ms for 768×576.
 
 The objective is the mean robust (Cauchy) loss of the per-pixel difference
 between fitted and predicted normals, measured in spherical coordinates
 about the viewing axis (``metric="spherical"``): polar angle θ from the
 camera-facing axis and azimuth φ, with Δφ wrapped to (-π, π] and weighted by
-sin θ so that it is the local arc length on the sphere; or the plain angle
+√(sin θa · sin θb) (the haversine weight) so that, for small differences,
+it is the arc length on the sphere, and so that the undefined azimuth of a
+normal pointing at the camera has no weight; or the plain angle
 (``metric="angle"``). Pixels outside the mask or with an invalid fit are
 ignored; the robust loss keeps depth edges and sky from dominating.
 """
@@ -37,11 +44,11 @@ from typing import Literal, Optional, Union
 
 import numpy as np
 import torch
-from scipy.optimize import minimize
 
 from recon.camera import Intrinsics
+from recon._scale_shift_kernels import block_means, fit_errors, gauss_newton_terms, kernel_target, smooth_windows
 from recon.checks import ShapeError, as_bool_mask, check_same_hw, check_shape
-from recon.normals import ShiftedPlaneFit, angular_error_deg, normals_from_depth, planes_to_normals_torch
+from recon.normals import ShiftedPlaneFit, planes_to_normals_torch
 
 #: Default median depth (metres) of the masked scene per domain, used as the
 #: scale gauge when no metric hint is given: a room seen from inside, a
@@ -68,13 +75,16 @@ class ScaleShiftConfig:
     coarse_size: int = 64
     """Long side (pixels) of the map used for the global grid search."""
     fine_size: int = 192
-    """Long side (pixels) of the map used for the continuous refinement."""
+    """Long side (pixels) of the map used for the first continuous refinement."""
+    refine_size: int = 1024
+    """Long side (pixels) of the map used for the last refinement: the full map when it is smaller."""
     grid_ratios: int = 32
     grid_fovs: int = 21
     edge_rel_depth: float = 0.1
-    """Refinement ignores windows whose depth range exceeds this fraction of the centre depth."""
+    """The search ignores windows whose depth range exceeds this fraction of the centre depth."""
     crease_deg: float = 20.0
-    """Refinement ignores windows whose predicted normals differ from the centre's by more than this."""
+    """The search ignores windows whose predicted normals differ from the centre's by more than this.
+    It also ignores windows that reach outside the mask."""
 
 
 @dataclass(frozen=True)
@@ -187,8 +197,9 @@ def fit_depth_geometry(
     scale = gain / (hi - lo)
     shift = gain * ratio - gain * lo / (hi - lo)
     aligned = scale * depth + shift
-    fitted, fit_ok = normals_from_depth(aligned, camera, config.window, mask=usable)
-    error_map = np.where(fit_ok, angular_error_deg(fitted, unit_normals), np.nan).astype(np.float32)
+    # The fitted normals of unit_depth + ratio are those of `aligned` (a uniform scale).
+    error_map = fit_errors(unit_depth, usable, unit_normals, config.window // 2, ratio,
+                           camera.fx, camera.fy, camera.cx, camera.cy).astype(np.float32)
     return GeometryFit(
         shift_over_scale=shift / scale,
         scale=scale,
@@ -216,11 +227,11 @@ def _search(
 
     1. Full grid over (ρ, FOV) at ``coarse_size``, with 3×3 windows.
     2. A 7×7 grid spanning ±3 coarse cells around the best cell at twice
-       that resolution, without edge and crease windows (at coarse
-       resolution windows straddle so many edges that the minimum is only
-       located to a few cells).
-    3. Bounded 1-D search (known focal) or Nelder-Mead (unknown) at
-       ``fine_size``, again without edges.
+       that resolution (at coarse resolution windows straddle so many
+       edges that the minimum is only located to a few cells).
+    3. Newton steps at ``fine_size``, then at full resolution (up to
+       ``refine_size``), each on the windows without edges or creases at
+       the estimate so far.
     """
     width = unit_depth.shape[1]
     known_focal = intrinsics is not None
@@ -250,51 +261,48 @@ def _search(
     ratio, fov = grid(medium, np.clip(ratio * ratio_step, *config.ratio_range), local_fovs)
 
     fine = subsampled(config.fine_size).restricted_to_smooth(ratio)
-    log_step = math.log(ratios[1] / ratios[0])
-    if known_focal:
-        return _refine_ratio(fine, ratio, log_step, intrinsics.fx, config), intrinsics.fx
-    return _refine_ratio_and_focal(fine, ratio, focals_of(np.array([fov]))[0], log_step,
-                                   focals_of(np.array([fov_hi]))[0], focals_of(np.array([fov_lo]))[0])
+    focal = intrinsics.fx if known_focal else float(focals_of(np.array([fov]))[0])
+    focal_bounds = (intrinsics.fx, intrinsics.fx) if known_focal else (
+        float(focals_of(np.array([fov_hi]))[0]), float(focals_of(np.array([fov_lo]))[0]))
+    ratio, focal = _levenberg_marquardt(fine, ratio, focal, config.ratio_range, focal_bounds)
+    full = subsampled(config.refine_size).restricted_to_smooth(ratio)
+    return _levenberg_marquardt(full, ratio, focal, config.ratio_range, focal_bounds)
 
 
-def _refine_ratio(problem: "_Problem", ratio: float, log_step: float, focal: float,
-                  config: ScaleShiftConfig) -> float:
-    """Bounded 1-D minimisation of the loss over log ρ within one grid step of ``ratio`` (no gradients)."""
-    from scipy.optimize import minimize_scalar
+def _levenberg_marquardt(problem: "_Problem", ratio: float, focal: float, ratio_bounds: tuple[float, float],
+                         focal_bounds: tuple[float, float], tol: float = 3e-4,
+                         max_evaluations: int = 12) -> tuple[float, float]:
+    """Minimise the loss over (log ρ, log f) by damped Newton steps (Levenberg-Marquardt).
 
-    focal_t = torch.tensor([focal], dtype=torch.float64)
-
-    def objective(log_ratio: float) -> float:
-        with torch.no_grad():
-            return float(problem.loss(torch.tensor([math.exp(log_ratio)]), focal_t)[0, 0])
-
-    centre = math.log(ratio)
-    lo = max(centre - log_step, math.log(config.ratio_range[0]))
-    hi = min(centre + log_step, math.log(config.ratio_range[1]))
-    result = minimize_scalar(objective, bounds=(lo, hi), method="bounded", options={"xatol": 1e-4})
-    return math.exp(result.x)
-
-
-def _refine_ratio_and_focal(problem: "_Problem", ratio: float, focal: float, log_step: float, focal_lo: float,
-                            focal_hi: float) -> tuple[float, float]:
-    """Nelder-Mead on (log ρ, log f) from a simplex of one grid step (no gradients).
-
-    Forward evaluations only: about three times cheaper than a loss with its
-    gradient, and the simplex does not stall on the odd pixel whose fitted
-    plane turns edge-on (a kink that stops gradient line searches early).
+    The Hessian is the Gauss-Newton one of the reweighted residuals plus the
+    change of the Cauchy weights (see :meth:`_Problem.gauss_newton_terms`),
+    which converges in one or two steps near the minimum even with noisy
+    normals; plain reweighted Gauss-Newton converged linearly (a factor of
+    about 5 per step). Equal focal bounds fix the focal length. Stops when
+    a step changes ρ and f by less than ``tol`` (relative); such a last
+    step is taken without evaluating the loss again.
     """
-
-    def objective(x: np.ndarray) -> float:
-        with torch.no_grad():
-            value = problem.loss(torch.tensor([math.exp(x[0])]), torch.tensor([math.exp(x[1])]))[0, 0]
-        return float(value)
-
-    x0 = np.array([math.log(ratio), math.log(focal)])
-    simplex = np.array([x0, x0 + [log_step, 0.0], x0 + [0.0, log_step]])
-    bounds = [(-np.inf, np.inf), (math.log(focal_lo), math.log(focal_hi))]
-    result = minimize(objective, x0, method="Nelder-Mead", bounds=bounds,
-                      options={"initial_simplex": simplex, "xatol": 5e-4, "fatol": 1e-5, "maxfev": 60})
-    return math.exp(result.x[0]), math.exp(result.x[1])
+    lo = np.log([ratio_bounds[0], focal_bounds[0]])
+    hi = np.log([ratio_bounds[1], focal_bounds[1]])
+    free = hi > lo
+    x = np.log([ratio, focal])
+    loss, hessian, gradient = problem.gauss_newton_terms(*np.exp(x))
+    damping = 1e-3
+    for _ in range(max_evaluations - 1):
+        system = hessian[np.ix_(free, free)]
+        system = system + damping * np.diag(np.diag(system))
+        step = np.zeros(2)
+        step[free] = -np.linalg.solve(system, gradient[free])
+        candidate = np.clip(x + step, lo, hi)
+        if np.abs(candidate - x).max() < tol:
+            return float(np.exp(candidate[0])), float(np.exp(candidate[1]))  # too small to need checking
+        new = problem.gauss_newton_terms(*np.exp(candidate))
+        if new[0] <= loss:
+            x, (loss, hessian, gradient) = candidate, new
+            damping = max(damping / 10, 1e-9)
+        else:
+            damping *= 10
+    return float(np.exp(x[0])), float(np.exp(x[1]))
 
 
 @dataclass
@@ -310,6 +318,7 @@ class _Problem:
     intrinsics: Optional[Intrinsics]
     config: ScaleShiftConfig
     _fit: Optional[ShiftedPlaneFit] = None
+    _kernel_target: Optional[np.ndarray] = None
 
     @classmethod
     def subsampled(cls, depth, normals, usable, intrinsics, config, long_side: int) -> "_Problem":
@@ -321,11 +330,11 @@ class _Problem:
         """
         height, width = depth.shape
         stride = max(1, math.ceil(max(height, width) / long_side))
-        depth_mean, valid = _block_mean(depth, usable, stride)
-        normal_mean, _ = _block_mean(normals, usable, stride)
+        means, valid = block_means(np.concatenate([depth[..., None], normals], axis=-1), usable, stride)
+        depth_mean, normal_mean = means[..., 0], means[..., 1:]
         normal_mean /= np.maximum(np.linalg.norm(normal_mean, axis=-1, keepdims=True), 1e-12)
         return cls(
-            torch.from_numpy(depth_mean),
+            torch.from_numpy(np.ascontiguousarray(depth_mean)),
             torch.from_numpy(np.ascontiguousarray(normal_mean.transpose(2, 0, 1))),
             torch.from_numpy(valid),
             stride,
@@ -344,23 +353,10 @@ class _Problem:
         the centre's. Both make the window fit meaningless, and fixing the
         set once keeps the refined objective smooth in (ρ, f).
         """
-        from scipy.ndimage import maximum_filter, minimum_filter
-
-        size = self.config.window
-        depth = self.depth.numpy() + ratio
-        masked = self.mask.numpy()
-        hi = maximum_filter(np.where(masked, depth, -np.inf), size=size, mode="nearest")
-        lo = minimum_filter(np.where(masked, depth, np.inf), size=size, mode="nearest")
-        smooth = (hi - lo) <= self.config.edge_rel_depth * depth
-        target = self.target.numpy()
-        cos_min = np.ones(depth.shape)
-        radius = size // 2
-        padded = np.pad(target, ((0, 0), (radius, radius), (radius, radius)), mode="edge")
-        h, w = depth.shape
-        for dv in range(size):
-            for du in range(size):
-                cos_min = np.minimum(cos_min, (padded[:, dv : dv + h, du : du + w] * target).sum(0))
-        smooth &= cos_min >= math.cos(math.radians(self.config.crease_deg))
+        smooth = smooth_windows(
+            self.depth.numpy(), self.mask.numpy(), np.ascontiguousarray(self.target.numpy().transpose(1, 2, 0)),
+            self.config.window // 2, ratio, self.config.edge_rel_depth, math.cos(math.radians(self.config.crease_deg)),
+        )
         return _Problem(
             self.depth, self.target, self.mask & torch.from_numpy(smooth), self.stride, self.width, self.height,
             self.intrinsics, self.config,
@@ -388,6 +384,29 @@ class _Problem:
             self._fit = ShiftedPlaneFit(self.depth, self.config.window, self.mask)
         return self._fit.planes(ratio)
 
+    def gauss_newton_terms(self, ratio: float, focal: float, step: float = 1e-4) -> tuple[float, np.ndarray, np.ndarray]:
+        """Mean loss (degrees²) at (ρ, f) and its Gauss-Newton matrix (2, 2) and gradient (2,) in (log ρ, log f).
+
+        Computed by the compiled kernel (forward differences of ``step`` in
+        log ρ and log f); the loss is the same as :meth:`loss`.
+        """
+        if self._kernel_target is None:
+            self._kernel_target = kernel_target(np.ascontiguousarray(self.target.numpy().transpose(1, 2, 0)))
+        K = self.camera(torch.tensor([focal], dtype=torch.float64))[0].numpy()
+        terms = gauss_newton_terms(
+            self.depth.numpy(), self.mask.numpy(), self._kernel_target, self.config.window // 2,
+            np.array([ratio, ratio * math.exp(step)]), np.array([K[0, 0], K[0, 0] * math.exp(step)]),
+            K[1, 1] / K[0, 0], K[0, 2], K[1, 2], self.config.metric == "spherical",
+            math.radians(self.config.robust_scale_deg) ** 2,
+        )
+        scale = math.degrees(1.0) ** 2 / max(terms[1], 1.0)
+        gauss_newton = np.array([[terms[2], terms[3]], [terms[3], terms[4]]])
+        weight_change = np.array([[terms[7], terms[8]], [terms[8], terms[9]]])
+        hessian = gauss_newton - 2 * weight_change
+        if np.linalg.eigvalsh(hessian)[0] <= 1e-3 * np.linalg.eigvalsh(gauss_newton)[-1]:
+            hessian = gauss_newton  # far from the minimum: the reweighting term can make it indefinite
+        return terms[0] * scale, hessian * scale, terms[5:7] * scale
+
     def loss(self, ratio: torch.Tensor, focal: torch.Tensor) -> torch.Tensor:
         """(R, F) mean robust loss for every pair of ratios (R,) and focal lengths (F,)."""
         planes, valid = self.planes(ratio)
@@ -397,22 +416,6 @@ class _Problem:
             fitted = planes_to_normals_torch(planes, K[f])
             rows.append(_mean_robust_loss(fitted, self.target, valid, self.config))
         return torch.stack(rows, dim=1)
-
-
-def _block_mean(values: np.ndarray, valid: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """Means of (H, W[, C]) ``values`` over stride × stride blocks, and which blocks are fully valid.
-
-    Trailing rows/columns that do not fill a block are dropped; invalid
-    pixels (whose values may be placeholders) do not enter the means.
-    """
-    h, w = valid.shape[0] // stride, valid.shape[1] // stride
-    weights = valid[:h * stride, :w * stride].reshape(h, stride, w, stride).astype(np.float64)
-    block = values[:h * stride, :w * stride].reshape(h, stride, w, stride, *values.shape[2:])
-    weights_b = weights.reshape(weights.shape + (1,) * (block.ndim - 4))
-    count = weights.sum(axis=(1, 3))
-    total = (block * weights_b).sum(axis=(1, 3))
-    mean = total / np.maximum(count, 1).reshape(count.shape + (1,) * (total.ndim - 2))
-    return np.ascontiguousarray(mean), count == stride * stride
 
 
 def _mean_robust_loss(
@@ -433,19 +436,24 @@ def _spherical_error2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Squared spherical-coordinate difference (rad²) of (R, 3, h, w) and (3, h, w) normals.
 
     θ is the polar angle from the camera-facing axis (0, 0, -1), φ the azimuth
-    atan2(y, x); Δφ is wrapped to (-π, π] and weighted by sin of the mean θ.
+    atan2(y, x); Δφ is wrapped to (-π, π] and weighted by √(sin θa · sin θb),
+    the weight of the haversine formula. For small differences that is the
+    squared angle; unlike the weight sin θ̄ it vanishes when either normal
+    points at the camera, where the azimuth is undefined (a fronto-parallel
+    fit would otherwise contribute an arbitrary Δφ).
     """
-    theta_a, phi_a = _spherical(a)
-    theta_b, phi_b = _spherical(b[None])
+    theta_a, phi_a, sin_a = _spherical(a)
+    theta_b, phi_b, sin_b = _spherical(b[None])
     d_phi = torch.remainder(phi_a - phi_b + math.pi, 2 * math.pi) - math.pi
     d_theta = theta_a - theta_b
-    return d_theta**2 + (torch.sin(0.5 * (theta_a + theta_b)) * d_phi) ** 2
+    return d_theta**2 + sin_a * sin_b * d_phi**2
 
 
-def _spherical(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _spherical(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Polar angle θ, azimuth φ and sin θ of (..., 3, h, w) unit normals."""
     x, y, z = n.unbind(-3)
     radial = torch.sqrt(x * x + y * y + 1e-24)
-    return torch.atan2(radial, -z), torch.atan2(y, x)
+    return torch.atan2(radial, -z), torch.atan2(y, x), radial
 
 
 def _angle_error2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -1,8 +1,11 @@
 import numpy as np
 import pytest
+import torch
 
+from recon._scale_shift_kernels import block_means, fit_errors, smooth_windows
 from recon.camera import Intrinsics
-from recon.scale_shift import DOMAIN_MEDIAN_DEPTH_M, fit_depth_geometry
+from recon.normals import angular_error_deg, normals_from_depth
+from recon.scale_shift import DOMAIN_MEDIAN_DEPTH_M, ScaleShiftConfig, _Problem, _spherical_error2, fit_depth_geometry
 from recon.synthetic import SCENES, render, tilt_normals
 
 def geowizard_like(scene, fov=60.0, size=(288, 216), seed=0):
@@ -39,14 +42,132 @@ def test_known_focal_noisy_normals_ratio_within_3_percent(scene):
     assert 4.0 < fit.error_deg < 7.0  # the fitted normals sit about 5 degrees from the noisy ones
 
 
-# The close object is not listed: its t/s comes out 2.1 % off at this size (see the issue notes).
-@pytest.mark.parametrize("scene", ["room", "floor"])
-def test_unknown_focal_exact_normals(scene):
+@pytest.mark.parametrize("metric", ["spherical", "angle"])
+@pytest.mark.parametrize("scene", SCENES)
+def test_unknown_focal_exact_normals(scene, metric):
     depth_affine, normals, hit, K, _, true_ratio = geowizard_like(scene, fov=60.0)
-    fit = fit_depth_geometry(depth_affine, normals, None, mask=hit)
+    fit = fit_depth_geometry(depth_affine, normals, None, mask=hit, config=ScaleShiftConfig(metric=metric))
     assert fit.focal_estimated
     assert abs(fit.intrinsics.fov_x_deg - 60.0) < 1.5
     assert abs(fit.shift_over_scale / true_ratio - 1) < 0.02
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_unknown_focal_noisy_normals(scene):
+    depth_affine, normals, hit, K, _, true_ratio = geowizard_like(scene, fov=75.0, seed=3)
+    noisy = tilt_normals(normals, 5.0, seed=7)
+    fit = fit_depth_geometry(depth_affine, noisy, None, mask=hit)
+    assert abs(fit.intrinsics.fov_x_deg - 75.0) < 4.0
+    assert abs(fit.shift_over_scale / true_ratio - 1) < 0.05
+
+
+def test_wide_angle_object_unknown_focal():
+    # A close object seen at 100°: the subsampled search alone was 6-10 % off here,
+    # the full-resolution refinement removes that bias.
+    depth_affine, normals, hit, K, _, true_ratio = geowizard_like("object", fov=100.0, size=(384, 288))
+    fit = fit_depth_geometry(depth_affine, normals, None, mask=hit)
+    assert abs(fit.intrinsics.fov_x_deg - 100.0) < 1.0
+    assert abs(fit.shift_over_scale / true_ratio - 1) < 0.01
+
+
+def _problem(metric="spherical", noise=5.0, size=(192, 144), stride_side=192):
+    depth_affine, normals, hit, K, _, true_ratio = geowizard_like("object", fov=70.0, size=size)
+    noisy = np.where(hit[..., None], tilt_normals(normals, noise, seed=2), [0.0, 0.0, -1.0])
+    config = ScaleShiftConfig(metric=metric)
+    lo, hi = depth_affine[hit].min(), depth_affine[hit].max()
+    unit = (depth_affine - lo) / (hi - lo)
+    problem = _Problem.subsampled(unit, noisy, hit, None, config, stride_side).restricted_to_smooth(true_ratio)
+    return problem, true_ratio, K
+
+
+@pytest.mark.parametrize("metric", ["spherical", "angle"])
+@pytest.mark.parametrize("stride_side", [192, 64])
+def test_kernel_loss_and_gradient_match_torch(metric, stride_side):
+    problem, true_ratio, K = _problem(metric, stride_side=stride_side)
+    ratio, focal = 1.1 * true_ratio, 0.95 * K.fx
+
+    def torch_loss(r, f):
+        with torch.no_grad():
+            return float(problem.loss(torch.tensor([r]), torch.tensor([f]))[0, 0])
+
+    loss, hessian, gradient = problem.gauss_newton_terms(ratio, focal)
+    assert loss == pytest.approx(torch_loss(ratio, focal), rel=1e-6)  # sums in another order
+    # Half the gradient of the mean loss in (log ρ, log f), by central differences of the torch loss.
+    h = 1e-6
+    numeric = [(torch_loss(ratio * np.exp(h), focal) - torch_loss(ratio * np.exp(-h), focal)) / (4 * h),
+               (torch_loss(ratio, focal * np.exp(h)) - torch_loss(ratio, focal * np.exp(-h))) / (4 * h)]
+    np.testing.assert_allclose(gradient, numeric, rtol=2e-3)
+    assert np.all(np.linalg.eigvalsh(hessian) > 0)
+
+
+def test_newton_step_reaches_the_minimum():
+    # On exact normals a Gauss-Newton step from 5 % off lands near the truth.
+    problem, true_ratio, K = _problem(noise=0.0, size=(384, 288), stride_side=384)
+    ratio, focal = 1.05 * true_ratio, 1.03 * K.fx
+    _, hessian, gradient = problem.gauss_newton_terms(ratio, focal)
+    step = -np.linalg.solve(hessian, gradient)
+    assert abs(ratio * np.exp(step[0]) / true_ratio - 1) < 0.01
+    assert abs(focal * np.exp(step[1]) / K.fx - 1) < 0.01
+
+
+def test_spherical_error_has_no_pole_artefact():
+    # A fitted normal that points at the camera has no azimuth; its rounding must not matter.
+    target = torch.tensor([np.sin(np.radians(5.0)), 0.0, -np.cos(np.radians(5.0))], dtype=torch.float64)
+    angles = np.linspace(0, 2 * np.pi, 9)
+    fitted = torch.tensor([[1e-15 * np.cos(a), 1e-15 * np.sin(a), -1.0] for a in angles], dtype=torch.float64)
+    errors = _spherical_error2(fitted[:, :, None, None], target[:, None, None])
+    np.testing.assert_allclose(np.degrees(np.sqrt(errors.numpy().ravel())), 5.0, rtol=1e-9)
+
+
+def test_spherical_error_matches_the_angle_for_small_differences():
+    rng = np.random.default_rng(0)
+    b = rng.normal(size=(3, 50))
+    b[2] = -np.abs(b[2])
+    b /= np.linalg.norm(b, axis=0)
+    a = b + 0.01 * rng.normal(size=b.shape)
+    a /= np.linalg.norm(a, axis=0)
+    spherical = _spherical_error2(torch.from_numpy(a[None, :, :, None]), torch.from_numpy(b[:, :, None]))
+    angle = np.arccos(np.clip((a * b).sum(0), -1, 1))
+    np.testing.assert_allclose(np.sqrt(spherical.numpy().ravel()), angle, rtol=0.02)
+
+
+def test_smooth_windows_against_a_direct_check():
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.0, 1.0, (9, 11)).cumsum(axis=1) / 11
+    depth[:, 7:] += 0.5  # a depth edge between columns 6 and 7
+    normals = np.broadcast_to([0.0, 0.0, -1.0], (9, 11, 3)).copy()
+    normals[2, 3] = [np.sin(0.5), 0.0, -np.cos(0.5)]  # a crease at (2, 3)
+    mask = np.ones((9, 11), bool)
+    mask[6, 1] = False
+    smooth = smooth_windows(depth, mask, normals, 1, 0.3, 0.2, np.cos(np.radians(20.0)))
+    expected = np.zeros_like(mask)
+    for i in range(9):
+        for j in range(11):
+            rows, cols = slice(max(i - 1, 0), i + 2), slice(max(j - 1, 0), j + 2)
+            window = depth[rows, cols] + 0.3
+            cos = normals[rows, cols] @ normals[i, j]
+            expected[i, j] = (mask[rows, cols].all() and np.ptp(window) <= 0.2 * (depth[i, j] + 0.3)
+                              and cos.min() >= np.cos(np.radians(20.0)))
+    np.testing.assert_array_equal(smooth, expected)
+    assert not smooth[:, 6:8].any() and not smooth[1:4, 2:5].any() and not smooth[5:8, 0:3].any()
+
+
+def test_block_means_and_fit_errors_against_numpy():
+    rng = np.random.default_rng(2)
+    values = rng.normal(size=(13, 17, 4))
+    valid = rng.uniform(size=(13, 17)) > 0.2
+    means, full = block_means(values, valid, 3)
+    for i in range(4):
+        for j in range(5):
+            block = valid[3 * i:3 * i + 3, 3 * j:3 * j + 3]
+            expected = values[3 * i:3 * i + 3, 3 * j:3 * j + 3][block].mean(0) if block.any() else 0.0
+            np.testing.assert_allclose(means[i, j], expected, atol=1e-12)
+            assert full[i, j] == block.all()
+    depth_affine, normals, hit, K, _, true_ratio = geowizard_like("floor", size=(96, 72))
+    errors = fit_errors(depth_affine, hit, normals, 1, true_ratio, K.fx, K.fy, K.cx, K.cy)
+    fitted, ok = normals_from_depth(depth_affine + true_ratio, K, 3, mask=hit)
+    np.testing.assert_array_equal(np.isfinite(errors), ok)
+    np.testing.assert_allclose(errors[ok], angular_error_deg(fitted, normals)[ok], atol=1e-4)
 
 
 def test_gauges():
