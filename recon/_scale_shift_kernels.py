@@ -1,18 +1,19 @@
 """Compiled kernels for :mod:`recon.scale_shift` (numba).
 
-Why hand-written loops: the final refinement evaluates the consistency
-loss at full resolution (hundreds of thousands of pixels), where the torch
-version spends its time in some forty whole-image temporaries per
-evaluation. Here one pass per pixel builds the window fit from the depth
-directly, solves it for two shifts, forms the normals for two focal
-lengths and accumulates the loss with its Gauss-Newton terms, all in
-registers. No library fuses this chain. The masks, block means and error
-map that go with it are single passes too.
+Why hand-written loops: the refinement evaluates the consistency loss at
+full resolution (hundreds of thousands of pixels), where a torch version
+spent its time in some forty whole-image temporaries per evaluation. Here
+one pass per pixel builds the window fit from the depth directly, solves
+it for two shifts, forms the normals for two focal lengths and accumulates
+the loss with its Gauss-Newton terms, all in registers; the grid search
+solves each pixel's fit once per shift for all focal lengths. No library
+fuses this chain. The masks, block means and error map that go with it
+are single passes too.
 
-The fit, the normals and the loss are the same as the torch path
-(:class:`recon.normals.ShiftedPlaneFit`, :func:`recon.normals.planes_to_normals_torch`
-and ``recon.scale_shift._mean_robust_loss``); the tests check the two
-against each other.
+The fit and the normals are those of :class:`recon.normals.ShiftedPlaneFit`
+and :func:`recon.normals.planes_to_normals_torch`; the tests check the
+losses against a torch implementation built on those
+(``tests/recon/scale_shift_oracle.py``).
 
 Parallel loops run over interleaved blocks of rows (block b takes rows b,
 b + B, b + 2B, ...): prange hands each thread one contiguous run of its
@@ -153,6 +154,16 @@ def _angle_residual(ax, ay, az, bx, by, bz, e1x, e1y, e1z, e2x, e2y, e2z):
 
 
 @njit(cache=True)
+def _squared_error(nx, ny, nz, t, spherical):
+    """Squared difference (rad²) of a fitted normal and the target with constants t (see :func:`kernel_target`)."""
+    if spherical:
+        d_theta, weight, d_phi = _spherical_residual(nx, ny, nz, t[0], t[11], t[1])
+        return d_theta * d_theta + weight * weight * d_phi * d_phi
+    angle, _ = _angle(nx, ny, nz, t[2], t[3], t[4])
+    return angle * angle
+
+
+@njit(cache=True)
 def _accumulate_pixel(moments, t, i, j, shifts, focals, fy_over_fx, cx, cy, spherical, c2, out):
     """Add pixel (i, j)'s terms to out (10,) (see :func:`gauss_newton_terms`)."""
     al0, be0, ga0, ok0 = _solve_shifted(moments, shifts[0])
@@ -248,6 +259,40 @@ def gauss_newton_terms(depth, mask, target, radius, shifts, focals, fy_over_fx, 
                     _accumulate_pixel(moments, target[i, j], i, j, shifts, focals, fy_over_fx, cx, cy,
                                       spherical, c2, rows[i])
     return rows.sum(axis=0)
+
+
+@njit(cache=True, parallel=True)
+def grid_losses(depth, mask, target, radius, shifts, focals, fy_over_fx, cx, cy, spherical, c2):
+    """Mean robust loss (rad²) for every pair of shifts (R,) and focal lengths (F,): (R, F).
+
+    Arguments as in :func:`gauss_newton_terms`; the window fit is solved
+    once per pixel and shift and serves every focal length. NaN where no
+    pixel has a fit.
+    """
+    height, width = depth.shape
+    blocks = min(height, _ROW_BLOCKS)
+    sums = np.zeros((blocks, shifts.size, focals.size))
+    counts = np.zeros((blocks, shifts.size))
+    for block in prange(blocks):
+        columns = np.empty((width, 9))
+        moments = np.empty(18)
+        for i in range(block, height, blocks):
+            _column_sums(depth, mask, i, radius, columns)
+            for j in range(width):
+                if not mask[i, j]:
+                    continue
+                _window_moments(columns, j, radius, moments)
+                for r in range(shifts.size):
+                    alpha, beta, gamma, ok = _solve_shifted(moments, shifts[r])
+                    if not ok:
+                        continue
+                    counts[block, r] += 1.0
+                    for f in range(focals.size):
+                        n = _normal(alpha, beta, gamma, focals[f], focals[f] * fy_over_fx, cx, cy, i, j)
+                        e2 = _squared_error(n[0], n[1], n[2], target[i, j], spherical)
+                        sums[block, r, f] += c2 * math.log1p(e2 / c2)
+    count = counts.sum(axis=0)
+    return sums.sum(axis=0) / count.reshape(-1, 1)
 
 
 @njit(cache=True, parallel=True)

@@ -43,12 +43,12 @@ from dataclasses import dataclass, replace
 from typing import Literal, Optional, Union
 
 import numpy as np
-import torch
 
 from recon.camera import Intrinsics
-from recon._scale_shift_kernels import block_means, fit_errors, gauss_newton_terms, kernel_target, smooth_windows
+from recon._scale_shift_kernels import (
+    block_means, fit_errors, gauss_newton_terms, grid_losses, kernel_target, smooth_windows,
+)
 from recon.checks import ShapeError, as_bool_mask, check_same_hw, check_shape
-from recon.normals import ShiftedPlaneFit, planes_to_normals_torch
 
 #: Default median depth (metres) of the masked scene per domain, used as the
 #: scale gauge when no metric hint is given: a room seen from inside, a
@@ -243,8 +243,7 @@ def _search(
         return np.array([intrinsics.fx]) if known_focal else 0.5 * width / np.tan(np.radians(fov) / 2.0)
 
     def grid(problem: "_Problem", grid_ratios: np.ndarray, grid_fovs: np.ndarray) -> tuple[float, float]:
-        with torch.no_grad():
-            losses = problem.loss(torch.tensor(grid_ratios), torch.tensor(focals_of(grid_fovs))).numpy()
+        losses = problem.losses(grid_ratios, focals_of(grid_fovs))
         i, j = np.unravel_index(np.nanargmin(losses), losses.shape)
         return float(grid_ratios[i]), float(grid_fovs[j])
 
@@ -307,17 +306,16 @@ def _levenberg_marquardt(problem: "_Problem", ratio: float, focal: float, ratio_
 
 @dataclass
 class _Problem:
-    """The objective on one subsampled map: depth (h, w), target normals, mask, camera geometry."""
+    """The objective on one (possibly subsampled) map: depth, target normals, mask and camera."""
 
-    depth: torch.Tensor  # (h, w) float64, normalised affine depth
-    target: torch.Tensor  # (3, h, w) unit normals
-    mask: torch.Tensor  # (h, w) bool
+    depth: np.ndarray  # (h, w) float64, normalised affine depth
+    target: np.ndarray  # (h, w, 3) unit normals
+    mask: np.ndarray  # (h, w) bool
     stride: int
-    width: int
+    width: int  # of the full-resolution map
     height: int
     intrinsics: Optional[Intrinsics]
     config: ScaleShiftConfig
-    _fit: Optional[ShiftedPlaneFit] = None
     _kernel_target: Optional[np.ndarray] = None
 
     @classmethod
@@ -330,22 +328,14 @@ class _Problem:
         """
         height, width = depth.shape
         stride = max(1, math.ceil(max(height, width) / long_side))
+        if stride == 1:
+            return cls(depth, normals, usable, 1, width, height, intrinsics, config)
         means, valid = block_means(np.concatenate([depth[..., None], normals], axis=-1), usable, stride)
-        depth_mean, normal_mean = means[..., 0], means[..., 1:]
-        normal_mean /= np.maximum(np.linalg.norm(normal_mean, axis=-1, keepdims=True), 1e-12)
-        return cls(
-            torch.from_numpy(np.ascontiguousarray(depth_mean)),
-            torch.from_numpy(np.ascontiguousarray(normal_mean.transpose(2, 0, 1))),
-            torch.from_numpy(valid),
-            stride,
-            width,
-            height,
-            intrinsics,
-            config,
-        )
+        normal_mean = means[..., 1:] / np.maximum(np.linalg.norm(means[..., 1:], axis=-1, keepdims=True), 1e-12)
+        return cls(np.ascontiguousarray(means[..., 0]), normal_mean, valid, stride, width, height, intrinsics, config)
 
     def restricted_to_smooth(self, ratio: float) -> "_Problem":
-        """The same problem without pixels whose window straddles a depth edge or a crease.
+        """The same problem without pixels whose window leaves the mask or straddles a depth edge or a crease.
 
         Depth edges: relative depth range over the window above
         ``config.edge_rel_depth`` at the coarse ratio estimate. Creases: a
@@ -353,115 +343,56 @@ class _Problem:
         the centre's. Both make the window fit meaningless, and fixing the
         set once keeps the refined objective smooth in (ρ, f).
         """
-        smooth = smooth_windows(
-            self.depth.numpy(), self.mask.numpy(), np.ascontiguousarray(self.target.numpy().transpose(1, 2, 0)),
-            self.config.window // 2, ratio, self.config.edge_rel_depth, math.cos(math.radians(self.config.crease_deg)),
-        )
-        return _Problem(
-            self.depth, self.target, self.mask & torch.from_numpy(smooth), self.stride, self.width, self.height,
-            self.intrinsics, self.config,
-        )
+        smooth = smooth_windows(self.depth, self.mask, self.target, self.config.window // 2, ratio,
+                                self.config.edge_rel_depth, math.cos(math.radians(self.config.crease_deg)))
+        return replace(self, mask=self.mask & smooth, _kernel_target=self._kernel_target)
 
-    def camera(self, focal: torch.Tensor) -> torch.Tensor:
-        """(F, 3, 3) subsampled K for full-resolution focal lengths ``focal`` (F,)."""
+    def camera(self, focal: float) -> tuple[float, float, float, float]:
+        """(fx, fy, cx, cy) in this map's pixels for a full-resolution focal length ``focal``."""
         if self.intrinsics is not None:
             cx, cy = self.intrinsics.cx, self.intrinsics.cy
             fy_over_fx = self.intrinsics.fy / self.intrinsics.fx
         else:
             cx, cy, fy_over_fx = (self.width - 1) / 2.0, (self.height - 1) / 2.0, 1.0
-        K = torch.zeros(focal.shape[0], 3, 3, dtype=torch.float64)
         # Block (i, j) is centred on original pixel stride·(i, j) + (stride - 1) / 2.
         offset = (self.stride - 1) / 2.0
-        K[:, 0, 0] = focal / self.stride
-        K[:, 1, 1] = focal * fy_over_fx / self.stride
-        K[:, 0, 2] = (cx - offset) / self.stride
-        K[:, 1, 2] = (cy - offset) / self.stride
-        K[:, 2, 2] = 1.0
-        return K
+        return (focal / self.stride, focal * fy_over_fx / self.stride, (cx - offset) / self.stride,
+                (cy - offset) / self.stride)
 
-    def planes(self, ratio: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if self._fit is None:  # one set of window sums serves every ratio
-            self._fit = ShiftedPlaneFit(self.depth, self.config.window, self.mask)
-        return self._fit.planes(ratio)
-
-    def gauss_newton_terms(self, ratio: float, focal: float, step: float = 1e-4) -> tuple[float, np.ndarray, np.ndarray]:
-        """Mean loss (degrees²) at (ρ, f) and its Gauss-Newton matrix (2, 2) and gradient (2,) in (log ρ, log f).
-
-        Computed by the compiled kernel (forward differences of ``step`` in
-        log ρ and log f); the loss is the same as :meth:`loss`.
-        """
+    def _kernel_arguments(self) -> tuple:
         if self._kernel_target is None:
-            self._kernel_target = kernel_target(np.ascontiguousarray(self.target.numpy().transpose(1, 2, 0)))
-        K = self.camera(torch.tensor([focal], dtype=torch.float64))[0].numpy()
-        terms = gauss_newton_terms(
-            self.depth.numpy(), self.mask.numpy(), self._kernel_target, self.config.window // 2,
-            np.array([ratio, ratio * math.exp(step)]), np.array([K[0, 0], K[0, 0] * math.exp(step)]),
-            K[1, 1] / K[0, 0], K[0, 2], K[1, 2], self.config.metric == "spherical",
-            math.radians(self.config.robust_scale_deg) ** 2,
-        )
+            self._kernel_target = kernel_target(self.target)
+        return self.depth, self.mask, self._kernel_target, self.config.window // 2
+
+    def _metric_arguments(self) -> tuple[bool, float]:
+        return self.config.metric == "spherical", math.radians(self.config.robust_scale_deg) ** 2
+
+    def losses(self, ratios: np.ndarray, focals: np.ndarray) -> np.ndarray:
+        """(R, F) mean robust loss (degrees²) for every pair of ratios (R,) and full-resolution focals (F,)."""
+        fx, fy, cx, cy = self.camera(1.0)
+        rad2 = grid_losses(*self._kernel_arguments(), np.asarray(ratios, dtype=np.float64),
+                           np.asarray(focals, dtype=np.float64) * fx, fy / fx, cx, cy, *self._metric_arguments())
+        return rad2 * math.degrees(1.0) ** 2
+
+    def gauss_newton_terms(self, ratio: float, focal: float,
+                           step: float = 1e-4) -> tuple[float, np.ndarray, np.ndarray]:
+        """Mean loss (degrees²) at (ρ, f), and half its Hessian (2, 2) and gradient (2,) in (log ρ, log f).
+
+        The residuals' derivatives are forward differences of ``step``; the
+        loss is the same as :meth:`losses`. The Hessian is Gauss-Newton's
+        plus the change of the Cauchy weights, or Gauss-Newton's alone where
+        that sum is not positive definite (far from the minimum).
+        """
+        fx, fy, cx, cy = self.camera(focal)
+        terms = gauss_newton_terms(*self._kernel_arguments(), np.array([ratio, ratio * math.exp(step)]),
+                                   np.array([fx, fx * math.exp(step)]), fy / fx, cx, cy, *self._metric_arguments())
         scale = math.degrees(1.0) ** 2 / max(terms[1], 1.0)
         gauss_newton = np.array([[terms[2], terms[3]], [terms[3], terms[4]]])
         weight_change = np.array([[terms[7], terms[8]], [terms[8], terms[9]]])
         hessian = gauss_newton - 2 * weight_change
         if np.linalg.eigvalsh(hessian)[0] <= 1e-3 * np.linalg.eigvalsh(gauss_newton)[-1]:
-            hessian = gauss_newton  # far from the minimum: the reweighting term can make it indefinite
+            hessian = gauss_newton
         return terms[0] * scale, hessian * scale, terms[5:7] * scale
-
-    def loss(self, ratio: torch.Tensor, focal: torch.Tensor) -> torch.Tensor:
-        """(R, F) mean robust loss for every pair of ratios (R,) and focal lengths (F,)."""
-        planes, valid = self.planes(ratio)
-        K = self.camera(focal)
-        rows = []
-        for f in range(K.shape[0]):
-            fitted = planes_to_normals_torch(planes, K[f])
-            rows.append(_mean_robust_loss(fitted, self.target, valid, self.config))
-        return torch.stack(rows, dim=1)
-
-
-def _mean_robust_loss(
-    fitted: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, config: ScaleShiftConfig
-) -> torch.Tensor:
-    """(R,) mean Cauchy loss of the normal difference over valid pixels, in degrees²."""
-    # Invalid pixels compare the target with itself: a where() after the error would
-    # still back-propagate NaN from atan2(0, 0) at zero-length fitted normals.
-    fitted = torch.where(valid[:, None], fitted, target[None])
-    err2 = _spherical_error2(fitted, target) if config.metric == "spherical" else _angle_error2(fitted, target)
-    c2 = math.radians(config.robust_scale_deg) ** 2
-    per_pixel = c2 * torch.log1p(err2 / c2) * math.degrees(1.0) ** 2
-    count = valid.sum(dim=(1, 2)).clamp(min=1)
-    return torch.where(valid, per_pixel, torch.zeros_like(per_pixel)).sum(dim=(1, 2)) / count
-
-
-def _spherical_error2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Squared spherical-coordinate difference (rad²) of (R, 3, h, w) and (3, h, w) normals.
-
-    θ is the polar angle from the camera-facing axis (0, 0, -1), φ the azimuth
-    atan2(y, x); Δφ is wrapped to (-π, π] and weighted by √(sin θa · sin θb),
-    the weight of the haversine formula. For small differences that is the
-    squared angle; unlike the weight sin θ̄ it vanishes when either normal
-    points at the camera, where the azimuth is undefined (a fronto-parallel
-    fit would otherwise contribute an arbitrary Δφ).
-    """
-    theta_a, phi_a, sin_a = _spherical(a)
-    theta_b, phi_b, sin_b = _spherical(b[None])
-    d_phi = torch.remainder(phi_a - phi_b + math.pi, 2 * math.pi) - math.pi
-    d_theta = theta_a - theta_b
-    return d_theta**2 + sin_a * sin_b * d_phi**2
-
-
-def _spherical(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Polar angle θ, azimuth φ and sin θ of (..., 3, h, w) unit normals."""
-    x, y, z = n.unbind(-3)
-    radial = torch.sqrt(x * x + y * y + 1e-24)
-    return torch.atan2(radial, -z), torch.atan2(y, x), radial
-
-
-def _angle_error2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Squared angle (rad²) between (R, 3, h, w) and (3, h, w) normals, via the stable atan2 form."""
-    b = b[None]
-    cross = torch.linalg.cross(a, b.expand_as(a), dim=-3)
-    sin = torch.sqrt((cross * cross).sum(-3) + 1e-24)
-    return torch.atan2(sin, (a * b).sum(-3)) ** 2
 
 
 # --------------------------------------------------------------------------- gauge

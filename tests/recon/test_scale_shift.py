@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
-import torch
 
-from recon._scale_shift_kernels import block_means, fit_errors, smooth_windows
+from recon._scale_shift_kernels import _squared_error, block_means, fit_errors, kernel_target, smooth_windows
 from recon.camera import Intrinsics
 from recon.normals import angular_error_deg, normals_from_depth
-from recon.scale_shift import DOMAIN_MEDIAN_DEPTH_M, ScaleShiftConfig, _Problem, _spherical_error2, fit_depth_geometry
+from recon.scale_shift import DOMAIN_MEDIAN_DEPTH_M, ScaleShiftConfig, _Problem, fit_depth_geometry
+from tests.recon.scale_shift_oracle import mean_loss_deg2
 from recon.synthetic import SCENES, render, tilt_normals
 
 def geowizard_like(scene, fov=60.0, size=(288, 216), seed=0):
@@ -82,20 +82,20 @@ def _problem(metric="spherical", noise=5.0, size=(192, 144), stride_side=192):
 
 @pytest.mark.parametrize("metric", ["spherical", "angle"])
 @pytest.mark.parametrize("stride_side", [192, 64])
-def test_kernel_loss_and_gradient_match_torch(metric, stride_side):
+def test_kernel_losses_and_gradient_match_the_torch_oracle(metric, stride_side):
     problem, true_ratio, K = _problem(metric, stride_side=stride_side)
     ratio, focal = 1.1 * true_ratio, 0.95 * K.fx
-
-    def torch_loss(r, f):
-        with torch.no_grad():
-            return float(problem.loss(torch.tensor([r]), torch.tensor([f]))[0, 0])
-
+    oracle = lambda r, f: mean_loss_deg2(problem, r, f)  # noqa: E731
     loss, hessian, gradient = problem.gauss_newton_terms(ratio, focal)
-    assert loss == pytest.approx(torch_loss(ratio, focal), rel=1e-6)  # sums in another order
-    # Half the gradient of the mean loss in (log ρ, log f), by central differences of the torch loss.
+    assert loss == pytest.approx(oracle(ratio, focal), rel=1e-6)  # sums in another order
+    ratios, focals = np.array([0.5, 1.0, 2.0]) * true_ratio, np.array([0.8, 1.0]) * K.fx
+    grid = problem.losses(ratios, focals)
+    expected = [[oracle(r, f) for f in focals] for r in ratios]
+    np.testing.assert_allclose(grid, expected, rtol=1e-6)
+    # Half the gradient of the mean loss in (log ρ, log f), by central differences of the oracle.
     h = 1e-6
-    numeric = [(torch_loss(ratio * np.exp(h), focal) - torch_loss(ratio * np.exp(-h), focal)) / (4 * h),
-               (torch_loss(ratio, focal * np.exp(h)) - torch_loss(ratio, focal * np.exp(-h))) / (4 * h)]
+    numeric = [(oracle(ratio * np.exp(h), focal) - oracle(ratio * np.exp(-h), focal)) / (4 * h),
+               (oracle(ratio, focal * np.exp(h)) - oracle(ratio, focal * np.exp(-h))) / (4 * h)]
     np.testing.assert_allclose(gradient, numeric, rtol=2e-3)
     assert np.all(np.linalg.eigvalsh(hessian) > 0)
 
@@ -110,25 +110,28 @@ def test_newton_step_reaches_the_minimum():
     assert abs(focal * np.exp(step[1]) / K.fx - 1) < 0.01
 
 
+def _errors_deg(fitted, target, spherical=True):
+    constants = kernel_target(np.ascontiguousarray(target[None]))[0]
+    return np.degrees(np.sqrt([_squared_error(*a, t, spherical) for a, t in zip(fitted, constants)]))
+
+
 def test_spherical_error_has_no_pole_artefact():
     # A fitted normal that points at the camera has no azimuth; its rounding must not matter.
-    target = torch.tensor([np.sin(np.radians(5.0)), 0.0, -np.cos(np.radians(5.0))], dtype=torch.float64)
-    angles = np.linspace(0, 2 * np.pi, 9)
-    fitted = torch.tensor([[1e-15 * np.cos(a), 1e-15 * np.sin(a), -1.0] for a in angles], dtype=torch.float64)
-    errors = _spherical_error2(fitted[:, :, None, None], target[:, None, None])
-    np.testing.assert_allclose(np.degrees(np.sqrt(errors.numpy().ravel())), 5.0, rtol=1e-9)
+    target = np.array([[np.sin(np.radians(5.0)), 0.0, -np.cos(np.radians(5.0))]] * 9)
+    fitted = [(1e-15 * np.cos(a), 1e-15 * np.sin(a), -1.0) for a in np.linspace(0, 2 * np.pi, 9)]
+    np.testing.assert_allclose(_errors_deg(fitted, target), 5.0, rtol=1e-9)
 
 
 def test_spherical_error_matches_the_angle_for_small_differences():
     rng = np.random.default_rng(0)
-    b = rng.normal(size=(3, 50))
-    b[2] = -np.abs(b[2])
-    b /= np.linalg.norm(b, axis=0)
+    b = rng.normal(size=(50, 3))
+    b[:, 2] = -np.abs(b[:, 2])
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
     a = b + 0.01 * rng.normal(size=b.shape)
-    a /= np.linalg.norm(a, axis=0)
-    spherical = _spherical_error2(torch.from_numpy(a[None, :, :, None]), torch.from_numpy(b[:, :, None]))
-    angle = np.arccos(np.clip((a * b).sum(0), -1, 1))
-    np.testing.assert_allclose(np.sqrt(spherical.numpy().ravel()), angle, rtol=0.02)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    angle = np.degrees(np.arccos(np.clip((a * b).sum(1), -1, 1)))
+    np.testing.assert_allclose(_errors_deg(a, b, spherical=True), angle, rtol=0.02)
+    np.testing.assert_allclose(_errors_deg(a, b, spherical=False), angle, rtol=1e-6)
 
 
 def test_smooth_windows_against_a_direct_check():
