@@ -122,7 +122,7 @@ def _normal(alpha, beta, gamma, fx, fy, cx, cy, i, j):
 
 @njit(cache=True)
 def _wrap(angle):
-    """Angle wrapped to [-π, π), as torch.remainder(angle + π, 2π) - π."""
+    """Angle wrapped to [-π, π)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -315,7 +315,7 @@ def kernel_target(normals):
                 e1x, e1y, e1z = -bz, 0.0, bx
             else:
                 e1x, e1y, e1z = by, -bx, 0.0
-            norm = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+            norm = max(math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z), 1e-12)  # 0 only for unused pixels
             e1x, e1y, e1z = e1x / norm, e1y / norm, e1z / norm
             values = (math.atan2(math.sqrt(radial * radial + 1e-24), -bz), math.atan2(by, bx), bx, by, bz,
                       e1x, e1y, e1z, by * e1z - bz * e1y, bz * e1x - bx * e1z, bx * e1y - by * e1x, radial)

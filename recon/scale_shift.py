@@ -70,7 +70,8 @@ class ScaleShiftConfig:
     """Near-plane ratio t/s of the [0, 1]-normalised depth searched (far/near depth 51 to 1.02)."""
     window: int = 3
     """Window of the least-squares depth→normal fit. 3 has the least curvature bias
-    (t/s errors 0.00–0.07 % against 0.2–0.5 % for 5 on the test scenes); larger
+    (on the benchmark scenes with exact normals, t/s errors of 0.00–0.02 % with a
+    known focal and up to 0.12 % without, against 0.04 % and 0.33 % for 5); larger
     windows average noise in the depth map."""
     coarse_size: int = 64
     """Long side (pixels) of the map used for the global grid search."""
