@@ -161,19 +161,24 @@ def intrinsics_from_args(args: argparse.Namespace, width: int, height: int):
 
 def make_predictor(args: argparse.Namespace, required: bool):
     """A callable GeoWizard predictor, or None (with the reason) when the checkpoint is missing and not required."""
-    import torch
+    from geowizard.loading import DEFAULT_REPO_ID, DEFAULT_REVISION, V1_FOLDERS, CheckpointNotFoundError, \
+        resolve_checkpoint
 
-    from geowizard.loading import DEFAULT_REPO_ID, DEFAULT_REVISION, CheckpointNotFoundError
-    from geowizard.pipeline import GeoWizardPipeline
-
+    # Find the checkpoint before importing the model code (diffusers, transformers:
+    # about 5 s), so a run without one falls back to its cues at once.
     try:
-        pipe = GeoWizardPipeline.from_pretrained(args.checkpoint or DEFAULT_REPO_ID,
-                                                 revision=args.revision or DEFAULT_REVISION, device=args.device,
-                                                 dtype=getattr(torch, args.dtype))
+        root = resolve_checkpoint(args.checkpoint or DEFAULT_REPO_ID, V1_FOLDERS,
+                                  revision=args.revision or DEFAULT_REVISION)
     except CheckpointNotFoundError as error:
         if required:
             raise InputError(str(error)) from None
         return None, str(error)
+
+    import torch
+
+    from geowizard.pipeline import GeoWizardPipeline
+
+    pipe = GeoWizardPipeline.from_pretrained(root, device=args.device, dtype=getattr(torch, args.dtype))
 
     def predict(image, domain):
         return pipe(image, domain=domain, steps=args.steps, ensemble=args.ensemble, seed=args.seed,
