@@ -8,8 +8,12 @@ TORCH_SPEC ?= torch==2.13.0
 
 .PHONY: install system-deps torch demo test
 
-install: system-deps torch
+install: system-deps torch .installed
+
+# The editable install is redone only when pyproject.toml changes (delete .installed to force it).
+.installed: pyproject.toml
 	$(PYTHON) -m pip install --quiet -e ".[test]"
+	touch $@
 
 # open3d needs libusb at import time.
 system-deps:
