@@ -8,7 +8,8 @@ the relative error of t/s, the FOV error and the wall time of
   scale ∈ {0.1, 0.3, …, 4.9} × shift ∈ {1.1, 1.3, 1.5, 1.7}, normals of
   scale·d + shift from a 3×3 zero-padded average pool and a 5×5 least-squares
   fit at f = 500 px with the principal point at (W/2, H/2), scored by the
-  mean angle over all pixels (mask ignored; background given depth 1);
+  mean angle over all pixels (mask ignored; background given depth 1). Its
+  FOV error is that of the fixed 500 px focal;
 * ``ours`` with the focal known, and with the focal estimated.
 
 With ``--noise-seeds K`` the noisy rows are repeated for K noise draws and
@@ -63,9 +64,10 @@ def main() -> None:
     print(f"{width}x{height}, torch threads {torch.get_num_threads()}, median of {args.repeats} runs for ours"
           + (f", medians over {args.noise_seeds} noise draws" if args.noise_seeds > 1 else ""))
     worst = " | max: grid  known unknown" if args.noise_seeds > 1 else ""
-    print(f"{'scene':<7}{'fov':>4}{'noise':>6} | {'grid t/s err':>12}{'s':>6} | {'known f: t/s err':>16}{'s':>6}"
-          f" | {'unknown f: t/s err':>18}{'fov err':>8}{'s':>6}{worst}")
+    print(f"{'scene':<7}{'fov':>4}{'noise':>6} | {'grid t/s err':>12}{'fov err':>8}{'s':>6}"
+          f" | {'known f: t/s err':>16}{'s':>6} | {'unknown f: t/s err':>18}{'fov err':>8}{'s':>6}{worst}")
     rng = np.random.default_rng(0)
+    grid_fov = Intrinsics(500.0, 500.0, width / 2, height / 2, width, height).fov_x_deg
     for fov in args.fovs:
         K = Intrinsics.from_fov(width, height, fov)
         for name, surfaces in SCENES.items():
@@ -79,8 +81,9 @@ def main() -> None:
                 rows = np.array([one_row(depth_affine, normals, hit, K, noise, seed, true_ratio, args.repeats)
                                  for seed in seeds])
                 grid_err, grid_s, known_err, known_s, free_err, fov_err, free_s = np.median(rows, axis=0)
-                line = (f"{name:<7}{fov:>4.0f}{noise:>5.0f}° | {grid_err:>11.2f}%{grid_s:>6.2f} |"
-                        f" {known_err:>15.2f}%{known_s:>6.2f} | {free_err:>17.2f}%{fov_err:>7.2f}°{free_s:>6.2f}")
+                line = (f"{name:<7}{fov:>4.0f}{noise:>5.0f}° | {grid_err:>11.2f}%{abs(grid_fov - fov):>7.2f}°"
+                        f"{grid_s:>6.2f} | {known_err:>15.2f}%{known_s:>6.2f} |"
+                        f" {free_err:>17.2f}%{fov_err:>7.2f}°{free_s:>6.2f}")
                 if args.noise_seeds > 1:
                     line += f" | {rows[:, 0].max():9.2f}% {rows[:, 2].max():5.2f}% {rows[:, 4].max():6.2f}%"
                 print(line, flush=True)
