@@ -23,7 +23,7 @@ Method (:func:`fit_depth_geometry`):
    object at 75°: 1.3 % at 192 px, 0.4 % at 384 px, 0.12 % at 768 px).
    A compiled kernel (:mod:`recon._scale_shift_kernels`) evaluates the
    loss with its Gauss-Newton terms in one pass, so a full-resolution
-   step costs about 25 ms for 768×576.
+   step costs 20–45 ms for 768×576 on 2 cores.
 
 The objective is the mean robust (Cauchy) loss of the per-pixel difference
 between fitted and predicted normals, measured in spherical coordinates

@@ -5,8 +5,8 @@ from recon._scale_shift_kernels import _squared_error, block_means, fit_errors, 
 from recon.camera import Intrinsics
 from recon.normals import angular_error_deg, normals_from_depth
 from recon.scale_shift import DOMAIN_MEDIAN_DEPTH_M, ScaleShiftConfig, _Problem, fit_depth_geometry
-from tests.recon.scale_shift_oracle import mean_loss_deg2
 from recon.synthetic import SCENES, render, tilt_normals
+from tests.recon.scale_shift_oracle import mean_loss_deg2
 
 def geowizard_like(scene, fov=60.0, size=(288, 216), seed=0):
     """Render a scene, distort its depth by a random affine map and normalise it to [0, 1] over the hits."""
