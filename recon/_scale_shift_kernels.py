@@ -366,9 +366,11 @@ def _window_is_smooth(depth, mask, normals, i, j, radius, shift, max_rel_range, 
     lo = hi = centre
     for v in range(max(i - radius, 0), min(i + radius + 1, height)):
         for u in range(max(j - radius, 0), min(j + radius + 1, width)):
+            if not mask[v, u]:
+                return False
             cos = normals[v, u, 0] * normals[i, j, 0] + normals[v, u, 1] * normals[i, j, 1] \
                 + normals[v, u, 2] * normals[i, j, 2]
-            if not mask[v, u] or cos < min_cos:
+            if cos < min_cos:
                 return False
             lo = min(lo, depth[v, u] + shift)
             hi = max(hi, depth[v, u] + shift)

@@ -329,7 +329,7 @@ class _Problem:
         """
         height, width = depth.shape
         stride = max(1, math.ceil(max(height, width) / long_side))
-        if stride == 1:
+        if stride == 1:  # 1×1 block means are the map itself; skip copying it
             return cls(depth, normals, usable, 1, width, height, intrinsics, config)
         means, valid = block_means(np.concatenate([depth[..., None], normals], axis=-1), usable, stride)
         normal_mean = means[..., 1:] / np.maximum(np.linalg.norm(means[..., 1:], axis=-1, keepdims=True), 1e-12)
@@ -346,7 +346,7 @@ class _Problem:
         """
         smooth = smooth_windows(self.depth, self.mask, self.target, self.config.window // 2, ratio,
                                 self.config.edge_rel_depth, math.cos(math.radians(self.config.crease_deg)))
-        return replace(self, mask=self.mask & smooth, _kernel_target=self._kernel_target)
+        return replace(self, mask=self.mask & smooth)
 
     def camera(self, focal: float) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) in this map's pixels for a full-resolution focal length ``focal``."""
