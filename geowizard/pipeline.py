@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import replace
+from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
@@ -78,9 +79,7 @@ class GeoWizardPipeline(DiffusionPipeline):
         if version == "v1":
             root = resolve_checkpoint(path_or_repo_id, V1_FOLDERS, revision=revision, cache_dir=cache_dir)
             parts = dict(
-                unet=UNet2DConditionModel.from_pretrained(root, subfolder="unet", torch_dtype=dtype),
-                vae=AutoencoderKL.from_pretrained(root, subfolder="vae", torch_dtype=dtype),
-                scheduler=DDIMScheduler.from_pretrained(root, subfolder="scheduler"),
+                _denoising_parts(root, "unet", root, dtype),
                 image_encoder=CLIPVisionModelWithProjection.from_pretrained(root / "image_encoder", dtype=dtype),
                 feature_extractor=clip_image_processor_class().from_pretrained(root / "feature_extractor"),
             )
@@ -88,9 +87,7 @@ class GeoWizardPipeline(DiffusionPipeline):
             root = resolve_checkpoint(path_or_repo_id, V2_FOLDERS, revision=revision, cache_dir=cache_dir)
             base = resolve_checkpoint(base_path_or_repo_id, SD2_FOLDERS, revision=base_revision, cache_dir=cache_dir)
             parts = dict(
-                unet=UNet2DConditionModel.from_pretrained(root, subfolder="unet_v2", torch_dtype=dtype),
-                vae=AutoencoderKL.from_pretrained(base, subfolder="vae", torch_dtype=dtype),
-                scheduler=DDIMScheduler.from_pretrained(base, subfolder="scheduler"),
+                _denoising_parts(root, "unet_v2", base, dtype),
                 text_encoder=CLIPTextModel.from_pretrained(base / "text_encoder", dtype=dtype),
                 tokenizer=CLIPTokenizer.from_pretrained(base / "tokenizer"),
             )
@@ -270,6 +267,15 @@ class GeoWizardPipeline(DiffusionPipeline):
             normal_raw_processing=normal if return_processing_res else None,
             unet_evaluations=calls,
         )
+
+
+def _denoising_parts(unet_root: Path, unet_folder: str, base_root: Path, dtype: torch.dtype) -> dict:
+    """UNet from the GeoWizard checkpoint, VAE and DDIM scheduler from the base (the checkpoint itself in v1)."""
+    return dict(
+        unet=UNet2DConditionModel.from_pretrained(unet_root, subfolder=unet_folder, torch_dtype=dtype),
+        vae=AutoencoderKL.from_pretrained(base_root, subfolder="vae", torch_dtype=dtype),
+        scheduler=DDIMScheduler.from_pretrained(base_root, subfolder="scheduler"),
+    )
 
 
 def clip_image_processor_class():
