@@ -1,0 +1,261 @@
+"""The benchmark metrics: depth errors, normal angular errors and their aggregations, geometric consistency.
+
+Definitions follow the public references (Marigold's ``metric.py`` for depth
+and per-image normals, DSINE's for pooled normals) and are computed in
+float64. Depth metrics are per image; a dataset value is the unweighted mean
+of the per-image values. Normal statistics come in two aggregations, which
+differ by more than the margins between methods, so every output names its
+own:
+
+``per-image``  statistics per image, then averaged (Marigold; each per-image
+               value rounded to 4 decimals, as Marigold does, when asked)
+``pooled``     the errors of all images together, then the statistics (DSINE)
+
+These differ from :mod:`recon.metrics`, the toolkit's own quick scores: no
+range clipping there, and zero-length normals are dropped there but count as
+90° here, as in the references.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recon.camera import Intrinsics
+from recon.normals import normals_from_depth
+
+DEPTH_METRICS: tuple[str, ...] = (
+    "abs_rel",
+    "sq_rel",
+    "rmse",
+    "rmse_log",
+    "log10",
+    "delta1",
+    "delta2",
+    "delta3",
+    "i_rmse",
+    "silog",
+)
+#: Angular thresholds (degrees) of the "% within" columns, and their column names.
+NORMAL_THRESHOLDS: tuple[tuple[str, float], ...] = (
+    ("a5", 5.0),
+    ("a7_5", 7.5),
+    ("a11_25", 11.25),
+    ("a22_5", 22.5),
+    ("a30", 30.0),
+)
+NORMAL_METRICS: tuple[str, ...] = ("mean", "median", "rmse", *(name for name, _ in NORMAL_THRESHOLDS))
+AGGREGATIONS: tuple[str, ...] = ("per-image", "pooled")
+#: Errors given to pixels whose predicted normal has zero length or is not finite (the references' 90°).
+UNDEFINED_ERROR_DEG = 90.0
+
+
+def depth_errors(depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[str, float]:
+    """Every depth metric of one image, on the pixels of ``valid``.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        The aligned, clipped prediction (strictly positive on ``valid``), metres.
+    gt : (H, W) float
+        Ground-truth z-depth, metres, positive on ``valid``.
+    valid : (H, W) bool
+        At least one pixel.
+
+    Returns
+    -------
+    dict
+        :data:`DEPTH_METRICS` → value: ``abs_rel``, ``sq_rel``, ``delta1..3``
+        as fractions (×100 for the paper's tables), ``rmse`` in metres,
+        ``rmse_log`` and ``log10`` in log units, ``i_rmse`` in 1/m, ``silog`` ×100.
+    """
+    d = depth[valid].astype(np.float64)
+    g = gt[valid].astype(np.float64)
+    if d.size == 0:
+        raise ValueError("no valid pixel to score")
+    diff = d - g
+    log_diff = np.log(d) - np.log(g)
+    ratio = np.maximum(d / g, g / d)
+    return {
+        "abs_rel": float(np.mean(np.abs(diff) / g)),
+        "sq_rel": float(np.mean(diff**2 / g)),
+        "rmse": float(np.sqrt(np.mean(diff**2))),
+        "rmse_log": float(np.sqrt(np.mean(log_diff**2))),
+        "log10": float(np.mean(np.abs(np.log10(d) - np.log10(g)))),
+        "delta1": float(np.mean(ratio < 1.25)),
+        "delta2": float(np.mean(ratio < 1.25**2)),
+        "delta3": float(np.mean(ratio < 1.25**3)),
+        "i_rmse": float(np.sqrt(np.mean((1.0 / d - 1.0 / g) ** 2))),
+        "silog": float(100.0 * np.sqrt(np.mean(log_diff**2) - np.mean(log_diff) ** 2)),
+    }
+
+
+def normal_error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Angle between predicted and ground-truth normals, degrees, float64.
+
+    θ = arccos(clamp(p·g / (‖p‖‖g‖), −1, 1)), the references' formula (arccos,
+    not atan2, so that values agree with theirs to float64 precision). A
+    prediction of zero length or with a non-finite component scores 90°,
+    as the references' cosine similarity of a zero vector does.
+
+    Parameters
+    ----------
+    pred, gt : (..., 3) float
+        In the same frame; need not be unit length. ``gt`` must be valid (nonzero).
+
+    Returns
+    -------
+    (...,) float64 degrees in [0, 180].
+    """
+    p = np.asarray(pred, dtype=np.float64)
+    g = np.asarray(gt, dtype=np.float64)
+    norms = np.linalg.norm(p, axis=-1) * np.linalg.norm(g, axis=-1)
+    defined = np.isfinite(norms) & (norms > 0)
+    cosine = np.einsum("...c,...c->...", np.where(defined[..., None], p, 0.0), g) / np.where(defined, norms, 1.0)
+    angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    return np.where(defined, angle, UNDEFINED_ERROR_DEG)
+
+
+def normal_stats(errors: np.ndarray, *, decimals: int | None = None) -> dict[str, float]:
+    """Mean, median, RMSE (degrees) and % of errors under each threshold (×100) of a set of errors.
+
+    Parameters
+    ----------
+    errors : (N,) float
+        Angular errors in degrees, N ≥ 1.
+    decimals : int, optional
+        Round each value (Marigold rounds its per-image values to 4).
+    """
+    errors = np.asarray(errors, dtype=np.float64).ravel()
+    if errors.size == 0:
+        raise ValueError("no valid pixel to score")
+    stats = {
+        "mean": float(np.mean(errors)),
+        "median": float(np.median(errors)),
+        "rmse": float(np.sqrt(np.mean(errors**2))),
+    }
+    for name, threshold in NORMAL_THRESHOLDS:
+        stats[name] = float(100.0 * np.count_nonzero(errors < threshold) / errors.size)
+    if decimals is not None:
+        stats = {name: round(value, decimals) for name, value in stats.items()}
+    return stats
+
+
+class PooledNormalErrors:
+    """Pooled (DSINE) normal statistics over many images, without holding every error.
+
+    Sums, squared sums and threshold counts are exact; the median comes from a
+    histogram of 0.01° bins, interpolated within its bin (within 0.005° of the
+    exact median). Instances merge (``+``) so shards and resumed runs combine.
+    """
+
+    BIN_DEG = 0.01
+    BINS = 18_000
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.total = 0.0
+        self.total_sq = 0.0
+        self.below = np.zeros(len(NORMAL_THRESHOLDS), dtype=np.int64)
+        self.histogram = np.zeros(self.BINS, dtype=np.int64)
+
+    def __repr__(self) -> str:
+        return f"PooledNormalErrors(count={self.count})"
+
+    def add(self, errors: np.ndarray) -> None:
+        """Add one image's errors (degrees)."""
+        errors = np.asarray(errors, dtype=np.float64).ravel()
+        self.count += errors.size
+        self.total += float(errors.sum())
+        self.total_sq += float(np.sum(errors**2))
+        self.below += [np.count_nonzero(errors < threshold) for _, threshold in NORMAL_THRESHOLDS]
+        bins = np.minimum((errors / self.BIN_DEG).astype(np.int64), self.BINS - 1)
+        self.histogram += np.bincount(bins, minlength=self.BINS)
+
+    def __add__(self, other: "PooledNormalErrors") -> "PooledNormalErrors":
+        merged = PooledNormalErrors()
+        for acc in (self, other):
+            merged.count += acc.count
+            merged.total += acc.total
+            merged.total_sq += acc.total_sq
+            merged.below += acc.below
+            merged.histogram += acc.histogram
+        return merged
+
+    def median(self) -> float:
+        """The median error, linearly interpolated inside its 0.01° bin."""
+        cumulative = np.cumsum(self.histogram)
+        rank = (self.count - 1) / 2  # 0-based rank of the median (between two values when the count is even)
+        index = int(np.searchsorted(cumulative, rank, side="right"))
+        before = cumulative[index - 1] if index > 0 else 0
+        fraction = (rank - before + 0.5) / self.histogram[index]
+        return float((index + fraction) * self.BIN_DEG)
+
+    def stats(self) -> dict[str, float]:
+        """The pooled statistics, as :func:`normal_stats` names them."""
+        if self.count == 0:
+            raise ValueError("no valid pixel to score")
+        stats = {
+            "mean": self.total / self.count,
+            "median": self.median(),
+            "rmse": float(np.sqrt(self.total_sq / self.count)),
+        }
+        for (name, _), below in zip(NORMAL_THRESHOLDS, self.below):
+            stats[name] = float(100.0 * below / self.count)
+        return stats
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The state as arrays, for ``np.savez``."""
+        return {
+            "count": np.int64(self.count),
+            "total": np.float64(self.total),
+            "total_sq": np.float64(self.total_sq),
+            "below": self.below,
+            "histogram": self.histogram,
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "PooledNormalErrors":
+        """The inverse of :meth:`to_arrays`."""
+        acc = cls()
+        acc.count = int(arrays["count"])
+        acc.total = float(arrays["total"])
+        acc.total_sq = float(arrays["total_sq"])
+        acc.below = np.asarray(arrays["below"], dtype=np.int64).copy()
+        acc.histogram = np.asarray(arrays["histogram"], dtype=np.int64).copy()
+        return acc
+
+
+def geometric_consistency(
+    depth_aligned: np.ndarray,
+    normals_pred: np.ndarray,
+    intrinsics: Intrinsics,
+    valid: np.ndarray,
+    *,
+    window: int = 5,
+) -> float:
+    """GeoWizard's geometric consistency (GC) of a depth + normal prediction, degrees.
+
+    Normals are fitted to the aligned depth (:func:`recon.normals.normals_from_depth`,
+    ``window``, the benchmark's intrinsics and valid mask), and GC is the mean
+    angle to ``normals_pred`` over the pixels where the fit succeeded. The
+    paper never gave its focal, window or pixel set, so GC compares only
+    within this toolkit.
+
+    Parameters
+    ----------
+    depth_aligned : (H, W) float
+        The prediction after :func:`recon.evaluation.alignment.align_depth`, metres.
+    normals_pred : (H, W, 3) float
+        Predicted normals, canonical OpenCV frame.
+    intrinsics : Intrinsics
+    valid : (H, W) bool
+
+    Returns
+    -------
+    float
+        NaN when no pixel could be fitted.
+    """
+    fitted, fit_ok = normals_from_depth(depth_aligned, intrinsics, window, mask=valid)
+    if not fit_ok.any():
+        return float("nan")
+    return float(np.mean(normal_error_map(normals_pred[fit_ok], fitted[fit_ok])))
