@@ -1,0 +1,54 @@
+"""Readers of the benchmarks' own file layouts.
+
+Each reader turns one line of its benchmark's split file into a
+:class:`~recon.evaluation.samples.Sample` (ground truth decoded, masked and
+cropped by the published protocol, normals converted to the OpenCV frame), and
+names the sample without reading it (:meth:`sample_id`), so a resumed run
+skips what is scored and a missing prediction is a row, not a crash.
+
+=================  =====================================================  =================
+reader             layout                                                 module
+=================  =====================================================  =================
+``nyuv2``          Marigold's labeled tar/folder (``rgb depth filled``)   :mod:`.nyuv2`
+``nyuv2-mat``      the official ``nyu_depth_v2_labeled.mat`` + splits     :mod:`.nyuv2`
+``kitti``          Eigen split, KB crop then Eigen crop                   :mod:`.kitti`
+``eth3d``          raw float32 depth named ``.JPG``                       :mod:`.eth3d`
+``scannet``        ``color/*.jpg`` + ``depth/*.png`` (mm)                 :mod:`.scannet`
+``diode``          ``_depth.npy`` + ``_depth_mask.npy`` (+ ``_normal.npy``) :mod:`.diode`
+``dsine``          DSINE's normal sets (PNG or iBims EXR, ``_intrins``)   :mod:`.normals`
+``marigold``       Marigold's copy of them (HWC ``_normal.npy``)          :mod:`.normals`
+``folder``         any folder of RGB + ``_depth.npy`` / ``_normal.npy``   :mod:`.folder`
+=================  =====================================================  =================
+"""
+
+from __future__ import annotations
+
+from pathlib import PurePosixPath
+from typing import Protocol
+
+from recon.evaluation.samples import Sample
+
+
+class Reader(Protocol):
+    """What the runner needs of a benchmark reader."""
+
+    def sample_id(self, line: str) -> str:
+        """The sample's id, from its split line alone."""
+
+    def load(self, line: str) -> Sample:
+        """Decode the sample; an :class:`~recon.errors.InputError` names the file at fault."""
+
+
+def strip_suffix(relative: str) -> str:
+    """A relative path without its extension: the sample id of an RGB file."""
+    return str(PurePosixPath(relative).with_suffix(""))
+
+
+def split_columns(line: str, count: int, where: str) -> list[str]:
+    """The first ``count`` whitespace-separated columns of a split line."""
+    from recon.errors import InputError
+
+    columns = line.split()
+    if len(columns) < count:
+        raise InputError(f"split line {line!r} has {len(columns)} columns, expected {count}", where)
+    return columns

@@ -1,0 +1,154 @@
+"""A benchmark root that is a folder or a tar archive, read by member name, with bounded decoders.
+
+The benchmarks ship as tar files (Marigold's evaluation share, members
+prefixed ``./``) or as extracted folders; readers ask for a relative path and
+get bytes either way. A tar is indexed once, so random access costs one seek.
+Every decoder checks what it reads and raises :class:`~recon.errors.InputError`
+naming the member.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tarfile
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from recon.errors import InputError
+from recon.io import DEFAULT_MAX_PIXELS, check_pixel_count
+
+
+class DataRoot:
+    """Files of a benchmark, from a folder or an (uncompressed or compressed) tar archive.
+
+    Parameters
+    ----------
+    path : path-like
+        The folder or ``.tar`` (``.tar.gz`` works, slower: it is not seekable).
+    """
+
+    def __init__(self, path: "str | os.PathLike[str]") -> None:
+        self.path = Path(path)
+        self._tar: tarfile.TarFile | None = None
+        self._members: dict[str, tarfile.TarInfo] = {}
+        if self.path.is_dir():
+            return
+        if not self.path.exists():
+            raise InputError("no such dataset root", self.path)
+        try:
+            self._tar = tarfile.open(self.path)  # noqa: SIM115 (held open for the reader's lifetime)
+            self._members = {_normalise(m.name): m for m in self._tar.getmembers() if m.isfile()}
+        except (tarfile.TarError, OSError, EOFError) as error:
+            reason = f"the dataset root is neither a folder nor a readable tar archive ({error})"
+            raise InputError(reason, self.path) from None
+
+    def __repr__(self) -> str:
+        kind = "tar" if self._tar is not None else "folder"
+        return f"DataRoot({kind}, {str(self.path)!r})"
+
+    def where(self, relative: str) -> str:
+        """How messages name a member: the folder path, or ``archive.tar:member``."""
+        return f"{self.path}:{relative}" if self._tar is not None else str(self.path / relative)
+
+    def exists(self, relative: str) -> bool:
+        if self._tar is not None:
+            return _normalise(relative) in self._members
+        return (self.path / relative).is_file()
+
+    def read(self, relative: str) -> bytes:
+        """The bytes of one file; a missing file is an :class:`InputError` naming it."""
+        if self._tar is not None:
+            member = self._members.get(_normalise(relative))
+            if member is None:
+                raise InputError("missing from the archive", self.where(relative))
+            return self._tar.extractfile(member).read()
+        path = self.path / relative
+        if not path.is_file():
+            raise InputError("missing from the dataset", path)
+        return path.read_bytes()
+
+    def files(self) -> list[str]:
+        """Every file's relative path (POSIX), sorted."""
+        if self._tar is not None:
+            return sorted(self._members)
+        return sorted(p.relative_to(self.path).as_posix() for p in self.path.rglob("*") if p.is_file())
+
+
+def _normalise(name: str) -> str:
+    """Member names without a leading ``./`` or ``/``, so both spellings find the same file."""
+    return PurePosixPath(name.lstrip("/")).as_posix().removeprefix("./")
+
+
+# --------------------------------------------------------------------------- bounded decoders
+
+
+def decode_image(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXELS):
+    """A PIL image from encoded bytes, its pixel count checked from the header before decoding."""
+    from PIL import Image
+
+    try:
+        image = Image.open(io.BytesIO(data))
+        check_pixel_count(*image.size, max_pixels, where)
+        image.load()
+    except InputError:
+        raise
+    except Exception as error:  # Pillow raises OSError, SyntaxError, ValueError, ... for damaged files
+        reason = " ".join(str(error).split()) or type(error).__name__
+        raise InputError(f"not a readable image ({reason})", where) from None
+    return image
+
+
+def decode_rgb(data: bytes, where: str) -> np.ndarray:
+    """(H, W, 3) uint8 from an 8-bit image file; no EXIF orientation (benchmarks store frames as captured)."""
+    image = decode_image(data, where)
+    if image.mode not in ("RGB", "RGBA", "L", "P"):
+        raise InputError(f"expected an 8-bit colour image, got mode {image.mode}", where)
+    return np.asarray(image.convert("RGB"))
+
+
+def decode_uint16(data: bytes, where: str) -> np.ndarray:
+    """(H, W) of a 16-bit greyscale PNG, as float64 of the stored integers."""
+    image = decode_image(data, where)
+    if image.mode not in ("I;16", "I;16B", "I", "I;16L"):
+        raise InputError(f"expected a 16-bit greyscale PNG, got mode {image.mode}", where)
+    return np.asarray(image, dtype=np.float64)
+
+
+def decode_npy(data: bytes, where: str, *, ndim: tuple[int, ...]) -> np.ndarray:
+    """An ``.npy`` file's array (no pickles), its size checked against the header and its rank against ``ndim``."""
+    try:
+        array = np.load(io.BytesIO(data), allow_pickle=False)
+    except Exception as error:  # numpy raises ValueError/EOFError/OSError for damaged files
+        raise InputError(f"not a readable .npy file ({' '.join(str(error).split())})", where) from None
+    if not isinstance(array, np.ndarray) or array.dtype.kind not in "biuf":
+        raise InputError("the .npy file holds no numeric array", where)
+    if array.ndim not in ndim:
+        raise InputError(f"expected an array of {' or '.join(map(str, ndim))} dimensions, got {array.shape}", where)
+    return array
+
+
+def decode_float32_raw(data: bytes, where: str, shape: tuple[int, int]) -> np.ndarray:
+    """A headerless little-endian float32 row-major map (ETH3D's depth), its byte count checked."""
+    expected = 4 * shape[0] * shape[1]
+    if len(data) != expected:
+        raise InputError(
+            f"a raw float32 {shape[0]}x{shape[1]} map has {expected} bytes, this file has {len(data)}", where
+        )
+    return np.frombuffer(data, dtype="<f4").reshape(shape).astype(np.float64)
+
+
+def decode_exr_rgb(data: bytes, where: str) -> np.ndarray:
+    """(H, W, 3) float64 of an EXR's R, G, B channels."""
+    from recon.io import _import_openexr
+
+    openexr = _import_openexr()
+    try:
+        with openexr.File(io.BytesIO(data)) as exr:
+            channels = exr.channels()
+            if "RGB" in channels:
+                return np.asarray(channels["RGB"].pixels, dtype=np.float64)
+            return np.stack([np.asarray(channels[c].pixels, dtype=np.float64) for c in "RGB"], axis=-1)
+    except Exception as error:  # OpenEXR raises RuntimeError, KeyError for missing channels
+        raise InputError(f"not a readable RGB EXR ({' '.join(str(error).split())})", where) from None

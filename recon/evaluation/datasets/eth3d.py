@@ -1,0 +1,44 @@
+"""ETH3D (Marigold's 454-image list): ground truth is raw float32 named ``.JPG``.
+
+The depth file has no header: little-endian float32, row-major, the size of
+the paired RGB (4032×6048); +inf means no measurement. Valid: g > 1e-5, no
+upper cap. Marigold fits the alignment at ≤ 1024 px and scores at full size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recon.evaluation.datasets import split_columns, strip_suffix
+from recon.evaluation.datasets.archive import DataRoot, decode_float32_raw, decode_rgb
+from recon.evaluation.samples import Sample
+
+MIN_DEPTH = 1e-5
+#: ETH3D's indoor scenes (its own categories); the other scenes are outdoor.
+INDOOR_SCENES = frozenset({"kicker", "office", "pipes", "relief", "relief_2", "terrains"})
+
+
+def scene_domain(rgb_path: str) -> str:
+    """GeoWizard's domain for an ETH3D frame, from its scene folder (``rgb/<scene>/...``)."""
+    parts = rgb_path.split("/")
+    scene = parts[1] if len(parts) > 1 and parts[0] == "rgb" else parts[0]
+    return "indoor" if scene in INDOOR_SCENES else "outdoor"
+
+
+class Eth3d:
+    """ETH3D; split lines ``rgb depth`` relative to the root."""
+
+    def __init__(self, root: DataRoot) -> None:
+        self.root = root
+
+    def sample_id(self, line: str) -> str:
+        return strip_suffix(split_columns(line, 2, str(self.root.path))[0])
+
+    def load(self, line: str) -> Sample:
+        rgb_path, depth_path = split_columns(line, 2, str(self.root.path))[:2]
+        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        depth = decode_float32_raw(self.root.read(depth_path), self.root.where(depth_path), rgb.shape[:2])
+        depth = np.where(np.isfinite(depth), depth, 0.0)
+        return Sample(
+            strip_suffix(rgb_path), rgb, scene_domain(rgb_path), depth_gt=depth, depth_valid=depth > MIN_DEPTH
+        )

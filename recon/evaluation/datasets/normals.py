@@ -1,0 +1,103 @@
+"""Normal benchmarks in DSINE's layout (NYUv2, ScanNet, iBims-1, Sintel) and Marigold's copy of them.
+
+DSINE (``dsine_eval/<set>/``), per sample ``<name>_img.png`` and
+
+* ``<name>_normal.png``: 8-bit, n = v/255·2 − 1 (not renormalised), valid where
+  any channel is nonzero; or, for iBims-1, ``<name>_normal.exr`` (float RGB),
+  valid where ‖n‖ > 0.5;
+* ``<name>_intrins.npy``: the 3×3 camera.
+
+The stored vector is in the ``dsine`` convention (x left, y up, z toward the
+viewer). Marigold's copy stores ``<name>_normal.npy`` (H, W, 3) float, valid
+where ‖n‖ > 0, presumably in the ``opengl`` convention (unverified: the
+runner's frame self-check catches a wrong guess). Split lines start with the
+``_img`` path relative to the set's folder.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recon.camera import Intrinsics
+from recon.conventions import convert_normals
+from recon.errors import InputError
+from recon.evaluation.datasets import split_columns, strip_suffix
+from recon.evaluation.datasets.archive import DataRoot, decode_exr_rgb, decode_image, decode_npy, decode_rgb
+from recon.evaluation.samples import Sample
+
+DSINE_CONVENTION = "dsine"
+MARIGOLD_CONVENTION = "opengl"
+
+
+def _stem(rgb_path: str) -> str:
+    """The prefix of the sample's files: ``<name>`` of ``<name>_img.png`` (DIODE's copy: the path without suffix)."""
+    return rgb_path.rsplit("_img.", 1)[0] if "_img." in rgb_path else strip_suffix(rgb_path)
+
+
+def _intrinsics(root: DataRoot, path: str, shape: tuple[int, int]) -> Intrinsics | None:
+    if not root.exists(path):
+        return None
+    K = decode_npy(root.read(path), root.where(path), ndim=(2,))
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"expected a 3x3 camera matrix with positive focals, got {K.tolist()}", root.where(path))
+    return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), shape[1], shape[0])
+
+
+class DsineNormals:
+    """DSINE's evaluation sets; ``domain`` is the set's (Sintel: outdoor, the rest indoor)."""
+
+    def __init__(self, root: DataRoot, domain: str = "indoor") -> None:
+        self.root, self.domain = root, domain
+
+    def sample_id(self, line: str) -> str:
+        return strip_suffix(split_columns(line, 1, str(self.root.path))[0])
+
+    def load(self, line: str) -> Sample:
+        rgb_path = split_columns(line, 1, str(self.root.path))[0]
+        stem = _stem(rgb_path)
+        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        png, exr = f"{stem}_normal.png", f"{stem}_normal.exr"
+        if self.root.exists(exr) and not self.root.exists(png):
+            stored = decode_exr_rgb(self.root.read(exr), self.root.where(exr))
+            valid = np.linalg.norm(stored, axis=-1) > 0.5
+            where = self.root.where(exr)
+        else:
+            image = decode_image(self.root.read(png), self.root.where(png))
+            if image.mode != "RGB":
+                raise InputError(f"expected an 8-bit RGB normal PNG, got mode {image.mode}", self.root.where(png))
+            raw = np.asarray(image)
+            valid = raw.sum(axis=-1) > 0
+            stored = raw.astype(np.float64) / 255.0 * 2.0 - 1.0
+            where = self.root.where(png)
+        if stored.shape != (*rgb.shape[:2], 3):
+            raise InputError(f"normals are {stored.shape}, the RGB {rgb.shape[:2]}", where)
+        normal = convert_normals(stored, DSINE_CONVENTION, "opencv")
+        intrinsics = _intrinsics(self.root, f"{stem}_intrins.npy", rgb.shape[:2])
+        return Sample(
+            strip_suffix(rgb_path), rgb, self.domain, normal_gt=normal, normal_valid=valid, intrinsics=intrinsics
+        )
+
+
+class MarigoldNormals:
+    """Marigold's normals evaluation copy: ``<name>_img.png`` + ``<name>_normal.npy`` (H, W, 3)."""
+
+    def __init__(self, root: DataRoot, domain: str | None = "indoor", convention: str = MARIGOLD_CONVENTION) -> None:
+        self.root, self.domain, self.convention = root, domain, convention
+
+    def sample_id(self, line: str) -> str:
+        return strip_suffix(split_columns(line, 1, str(self.root.path))[0])
+
+    def load(self, line: str) -> Sample:
+        from recon.evaluation.datasets.diode import path_domain
+
+        rgb_path = split_columns(line, 1, str(self.root.path))[0]
+        stem = _stem(rgb_path)
+        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        normal_path = f"{stem}_normal.npy"
+        stored = decode_npy(self.root.read(normal_path), self.root.where(normal_path), ndim=(3,)).astype(np.float64)
+        if stored.shape != (*rgb.shape[:2], 3):
+            raise InputError(f"normals are {stored.shape}, the RGB {rgb.shape[:2]}", self.root.where(normal_path))
+        valid = np.linalg.norm(stored, axis=-1) > 0
+        domain = self.domain or path_domain(rgb_path)
+        normal = convert_normals(stored, self.convention, "opencv")
+        return Sample(strip_suffix(rgb_path), rgb, domain, normal_gt=normal, normal_valid=valid)

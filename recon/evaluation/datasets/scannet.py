@@ -1,0 +1,30 @@
+"""ScanNet depth, Marigold's 800-frame validation sample: ``color/*.jpg`` and ``depth/*.png`` (uint16 mm).
+
+Valid: 1e-3 < g < 10 m. The tar's colour frames are already 640×480; raw
+1296×968 colour needs ``--resize-predictions`` (recorded in ``run.json``).
+"""
+
+from __future__ import annotations
+
+from recon.evaluation.datasets import split_columns, strip_suffix
+from recon.evaluation.datasets.archive import DataRoot, decode_rgb, decode_uint16
+from recon.evaluation.samples import Sample
+
+MIN_DEPTH, MAX_DEPTH = 1e-3, 10.0
+
+
+class ScanNet:
+    """ScanNet; split lines ``color depth`` relative to the root."""
+
+    def __init__(self, root: DataRoot) -> None:
+        self.root = root
+
+    def sample_id(self, line: str) -> str:
+        return strip_suffix(split_columns(line, 2, str(self.root.path))[0])
+
+    def load(self, line: str) -> Sample:
+        rgb_path, depth_path = split_columns(line, 2, str(self.root.path))[:2]
+        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        depth = decode_uint16(self.root.read(depth_path), self.root.where(depth_path)) / 1000.0
+        valid = (depth > MIN_DEPTH) & (depth < MAX_DEPTH)
+        return Sample(strip_suffix(rgb_path), rgb, "indoor", depth_gt=depth, depth_valid=valid)

@@ -1,0 +1,196 @@
+"""Every reader on a format-faithful fixture: the (row, col) layout test and the planted-garbage test."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from recon.errors import InputError
+from recon.evaluation import fixtures
+from recon.evaluation.benchmarks import get_benchmark, load_split
+from recon.evaluation.datasets.archive import DataRoot
+from recon.evaluation.datasets.kitti import KB_HEIGHT, KB_WIDTH
+from recon.evaluation.datasets.nyuv2 import NyuMat, read_mat_split
+from recon.evaluation.predictions import PredictionFolder
+from recon.evaluation.runner import EvalSettings, Source, evaluate
+
+
+def load_all(benchmark_id, fixture, reader=None):
+    benchmark = get_benchmark(benchmark_id)
+    root = DataRoot(fixture.root)
+    reader = reader or benchmark.make_reader(root)
+    split = load_split(benchmark, root, fixture.split, custom=True)
+    return benchmark, reader, split, [reader.load(line) for line in split.lines]
+
+
+def planted_score(tmp_path, benchmark, reader, split, samples, **settings):
+    folder = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    source = Source(folder=PredictionFolder(folder))
+    return evaluate(benchmark, reader, split, source, tmp_path / "out", EvalSettings(**settings), progress=False)
+
+
+def assert_perfect_depth(summary):
+    assert summary["n_scored"] == summary["n"] and summary["n_missing"] == 0
+    assert summary["metrics"]["abs_rel"] < 1e-12
+    assert summary["metrics"]["delta1"] == 1.0
+
+
+def assert_rgb_origin(sample, top=0, left=0):
+    """The RGB pixel (i, j) holds the original frame's (row, col) = (i + top, j + left) mod 256."""
+    height, width = sample.shape
+    rows, cols = np.mgrid[0:height, 0:width]
+    np.testing.assert_array_equal(sample.rgb[..., 0], (rows + top) % 256)
+    np.testing.assert_array_equal(sample.rgb[..., 1], (cols + left) % 256)
+
+
+@pytest.mark.parametrize("tar", [False, True])
+def test_nyu_extract(tmp_path, tar):
+    fixture = fixtures.write_nyu_folder(tmp_path, tar=tar)
+    benchmark, reader, split, samples = load_all("nyuv2-depth", fixture)
+    assert [s.id for s in samples] == ["test/kitchen_0001/rgb_0001", "test/kitchen_0002/rgb_0003"]
+    sample = samples[0]
+    assert_rgb_origin(sample)
+    rows, cols = np.mgrid[0:480, 0:640]
+    inside = (rows >= 45) & (rows < 471) & (cols >= 41) & (cols < 601)
+    assert not sample.depth_valid[~inside].any()  # Eigen crop
+    assert not sample.depth_valid[100:110, 100:110].any()  # 10.5 m: above the cap
+    good = sample.depth_valid
+    # raw depth (not the constant 3 m filled map), millimetre-quantised
+    np.testing.assert_allclose(sample.depth_gt[good], fixtures.encoded_depth(480, 640)[good], atol=5e-4)
+    assert_perfect_depth(planted_score(tmp_path, benchmark, reader, split, samples))
+
+
+@pytest.mark.parametrize("user_block", [True, False])
+def test_nyu_mat_agrees_with_the_extract(tmp_path, user_block):
+    fixture = fixtures.write_nyu_mat(tmp_path, user_block=user_block)
+    reader = NyuMat(fixture.root)
+    lines = read_mat_split(fixture.split)
+    assert [reader.sample_id(line) for line in lines] == ["test/kitchen_0001/rgb_0001", "test/kitchen_0001/rgb_0003"]
+    sample = reader.load(lines[0])
+    assert_rgb_origin(sample)
+    assert not sample.depth_valid[200:210, 300:310].any()  # raw depth's holes: the filled map was not used
+    extract = load_all("nyuv2-depth", fixtures.write_nyu_folder(tmp_path / "extract"))[3][0]
+    both = sample.depth_valid & extract.depth_valid
+    assert both.sum() > 0.9 * extract.depth_valid.sum()
+    # half a millimetre of PNG quantisation, plus the float32 storage of the .mat
+    assert np.abs(sample.depth_gt[both] - extract.depth_gt[both]).max() <= 5e-4 + 1e-6
+
+
+def test_kitti_kb_crop_then_eigen_crop(tmp_path):
+    fixture = fixtures.write_kitti(tmp_path)
+    benchmark, reader, split, samples = load_all("kitti-eigen", fixture)
+    assert len(split.lines) == 2  # the None line is dropped
+    for sample, (height, width) in zip(samples, fixture.sizes.values()):
+        assert sample.shape == (KB_HEIGHT, KB_WIDTH)  # the prediction input is the crop
+        top, left = height - KB_HEIGHT, (width - KB_WIDTH) // 2
+        assert_rgb_origin(sample, top, left)
+        rows, cols = np.mgrid[0:KB_HEIGHT, 0:KB_WIDTH]
+        inside = (rows >= 117) & (rows < 321) & (cols >= 43) & (cols < 1172)
+        assert not sample.depth_valid[~inside].any()
+        expected = fixtures.encoded_depth(height, width)[top:, left : left + KB_WIDTH] * 2
+        good = sample.depth_valid
+        np.testing.assert_allclose(sample.depth_gt[good], expected[good], atol=1 / 512)
+        assert sample.depth_gt.max() == 85.0 and not sample.depth_valid[sample.depth_gt >= 80].any()
+    assert_perfect_depth(planted_score(tmp_path, benchmark, reader, split, samples))
+
+
+def test_eth3d_raw_float_with_inf_and_subsampled_alignment(tmp_path):
+    fixture = fixtures.write_eth3d(tmp_path)
+    benchmark, reader, split, samples = load_all("eth3d", fixture)
+    sample = samples[0]
+    assert sample.domain == "indoor"  # kicker
+    assert not sample.depth_valid[::3, ::4].any() and sample.depth_valid.sum() == 40 * 60 - 14 * 15
+    np.testing.assert_allclose(
+        sample.depth_gt[sample.depth_valid], fixtures.encoded_depth(40, 60)[sample.depth_valid], rtol=1e-6
+    )
+    small = dataclasses.replace(benchmark, max_resolution=32)  # the subsampling path, at fixture size
+    assert_perfect_depth(planted_score(tmp_path, small, reader, split, samples))
+    (fixture.root / split.lines[0].split()[1]).write_bytes(b"\0" * 100)
+    with pytest.raises(InputError, match="9600 bytes, this file has 100"):
+        reader.load(split.lines[0])
+
+
+def test_scannet(tmp_path):
+    fixture = fixtures.write_scannet(tmp_path)
+    benchmark, reader, split, samples = load_all("scannet-depth", fixture)
+    assert samples[0].id == "scene0001_00/color/000000" and not samples[0].depth_valid[5:8, 5:8].any()
+    assert_perfect_depth(planted_score(tmp_path, benchmark, reader, split, samples))
+
+
+def test_diode_file_mask_only_and_clip(tmp_path):
+    fixture = fixtures.write_diode(tmp_path)
+    benchmark, reader, split, samples = load_all("diode-depth", fixture)
+    assert [s.domain for s in samples] == ["indoor", "outdoor"]
+    sample = samples[0]
+    assert sample.depth_valid[3, 4] and sample.depth_gt[3, 4] == pytest.approx(0.4)  # under 0.6 m, mask 1: valid
+    assert not sample.depth_valid[:2].any()
+    summary = planted_score(tmp_path, benchmark, reader, split, samples)
+    # the 0.4 m pixel: the aligned prediction is clipped up to 0.6 m, so that pixel alone errs by 50 %
+    n_valid = sample.depth_valid.sum()
+    assert summary["metrics"]["abs_rel"] == pytest.approx(
+        (0.6 - sample.depth_gt[3, 4]) / sample.depth_gt[3, 4] / n_valid, rel=1e-9
+    )
+
+
+def test_dsine_png_and_ibims_exr(tmp_path):
+    for exr, benchmark_id in ((False, "nyuv2-normal"), (True, "ibims-normal")):
+        fixture = fixtures.write_dsine(tmp_path / benchmark_id, exr=exr)
+        benchmark, reader, split, samples = load_all(benchmark_id, fixture)
+        sample = samples[0]
+        assert not sample.normal_valid[:3].any() and sample.normal_valid[3:].all()
+        expected = fixtures.random_normals((30, 40))
+        tolerance = 1e-6 if exr else 1 / 255 + 1e-9
+        np.testing.assert_allclose(sample.normal_gt[3:], expected[3:], atol=tolerance)  # converted to OpenCV
+        assert sample.intrinsics.fx == 40.0 and sample.intrinsics.cx == 19.5
+        summary = planted_score(tmp_path / benchmark_id, benchmark, reader, split, samples)
+        assert summary["aggregation"] == "pooled" and summary["metrics"]["mean"] < 1e-5
+        assert summary["metrics"]["a5"] == 100.0
+
+
+def test_marigold_normals_layout_and_chw_predictions(tmp_path):
+    fixture = fixtures.write_marigold_normals(tmp_path)
+    benchmark, reader, split, samples = load_all("nyuv2-normal-marigold", fixture)
+    sample = samples[0]
+    np.testing.assert_allclose(sample.normal_gt[2:], fixtures.random_normals((30, 40), seed=1)[2:], atol=1e-6)
+    # a Marigold-layout prediction: <id>.npy in CHW order, OpenGL frame
+    pred = tmp_path / "marigold_pred"
+    (pred / "test").mkdir(parents=True)
+    from recon.conventions import convert_normals
+
+    np.save(pred / "test/000000_img.npy", convert_normals(sample.normal_gt, "opencv", "opengl").transpose(2, 0, 1))
+    (pred / "predictions.json").write_text('{"layout": "marigold", "normal_convention": "opengl"}')
+    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "out",
+                       progress=False)  # fmt: skip
+    assert summary["aggregation"] == "per-image" and summary["metrics"]["mean"] < 1e-4
+
+
+def test_published_split_checksums_are_enforced(tmp_path):
+    fixture = fixtures.write_scannet(tmp_path)
+    benchmark = get_benchmark("scannet-depth")
+    with pytest.raises(InputError, match="split checksum mismatch"):
+        load_split(benchmark, DataRoot(fixture.root), fixture.split)
+    assert not load_split(benchmark, DataRoot(fixture.root), fixture.split, custom=True).published
+
+
+def test_generic_folder(tmp_path):
+    root = tmp_path / "mine"
+    (root / "a").mkdir(parents=True)
+    fixtures._png(root / "a/one.png", fixtures.encoded_rgb(20, 30))
+    np.save(root / "a/one_depth.npy", fixtures.encoded_depth(20, 30))
+    np.save(root / "a/one_normal.npy", fixtures.random_normals((20, 30)))
+    fixtures._png(root / "a/two.png", fixtures.encoded_rgb(20, 30))  # no ground truth: not a sample
+    (root / "eval.json").write_text('{"domain": "object", "max_depth": 1.2}')
+    for benchmark_id in ("folder-depth", "folder-normal"):
+        benchmark = get_benchmark(benchmark_id)
+        data = DataRoot(root)
+        reader = benchmark.make_reader(data)
+        split = load_split(benchmark, data)
+        assert split.lines == ("a/one.png",)
+        sample = reader.load(split.lines[0])
+        assert sample.domain == "object" and not sample.depth_valid[sample.depth_gt == 0].any()
+        assert sample.depth_valid.sum() == (fixtures.encoded_depth(20, 30) < 1.2).sum()
+        summary = planted_score(tmp_path / benchmark_id, benchmark, reader, split, [sample])
+        key = "abs_rel" if benchmark.task == "depth" else "mean"
+        assert summary["metrics"][key] < 1e-6
