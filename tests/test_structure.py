@@ -44,7 +44,7 @@ EDGE = [
     "geowizard",
 ]
 # The modules of recon that may load the predictor (the command-line tools and the library's edge).
-RECON_TO_GEOWIZARD = {"recon.cli", "recon.cues.cli", "recon.predictor"}
+RECON_TO_GEOWIZARD = {"recon.cli", "recon.cues.cli", "recon.predictor", "recon.evaluation.cli"}
 # What of recon the predictor package may use: conventions, readers, errors and the CLI helpers.
 GEOWIZARD_TO_RECON = {
     "recon",
@@ -134,6 +134,7 @@ def test_geowizard_never_imports_the_reconstruction_chain():
         ("from recon.cli import build_parser; build_parser().format_help()", ["torch", "numba", "numpy", "diffusers"]),
         ("from recon.cues.cli import build_parser; build_parser().format_help()", ["torch", "numba", "diffusers"]),
         ("from geowizard.cli import build_parser; build_parser().format_help()", ["torch", "numba", "diffusers"]),
+        ("from recon.evaluation.cli import build_parser; build_parser().format_help()", ["torch", "numba", "scipy"]),
     ],
 )
 def test_light_imports_stay_light(code, absent):
@@ -171,3 +172,11 @@ def test_the_top_level_api():
 
     assert callable(recon.reconstruct)
     from recon.reconstruct import ReconstructionConfig, reconstruct  # noqa: F401
+
+
+def test_the_evaluation_readers_and_metrics_import_neither_diffusers_nor_geowizard():
+    for path in (ROOT / "recon" / "evaluation").rglob("*.py"):
+        if module_name(path) == "recon.evaluation.cli":
+            continue
+        offending = {m for m in imported_modules(path) if under(m, ["geowizard", "diffusers", "transformers"])}
+        assert not offending, f"{module_name(path)} imports {sorted(offending)}"

@@ -223,6 +223,7 @@ def write_planted_predictions(samples, folder: Path, *, scale: float = 0.37, shi
     import json
 
     rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
     for sample in samples:
         target = folder / sample.id
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -197,8 +197,8 @@ class CallablePredictions:
     def __repr__(self) -> str:
         return f"CallablePredictions({getattr(self.fn, '__name__', self.fn)!r})"
 
-    def __call__(self, rgb: np.ndarray) -> Maps:
-        out = self.fn(rgb)
+    def __call__(self, sample) -> Maps:
+        out = self.fn(sample.rgb)
         depth, normal = out.get("depth"), out.get("normal")
         if normal is not None:
             normal = convert_normals(np.asarray(normal, dtype=np.float64), self.info.normal_convention, "opencv")

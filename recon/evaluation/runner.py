@@ -55,9 +55,20 @@ log = logging.getLogger("recon.evaluation")
 
 NORMAL_COLUMNS = tuple(f"normal_{name}" for name in NORMAL_METRICS)
 CSV_COLUMNS = (
-    "sample_id", "status", "domain", "n_valid", "scale", "shift", *DEPTH_METRICS,
-    "normal_n_valid", "normal_n_undefined", *NORMAL_COLUMNS, "gc", "seconds", "message",
-)  # fmt: skip
+    "sample_id",
+    "status",
+    "domain",
+    "n_valid",
+    "scale",
+    "shift",
+    *DEPTH_METRICS,
+    "normal_n_valid",
+    "normal_n_undefined",
+    *NORMAL_COLUMNS,
+    "gc",
+    "seconds",
+    "message",
+)
 #: Samples the normal frame self-check looks at, and the margin (degrees) a sign pattern must win by.
 FRAME_CHECK_SAMPLES, FRAME_CHECK_MARGIN = 20, 10.0
 #: Share of images with a negative fitted scale above which a depth file is probably disparity.
@@ -107,13 +118,19 @@ class Source:
     ----------
     folder : PredictionFolder, optional
     predict : callable, optional
-        (H, W, 3) uint8 → :class:`~recon.evaluation.predictions.Maps` in ``info``'s conventions
-        (a :class:`~recon.evaluation.predictions.CallablePredictions` or a live predictor).
+        :class:`~recon.evaluation.samples.Sample` → :class:`~recon.evaluation.predictions.Maps`
+        (a :class:`~recon.evaluation.predictions.CallablePredictions` or a live predictor); its
+        maps are saved under ``OUT/predictions`` so that re-scoring predicts nothing.
     info : PredictionInfo
     """
 
-    def __init__(self, *, folder: PredictionFolder | None = None, predict: Callable | None = None,
-                 info: PredictionInfo | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        *,
+        folder: PredictionFolder | None = None,
+        predict: Callable | None = None,
+        info: PredictionInfo | None = None,
+    ) -> None:
         if (folder is None) == (predict is None):
             raise ValueError("give a prediction folder or a predict function, not both")
         self.folder, self.predict = folder, predict
@@ -169,8 +186,15 @@ def score_sample(
             return row, None
         method = settings.alignment or ALIGNMENT_OF_KIND[info.depth_kind]
         try:
-            aligned = align_depth(depth, sample.depth_gt, valid, method=method, min_depth=low, max_depth=high,
-                                  max_resolution=benchmark.max_resolution)  # fmt: skip
+            aligned = align_depth(
+                depth,
+                sample.depth_gt,
+                valid,
+                method=method,
+                min_depth=low,
+                max_depth=high,
+                max_resolution=benchmark.max_resolution,
+            )
         except ValueError as error:
             row.update(status="failed", n_valid=int(valid.sum()), message=str(error))
             return row, None
@@ -196,8 +220,9 @@ def score_sample(
                 else:
                     row.update(status="failed", message="no valid ground-truth normal")
             if settings.gc and aligned is not None and sample.intrinsics is not None:
-                row["gc"] = geometric_consistency(aligned.depth, normal, sample.intrinsics, sample.depth_valid,
-                                                  window=settings.gc_window)  # fmt: skip
+                row["gc"] = geometric_consistency(
+                    aligned.depth, normal, sample.intrinsics, sample.depth_valid, window=settings.gc_window
+                )
     return row, errors
 
 
@@ -330,8 +355,16 @@ def evaluate(
                 run_path,
             )
         started = previous.get("started", started)
-    run = {**record, "config_hash": digest, "published_split": split.published, "split_source": split.source,
-           "n_samples": len(ids), "versions": versions(), "started": started, "run_info": run_info or {}}  # fmt: skip
+    run = {
+        **record,
+        "config_hash": digest,
+        "published_split": split.published,
+        "split_source": split.source,
+        "n_samples": len(ids),
+        "versions": versions(),
+        "started": started,
+        "run_info": run_info or {},
+    }
     _write_json(run_path, run)
 
     csv_path = out / "per_image.csv"
@@ -352,14 +385,17 @@ def evaluate(
         if found is not None:
             return found, str(saved.paths(sample_id)[0]), None
         sample = load()
-        maps = source.predict(sample.rgb)
+        maps = source.predict(sample)
         _save_maps(saved, sample_id, maps)
         return maps, f"prediction of {sample_id}", sample
 
     todo = [(i, line) for i, line in zip(ids, split.lines) if rows.get(i, {}).get("status") != "ok"]
     if benchmark.task == "normal":
-        todo += [(i, line) for i, line in zip(ids, split.lines) if rows.get(i, {}).get("status") == "ok"
-                 and i not in pooled_ids]  # fmt: skip
+        todo += [
+            (i, line)
+            for i, line in zip(ids, split.lines)
+            if rows.get(i, {}).get("status") == "ok" and i not in pooled_ids
+        ]
     if benchmark.task == "normal" and settings.frame_check and todo:
         _run_frame_check(todo, reader, maps_of, settings, source)
 
@@ -378,8 +414,9 @@ def evaluate(
                 row, errors = {"sample_id": sample_id, "status": "missing", "message": "no prediction"}, None
             else:
                 sample = load()
-                row, errors = score_sample(sample, maps, benchmark, settings, source.info, where=where,
-                                           depth_range=depth_range)  # fmt: skip
+                row, errors = score_sample(
+                    sample, maps, benchmark, settings, source.info, where=where, depth_range=depth_range
+                )
             row["seconds"] = round(time.perf_counter() - begin, 4)
             if errors is not None and row["status"] == "ok" and sample_id not in pooled_ids:
                 pooled.add(errors)
@@ -395,8 +432,13 @@ def evaluate(
     if bar is not None:
         bar.close()
     _rewrite_csv(csv_path, [rows[i] for i in ids if i in rows])
-    summary = summarise(benchmark, [rows.get(i, {"sample_id": i, "status": "missing"}) for i in ids],
-                        pooled if benchmark.task == "normal" else None, settings, split)  # fmt: skip
+    summary = summarise(
+        benchmark,
+        [rows.get(i, {"sample_id": i, "status": "missing"}) for i in ids],
+        pooled if benchmark.task == "normal" else None,
+        settings,
+        split,
+    )
     _write_json(out / "summary.json", summary)
     write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
     _write_json(run_path, {**run, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
@@ -481,8 +523,9 @@ def _mean_of(rows: Iterable[dict], column: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def summarise(benchmark: Benchmark, rows: list[dict], pooled: PooledNormalErrors | None, settings: EvalSettings,
-              split: Split) -> dict:  # fmt: skip
+def summarise(
+    benchmark: Benchmark, rows: list[dict], pooled: PooledNormalErrors | None, settings: EvalSettings, split: Split
+) -> dict:
     """The dataset values from the per-image rows (and the pooled normal state)."""
     scored = [r for r in rows if r.get("status") == "ok"]
     counts = {

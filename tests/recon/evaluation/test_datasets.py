@@ -161,8 +161,9 @@ def test_marigold_normals_layout_and_chw_predictions(tmp_path):
 
     np.save(pred / "test/000000_img.npy", convert_normals(sample.normal_gt, "opencv", "opengl").transpose(2, 0, 1))
     (pred / "predictions.json").write_text('{"layout": "marigold", "normal_convention": "opengl"}')
-    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "out",
-                       progress=False)  # fmt: skip
+    summary = evaluate(
+        benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "out", progress=False
+    )
     assert summary["aggregation"] == "per-image" and summary["metrics"]["mean"] < 1e-4
 
 

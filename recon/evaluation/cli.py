@@ -1,0 +1,300 @@
+"""``recon-eval``: score depth and normal predictions by the published benchmark protocols.
+
+Commands::
+
+    recon-eval list
+    recon-eval run --benchmark nyuv2-depth --data ROOT --predictions DIR --out OUT
+    recon-eval run --benchmark nyuv2-depth --data ROOT --geowizard --preset geowizard-paper --seeds 0,1,2 --out OUT
+    recon-eval run --benchmark diligent-bini --data DILIGENT_ROOT [--out OUT]
+    recon-eval summarize OUT [OUT ...]
+
+``run`` writes the per-image CSV, ``summary.json``, ``summary.md`` and
+``run.json`` into OUT (one sub-folder ``seed-N`` per seed of a live run) and
+resumes when OUT holds an interrupted run with the same settings.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from recon.cli_common import ArgumentParser, add_common_arguments, configure_logging, run_cli
+from recon.errors import InputError
+
+PROG = "recon-eval"
+PROTOCOL_BENCHMARKS = ("diligent-bini",)
+
+
+def build_parser() -> ArgumentParser:
+    from geowizard.config import PredictorConfig
+    from recon.conventions import CONVENTIONS
+    from recon.evaluation.alignment import ALIGNMENTS
+    from recon.evaluation.benchmarks import BENCHMARKS
+    from recon.evaluation.predictions import DEPTH_KINDS, LAYOUTS
+
+    parser = ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].split(": ", 1)[1])
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    listing = commands.add_parser("list", help="the benchmarks, their splits and published numbers")
+    add_common_arguments(listing)
+
+    run = commands.add_parser("run", help="score one benchmark into an output folder")
+    run.add_argument(
+        "--benchmark",
+        required=True,
+        choices=[*BENCHMARKS, *PROTOCOL_BENCHMARKS],
+        metavar="ID",
+        help="benchmark id (recon-eval list)",
+    )
+    run.add_argument("--data", required=True, type=Path, help="the benchmark root: folder, tar, or NYUv2 .mat")
+    run.add_argument("--out", type=Path, help="output folder (required except for diligent-bini)")
+    where = run.add_mutually_exclusive_group()
+    where.add_argument("--predictions", type=Path, help="a folder of predictions (with predictions.json)")
+    where.add_argument("--predictor", metavar="MODULE:FUNCTION", help="a Python function rgb -> {depth, normal}")
+    where.add_argument("--geowizard", action="store_true", help="predict with GeoWizard now (options below)")
+    run.add_argument("--split-file", type=Path, help="the benchmark's split file (default: fetched once, verified)")
+    run.add_argument("--custom-split", action="store_true", help="accept a split that is not the published one")
+    run.add_argument("--alignment", choices=ALIGNMENTS, help="override the alignment of the depth kind")
+    run.add_argument(
+        "--resize-predictions",
+        choices=("bilinear", "nearest"),
+        help="resize predictions of another shape to the ground truth (default: refuse them)",
+    )
+    run.add_argument("--aggregation", choices=("per-image", "pooled"), help="normal aggregation reported first")
+    run.add_argument("--skip-frame-check", action="store_true", help="skip the normal frame self-check")
+    run.add_argument("--gc", action="store_true", help="also score geometric consistency (depth + normal + camera)")
+    run.add_argument("--depth-kind", choices=DEPTH_KINDS, help="override predictions.json (or declare --predictor's)")
+    run.add_argument("--normal-convention", choices=sorted(CONVENTIONS), help="as --depth-kind, for normals")
+    run.add_argument("--layout", choices=LAYOUTS, help="override predictions.json's file layout")
+    run.add_argument(
+        "--preset", choices=("geowizard-paper",), help="the paper's live settings: 50 steps, ensemble 10, 768 px"
+    )
+    run.add_argument("--seeds", help="comma-separated seeds of a live run, one sub-folder each (default: --seed)")
+    run.add_argument("--bini-mode", choices=("fast", "reference"), default="fast", help="diligent-bini: BiNI mode")
+    PredictorConfig.add_arguments(run)
+    add_common_arguments(run)
+
+    summarize = commands.add_parser("summarize", help="print the summaries of runs; seeds: mean ± std and best")
+    summarize.add_argument("runs", nargs="+", type=Path, help="output folders of recon-eval run")
+    add_common_arguments(summarize)
+    parser.commands = {"list": listing, "run": run, "summarize": summarize}
+    return parser
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def list_benchmarks(args) -> int:
+    from recon.evaluation.benchmarks import BENCHMARKS
+
+    for benchmark in BENCHMARKS.values():
+        paper = "; ".join(
+            f"{m} {', '.join(f'{k} {v}' for k, v in vals.items())}" for m, vals in benchmark.paper.items()
+        )
+        print(f"{benchmark.id:24s} {benchmark.task:7s} {benchmark.aggregation:9s} {paper}")
+    print(f"{'diligent-bini':24s} {'normal integration (BiNI MADE, mm) on ../DiLiGenT'}")
+    return 0
+
+
+def _source(args, info_overrides: dict):
+    from recon.evaluation.predictions import CallablePredictions, PredictionFolder, PredictionInfo, read_prediction_info
+    from recon.evaluation.runner import Source
+
+    if args.predictions is not None:
+        base = read_prediction_info(args.predictions) if args.predictions.is_dir() else PredictionInfo()
+        info = replace(base, **info_overrides)
+        return Source(folder=PredictionFolder(args.predictions, info))
+    if args.predictor is not None:
+        module_name, _, function_name = args.predictor.partition(":")
+        try:
+            fn = getattr(importlib.import_module(module_name), function_name)
+        except (ImportError, AttributeError, ValueError) as error:
+            raise InputError(f"cannot import the predictor {args.predictor!r} ({error})") from None
+        info = PredictionInfo(predictor=args.predictor, **info_overrides)
+        return Source(predict=CallablePredictions(fn, info), info=info)
+    raise InputError("give --predictions DIR, --predictor MODULE:FUNCTION or --geowizard")
+
+
+def _reader_and_split(args, benchmark):
+    from recon.evaluation.benchmarks import Split, load_split
+    from recon.evaluation.datasets.archive import DataRoot
+
+    if args.data.suffix == ".mat":
+        import hashlib
+
+        from recon.evaluation.datasets.nyuv2 import NyuMat, read_mat_split
+
+        if benchmark.id != "nyuv2-depth" or args.split_file is None:
+            raise InputError(
+                "a .mat dataset is NYUv2's: use --benchmark nyuv2-depth --split-file splits.mat", args.data
+            )
+        lines = read_mat_split(args.split_file)
+        digest = hashlib.sha256(args.split_file.read_bytes()).hexdigest()
+        return NyuMat(args.data), Split(tuple(lines), digest, str(args.split_file), published=len(lines) == 654), None
+    root = DataRoot(args.data)
+    reader = benchmark.make_reader(root)
+    split = load_split(benchmark, root, args.split_file, custom=args.custom_split)
+    depth_range = getattr(reader, "depth_range", None)
+    return reader, split, depth_range
+
+
+def run_benchmark(args) -> int:
+    from recon.evaluation.benchmarks import get_benchmark
+    from recon.evaluation.runner import EvalSettings, evaluate, markdown_table
+
+    if args.benchmark == "diligent-bini":
+        return run_diligent(args)
+    if args.out is None:
+        raise InputError("--out is required")
+    benchmark = get_benchmark(args.benchmark)
+    settings = EvalSettings(
+        alignment=args.alignment,
+        resize_predictions=args.resize_predictions,
+        aggregation=args.aggregation,
+        frame_check=not args.skip_frame_check,
+        gc=args.gc,
+    )
+    overrides = {
+        k: v
+        for k, v in (
+            ("depth_kind", args.depth_kind),
+            ("normal_convention", args.normal_convention),
+            ("layout", args.layout),
+        )
+        if v is not None
+    }
+    for folder in (args.predictions,):
+        if folder is not None and _same(folder, args.out):
+            raise InputError("--out must not be the predictions folder", args.out)
+    if _same(args.data, args.out):
+        raise InputError("--out must not be the dataset root", args.out)
+    reader, split, depth_range = _reader_and_split(args, benchmark)
+    runs = []
+    if args.geowizard:
+        from geowizard.config import PredictorConfig
+        from recon.evaluation.live import PAPER_SEEDS, geowizard_source, paper_config
+
+        config = PredictorConfig.from_args(args)
+        if args.preset == "geowizard-paper":
+            config = paper_config(config)
+        seeds = _seeds(args.seeds) if args.seeds else (PAPER_SEEDS if args.preset else (config.seed,))
+        for seed in seeds:
+            seeded = replace(config, seed=seed)
+            out = args.out / f"seed-{seed}" if len(seeds) > 1 or args.seeds else args.out
+            runs.append((out, geowizard_source(seeded), {"seed": seed, "preset": args.preset}))
+    else:
+        runs.append((args.out, _source(args, overrides), None))
+    for out, source, run_info in runs:
+        summary = evaluate(
+            benchmark,
+            reader,
+            split,
+            source,
+            out,
+            settings,
+            depth_range=depth_range,
+            run_info=run_info,
+            progress=not args.quiet,
+        )
+        if not args.quiet:
+            print(markdown_table(summary), end="")
+    if len(runs) > 1 and not args.quiet:
+        print(seed_table([out for out, _, _ in runs]), end="")
+    return 0
+
+
+def _same(a: Path, b: Path) -> bool:
+    return a.exists() and b.exists() and a.resolve() == b.resolve()
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise InputError(f"--seeds takes comma-separated integers, got {text!r}") from None
+    if len(set(seeds)) != len(seeds):
+        raise InputError(f"--seeds lists a seed twice: {text!r}")
+    return seeds
+
+
+def run_diligent(args) -> int:
+    from recon.evaluation.diligent import diligent_table, score_diligent
+
+    rows = score_diligent(args.data, mode=args.bini_mode)
+    table = diligent_table(rows)
+    if args.out is not None:
+        from recon.io import write_bytes_atomic
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(
+            args.out / "summary.json",
+            (json.dumps({"benchmark": "diligent-bini", "rows": rows}, indent=2) + "\n").encode(),
+        )
+        write_bytes_atomic(args.out / "summary.md", table.encode())
+    if not args.quiet:
+        print(table, end="")
+    return 0
+
+
+def _read_summary(folder: Path) -> dict:
+    path = folder / "summary.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise InputError(f"not a finished recon-eval run ({error})", path) from None
+
+
+def seed_table(folders: list[Path]) -> str:
+    """Runs of one benchmark with several seeds: per seed, mean ± std, and the best seed (the paper's protocol)."""
+    summaries = [_read_summary(f) for f in folders]
+    if len({s["benchmark"] for s in summaries}) != 1:
+        raise InputError("summarize combines runs of one benchmark; these differ", folders[0])
+    task = summaries[0]["task"]
+    key, better = ("abs_rel", min) if task == "depth" else ("mean", min)
+    names = [n for n in summaries[0]["metrics"] if summaries[0]["metrics"][n] is not None]
+    lines = ["| run | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for folder, summary in zip(folders, summaries):
+        lines.append(f"| {folder.name} | " + " | ".join(f"{summary['metrics'][n]:.4f}" for n in names) + " |")
+    values = {n: np.array([s["metrics"][n] for s in summaries], dtype=float) for n in names}
+    lines.append(
+        "| mean ± std | " + " | ".join(f"{v.mean():.4f} ± {v.std(ddof=0):.4f}" for v in values.values()) + " |"
+    )
+    best = better(range(len(summaries)), key=lambda i: summaries[i]["metrics"][key])
+    lines.append(
+        f"| best-of-seeds by {key} ({folders[best].name}) | "
+        + " | ".join(f"{summaries[best]['metrics'][n]:.4f}" for n in names)
+        + " |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def summarize(args) -> int:
+    from recon.evaluation.runner import markdown_table
+
+    if len(args.runs) > 1:
+        print(seed_table(args.runs), end="")
+    else:
+        print(markdown_table(_read_summary(args.runs[0])), end="")
+    return 0
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    configure_logging(PROG, args.quiet)
+    work = {"list": list_benchmarks, "run": run_benchmark, "summarize": summarize}[args.command]
+
+    def guarded() -> int:
+        with warnings.catch_warnings():
+            return work(args)
+
+    return run_cli(PROG, guarded, debug=args.debug)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""GeoWizard run live inside an evaluation: the one place :mod:`recon.evaluation` reaches the predictor.
+
+Each sample is predicted from its decoded frame (the KITTI crop included)
+with the sample's domain and the config's seed, so results do not depend on
+the order of the samples or on how a split is sharded; the reference CLI
+seeds once per run instead, so the two cannot agree bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from recon.evaluation.predictions import Maps, PredictionInfo
+from recon.evaluation.runner import Source
+
+#: The paper's settings (authors, GeoWizard issues #14, #17, #36): 50 steps, ensemble 10, 768 px, seeds 0–4.
+PAPER_PRESET = {"num_inference_steps": 50, "ensemble_size": 10, "processing_resolution": 768}
+PAPER_SEEDS = (0, 1, 2, 3, 4)
+
+
+def paper_config(config):
+    """``config`` with the ``geowizard-paper`` preset's steps, ensemble and resolution."""
+    return replace(config, **PAPER_PRESET)
+
+
+def geowizard_source(config) -> Source:
+    """A :class:`~recon.evaluation.runner.Source` that predicts with GeoWizard as ``config`` describes.
+
+    Parameters
+    ----------
+    config : geowizard.config.PredictorConfig
+    """
+    predict = config.load_predictor(progress=False)
+
+    def run(sample) -> Maps:
+        prediction = predict(sample.rgb, sample.domain)
+        return Maps(prediction.depth, prediction.normal)
+
+    info = PredictionInfo(
+        depth_kind="depth",
+        normal_convention="opencv",
+        predictor=f"GeoWizard {config.model_version}",
+        settings={**config.settings(), "per_image_seeding": True},
+    )
+    return Source(predict=run, info=info)

@@ -1,0 +1,268 @@
+"""The runner and recon-eval: resume, missing rows, refusals, the frame self-check, one-line errors, live GeoWizard."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from recon.conventions import convert_normals
+from recon.errors import InputError
+from recon.evaluation import fixtures
+from recon.evaluation.benchmarks import get_benchmark, load_split
+from recon.evaluation.cli import main
+from recon.evaluation.datasets.archive import DataRoot
+from recon.evaluation.predictions import CallablePredictions, PredictionFolder, PredictionInfo
+from recon.evaluation.runner import EvalSettings, Source, evaluate
+from tests.conftest import tiny_predictor_options
+
+
+@pytest.fixture
+def nyu(tmp_path):
+    fixture = fixtures.write_nyu_folder(tmp_path / "data", frames=3)
+    benchmark = get_benchmark("nyuv2-depth")
+    root = DataRoot(fixture.root)
+    reader = benchmark.make_reader(root)
+    split = load_split(benchmark, root, fixture.split, custom=True)
+    samples = [reader.load(line) for line in split.lines]
+    return fixture, benchmark, reader, split, samples
+
+
+def rows_of(out):
+    with open(out / "per_image.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_missing_prediction_is_a_row_and_a_rerun_scores_only_it(tmp_path, nyu):
+    _, benchmark, reader, split, samples = nyu
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    held_back = pred / f"{samples[1].id}_depth.npy"
+    held_back.rename(tmp_path / "held.npy")
+    out = tmp_path / "out"
+    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    assert summary["n_missing"] == 1 and summary["n_scored"] == 2 and not summary["comparable"]
+    assert [r["status"] for r in rows_of(out)] == ["ok", "missing", "ok"]
+    first = rows_of(out)[0]
+    (tmp_path / "held.npy").rename(held_back)
+    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    assert summary["n_missing"] == 0 and summary["metrics"]["abs_rel"] < 1e-12
+    rows = rows_of(out)
+    assert [r["sample_id"] for r in rows] == [s.id for s in samples]  # one row each, split order
+    assert rows[0] == first  # not scored again
+
+
+def test_a_callable_is_called_once_per_sample_across_reruns(tmp_path, nyu):
+    _, benchmark, reader, split, samples = nyu
+    calls = []
+    truth = {s.rgb.tobytes(): s for s in samples}
+
+    def predict(rgb):
+        calls.append(1)
+        return {"depth": truth[rgb.tobytes()].depth_gt * 2 + 1}
+
+    source = lambda: Source(predict=CallablePredictions(predict, PredictionInfo()), info=PredictionInfo())
+    out = tmp_path / "out"
+    evaluate(benchmark, reader, split, source(), out, progress=False)
+    assert len(calls) == 3 and (out / "predictions" / f"{samples[0].id}_depth.npy").is_file()
+    (out / "per_image.csv").unlink()  # lose the scores: the saved predictions are re-scored, not re-predicted
+    summary = evaluate(benchmark, reader, split, source(), out, progress=False)
+    assert len(calls) == 3 and summary["n_scored"] == 3
+
+
+def test_other_settings_into_the_same_folder_are_refused(tmp_path, nyu):
+    _, benchmark, reader, split, samples = nyu
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "out", progress=False)
+    with pytest.raises(InputError, match="other settings"):
+        evaluate(
+            benchmark,
+            reader,
+            split,
+            Source(folder=PredictionFolder(pred)),
+            tmp_path / "out",
+            EvalSettings(alignment="median"),
+            progress=False,
+        )
+
+
+def test_a_wrong_shape_names_the_file_and_keeps_what_was_scored(tmp_path, nyu):
+    _, benchmark, reader, split, samples = nyu
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    bad = pred / f"{samples[1].id}_depth.npy"
+    np.save(bad, np.ones((240, 320)))
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match="240x320 but the ground truth is 480x640") as caught:
+        evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    assert str(bad) in str(caught.value)
+    assert [r["status"] for r in rows_of(out)] == ["ok"]
+    summary = evaluate(
+        benchmark,
+        reader,
+        split,
+        Source(folder=PredictionFolder(pred)),
+        tmp_path / "resized",
+        EvalSettings(resize_predictions="bilinear"),
+        progress=False,
+    )
+    assert summary["n_scored"] == 3
+
+
+def test_disparity_declared_as_depth_warns_of_negative_scales(tmp_path, nyu):
+    _, benchmark, reader, split, samples = nyu
+    pred = tmp_path / "pred"
+    for sample in samples:
+        (pred / sample.id).parent.mkdir(parents=True, exist_ok=True)
+        np.save(pred / f"{sample.id}_depth.npy", 1.0 / np.where(sample.depth_gt > 0, sample.depth_gt, 5.0))
+    with pytest.warns(UserWarning, match="probably disparity"):
+        summary = evaluate(
+            benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "a", progress=False
+        )
+    assert summary["n_negative_scale"] == 3
+    (pred / "predictions.json").write_text('{"depth_kind": "disparity"}')
+    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "b", progress=False)
+    assert summary["metrics"]["abs_rel"] < 1e-9
+
+
+def test_the_frame_self_check_names_the_convention(tmp_path):
+    fixture = fixtures.write_dsine(tmp_path)
+    benchmark = get_benchmark("nyuv2-normal")
+    root = DataRoot(fixture.root)
+    reader = benchmark.make_reader(root)
+    split = load_split(benchmark, root, fixture.split, custom=True)
+    sample = reader.load(split.lines[0])
+    pred = tmp_path / "pred"
+    (pred / "test").mkdir(parents=True)
+    np.save(pred / f"{sample.id}_normal.npy", convert_normals(sample.normal_gt, "opencv", "geowizard"))
+    with pytest.raises(InputError, match="look like the geowizard / dsine convention"):
+        evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "a", progress=False)
+    (pred / "predictions.json").write_text('{"normal_convention": "geowizard"}')
+    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "b", progress=False)
+    assert summary["metrics"]["mean"] < 1e-5
+
+
+def test_the_flat_reference_layout_is_refused_when_stems_collide(tmp_path):
+    fixture = fixtures.write_kitti(tmp_path)  # both frames are named 0000000005
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    (pred / "predictions.json").write_text('{"layout": "geowizard-ref"}')
+    code = main(
+        [
+            "run",
+            "--benchmark",
+            "kitti-eigen",
+            "--data",
+            str(fixture.root),
+            "--split-file",
+            str(fixture.split),
+            "--custom-split",
+            "--predictions",
+            str(pred),
+            "--out",
+            str(tmp_path / "out"),
+            "--quiet",
+        ]
+    )
+    assert code == 2
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("no_root", "no such dataset root"),
+        ("checksum", "split checksum mismatch"),
+        ("bad_manifest", "not a usable prediction manifest"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, case, message):
+    fixture = fixtures.write_scannet(tmp_path)
+    pred = fixtures.write_planted_predictions([], tmp_path / "pred")
+    if case == "bad_manifest":
+        (pred / "predictions.json").write_text('{"depth_kind": "inverse"}')
+    data = tmp_path / "nowhere" if case == "no_root" else fixture.root
+    argv = [
+        "run",
+        "--benchmark",
+        "scannet-depth",
+        "--data",
+        str(data),
+        "--split-file",
+        str(fixture.split),
+        "--predictions",
+        str(pred),
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    if case != "checksum":
+        argv.append("--custom-split")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("recon-eval: error: ") and message in err and err.count("\n") == 1
+
+
+def test_the_cli_scores_a_folder_and_summarize_reads_it(tmp_path, capsys):
+    fixture = fixtures.write_scannet(tmp_path)
+    benchmark = get_benchmark("scannet-depth")
+    root = DataRoot(fixture.root)
+    samples = [benchmark.make_reader(root).load(line) for line in fixture.split.read_text().split("\n") if line]
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    out = tmp_path / "out"
+    argv = [
+        "run",
+        "--benchmark",
+        "scannet-depth",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+        "--predictions",
+        str(pred),
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| abs_rel | 0.000 | 6.1 | 6.4 |" in printed and "custom split" in printed
+    run = json.loads((out / "run.json").read_text())
+    assert run["split_sha256"] == __import__("hashlib").sha256(fixture.split.read_bytes()).hexdigest()
+    assert run["predictions"]["depth_kind"] == "depth" and "finished" in run
+    assert main(["summarize", str(out)]) == 0
+    assert "scannet-depth: 1 of 1 scored" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_live_geowizard_from_a_tiny_checkpoint_with_two_seeds(tmp_path, capsys):
+    from geowizard.testing import save_tiny_checkpoint
+
+    checkpoint = save_tiny_checkpoint(tmp_path / "tiny")
+    fixture = fixtures.write_scannet(tmp_path)
+    out = tmp_path / "out"
+    argv = [
+        "run",
+        "--benchmark",
+        "scannet-depth",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+        "--geowizard",
+        *tiny_predictor_options(checkpoint),
+        "--seeds",
+        "0,1",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "best-of-seeds by abs_rel" in printed and "mean ± std" in printed
+    for seed in (0, 1):
+        run = json.loads((out / f"seed-{seed}" / "run.json").read_text())
+        assert run["predictions"]["settings"]["seed"] == seed and run["predictions"]["predictor"] == "GeoWizard v1"
+        saved = np.load(out / f"seed-{seed}" / "predictions" / "scene0001_00/color/000000_depth.npy")
+        assert saved.shape == (48, 64) and np.isfinite(saved).all()
+    a, b = (np.load(out / f"seed-{s}" / "predictions" / "scene0001_00/color/000000_depth.npy") for s in (0, 1))
+    assert not np.array_equal(a, b)  # the seeds differ
+    assert main(argv) == 0  # a finished run: nothing predicted again, same numbers
