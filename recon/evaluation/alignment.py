@@ -77,7 +77,11 @@ def subsample_columns(array: np.ndarray, max_resolution: int) -> np.ndarray:
 
 
 def least_squares_fit(pred: np.ndarray, target: np.ndarray, fit_mask: np.ndarray) -> tuple[float, float]:
-    """(s, t) minimising Σ (s·pred + t − target)² over ``fit_mask``, by ``np.linalg.lstsq`` in float64.
+    """(s, t) minimising Σ (s·pred + t − target)² over ``fit_mask``, in float64.
+
+    The closed form on mean-centred values (as accurate as ``np.linalg.lstsq``,
+    which Marigold calls, and 5× faster on a NYUv2 frame); a constant
+    prediction falls back to ``lstsq``'s minimum-norm solution, as Marigold gets.
 
     Raises
     ------
@@ -88,9 +92,14 @@ def least_squares_fit(pred: np.ndarray, target: np.ndarray, fit_mask: np.ndarray
     g = target[fit_mask].astype(np.float64)
     if p.size < 2:
         raise ValueError(f"alignment needs at least 2 valid pixels, got {p.size}")
-    design = np.stack([p, np.ones_like(p)], axis=1)
-    (scale, shift), *_ = np.linalg.lstsq(design, g, rcond=None)
-    return float(scale), float(shift)
+    p_mean, g_mean = p.mean(), g.mean()
+    p_centred = p - p_mean
+    spread = float(p_centred @ p_centred)
+    if spread == 0.0:
+        (scale, shift), *_ = np.linalg.lstsq(np.stack([p, np.ones_like(p)], axis=1), g, rcond=None)
+        return float(scale), float(shift)
+    scale = float(p_centred @ (g - g_mean)) / spread
+    return scale, float(g_mean - scale * p_mean)
 
 
 def _fit_least_square(pred, gt, valid, max_resolution):

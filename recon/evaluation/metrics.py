@@ -74,13 +74,13 @@ def depth_errors(depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[s
         raise ValueError("no valid pixel to score")
     diff = d - g
     log_diff = np.log(d) - np.log(g)
-    ratio = np.maximum(d / g, g / d)
+    ratio = np.maximum(d / g, g / d)  # not exp|log_diff|: δ must count the same boundary pixels as the references
     return {
         "abs_rel": float(np.mean(np.abs(diff) / g)),
         "sq_rel": float(np.mean(diff**2 / g)),
         "rmse": float(np.sqrt(np.mean(diff**2))),
         "rmse_log": float(np.sqrt(np.mean(log_diff**2))),
-        "log10": float(np.mean(np.abs(np.log10(d) - np.log10(g)))),
+        "log10": float(np.mean(np.abs(log_diff)) / np.log(10.0)),
         "delta1": float(np.mean(ratio < 1.25)),
         "delta2": float(np.mean(ratio < 1.25**2)),
         "delta3": float(np.mean(ratio < 1.25**3)),

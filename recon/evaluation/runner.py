@@ -27,7 +27,9 @@ import platform
 import sys
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -71,6 +73,8 @@ CSV_COLUMNS = (
 )
 #: Samples the normal frame self-check looks at, and the margin (degrees) a sign pattern must win by.
 FRAME_CHECK_SAMPLES, FRAME_CHECK_MARGIN = 20, 10.0
+#: Threads that decode and score prediction files at once.
+SCORING_THREADS = 4
 #: Share of images with a negative fitted scale above which a depth file is probably disparity.
 NEGATIVE_SCALE_SHARE = 0.05
 
@@ -399,25 +403,31 @@ def evaluate(
     if benchmark.task == "normal" and settings.frame_check and todo:
         _run_frame_check(todo, reader, maps_of, settings, source)
 
+    def process(item: tuple[str, str]) -> tuple[str, dict, np.ndarray | None]:
+        sample_id, line = item
+        begin = time.perf_counter()
+        holder: dict = {}
+        load = lambda: holder.setdefault("sample", reader.load(line))
+        maps, where, _ = maps_of(sample_id, load)
+        if maps is None:
+            row, errors = {"sample_id": sample_id, "status": "missing", "message": "no prediction"}, None
+        else:
+            row, errors = score_sample(
+                load(), maps, benchmark, settings, source.info, where=where, depth_range=depth_range
+            )
+        row["seconds"] = round(time.perf_counter() - begin, 4)
+        return sample_id, row, errors
+
+    # Files are decoded and scored by a few threads (numpy and Pillow release the GIL); a live predictor
+    # runs one sample at a time. Results are taken in split order, so the CSV is the same either way.
+    workers = 1 if source.predict is not None else min(SCORING_THREADS, os.cpu_count() or 1)
     new_file = not csv_path.is_file()
     bar = _progress_bar(len(todo), progress)
-    with open(csv_path, "a", newline="") as f:
+    with open(csv_path, "a", newline="") as f, ThreadPoolExecutor(max_workers=workers) as pool:
         writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
         if new_file:
             writer.writeheader()
-        for sample_id, line in todo:
-            begin = time.perf_counter()
-            holder: dict = {}
-            load = lambda line=line: holder.setdefault("sample", reader.load(line))
-            maps, where, _ = maps_of(sample_id, load)
-            if maps is None:
-                row, errors = {"sample_id": sample_id, "status": "missing", "message": "no prediction"}, None
-            else:
-                sample = load()
-                row, errors = score_sample(
-                    sample, maps, benchmark, settings, source.info, where=where, depth_range=depth_range
-                )
-            row["seconds"] = round(time.perf_counter() - begin, 4)
+        for sample_id, row, errors in _ordered(pool, process, todo, window=2 * workers):
             if errors is not None and row["status"] == "ok" and sample_id not in pooled_ids:
                 pooled.add(errors)
                 pooled_ids.add(sample_id)
@@ -443,6 +453,17 @@ def evaluate(
     write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
     _write_json(run_path, {**run, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     return summary
+
+
+def _ordered(pool: ThreadPoolExecutor, fn: Callable, items: list, *, window: int):
+    """``fn`` over ``items`` on ``pool``, results in order, at most ``window`` in flight (bounded memory)."""
+    pending: deque = deque()
+    for item in items:
+        pending.append(pool.submit(fn, item))
+        if len(pending) >= window:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
 
 
 def _run_frame_check(todo, reader, maps_of, settings, source) -> None:
