@@ -24,9 +24,14 @@ reader             layout                                                 module
 from __future__ import annotations
 
 from pathlib import PurePosixPath
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from recon.evaluation.samples import Sample
+
+if TYPE_CHECKING:  # pragma: no cover
+    import numpy as np
+
+    from recon.evaluation.datasets.archive import DataRoot
 
 
 class Reader(Protocol):
@@ -37,6 +42,33 @@ class Reader(Protocol):
 
     def load(self, line: str) -> Sample:
         """Decode the sample; an :class:`~recon.errors.InputError` names the file at fault."""
+
+
+class RootReader:
+    """Base of the readers whose split lines start with the RGB path, relative to a :class:`DataRoot`.
+
+    Subclasses set :attr:`columns` (how many leading columns a line must have) and write ``load``.
+    """
+
+    columns = 1
+
+    def __init__(self, root: "DataRoot") -> None:
+        self.root = root
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.root!r})"
+
+    def columns_of(self, line: str) -> list[str]:
+        return split_columns(line, self.columns, str(self.root.path))
+
+    def sample_id(self, line: str) -> str:
+        return strip_suffix(self.columns_of(line)[0])
+
+    def read_rgb(self, relative: str) -> "np.ndarray":
+        """(H, W, 3) uint8 of an image in the root."""
+        from recon.evaluation.datasets.archive import decode_rgb
+
+        return decode_rgb(self.root.read(relative), self.root.where(relative))
 
 
 def strip_suffix(relative: str) -> str:

@@ -13,8 +13,8 @@ import numpy as np
 
 from recon.conventions import convert_normals
 from recon.errors import InputError
-from recon.evaluation.datasets import split_columns, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_npy, decode_rgb
+from recon.evaluation.datasets import RootReader, strip_suffix
+from recon.evaluation.datasets.archive import DataRoot, decode_npy
 from recon.evaluation.samples import Sample
 
 MIN_DEPTH, MAX_DEPTH = 0.6, 350.0
@@ -27,20 +27,18 @@ def path_domain(relative: str) -> str:
     return "indoor" if "indoors/" in f"{relative.removeprefix('./')}" else "outdoor"
 
 
-class Diode:
-    """DIODE depth (and normals); split lines ``rgb depth mask`` relative to the root."""
+class Diode(RootReader):
+    """DIODE depth (and normals); split lines ``rgb [depth mask]`` relative to the root."""
 
     def __init__(self, root: DataRoot, *, normals: bool = False) -> None:
-        self.root, self.normals = root, normals
-
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 1, str(self.root.path))[0])
+        super().__init__(root)
+        self.normals = normals
 
     def load(self, line: str) -> Sample:
-        columns = split_columns(line, 1, str(self.root.path))
+        columns = self.columns_of(line)
         rgb_path = columns[0]
         stem = strip_suffix(rgb_path)
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb = self.read_rgb(rgb_path)
         if self.normals:
             normal_path = f"{stem}_normal.npy"
             where = self.root.where(normal_path)

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon.evaluation.datasets import split_columns, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_float32_raw, decode_rgb
+from recon.evaluation.datasets import RootReader, strip_suffix
+from recon.evaluation.datasets.archive import decode_float32_raw
 from recon.evaluation.samples import Sample
 
 MIN_DEPTH = 1e-5
@@ -25,18 +25,14 @@ def scene_domain(rgb_path: str) -> str:
     return "indoor" if scene in INDOOR_SCENES else "outdoor"
 
 
-class Eth3d:
+class Eth3d(RootReader):
     """ETH3D; split lines ``rgb depth`` relative to the root."""
 
-    def __init__(self, root: DataRoot) -> None:
-        self.root = root
-
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 2, str(self.root.path))[0])
+    columns = 2
 
     def load(self, line: str) -> Sample:
-        rgb_path, depth_path = split_columns(line, 2, str(self.root.path))[:2]
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb_path, depth_path = self.columns_of(line)[:2]
+        rgb = self.read_rgb(rgb_path)
         depth = decode_float32_raw(self.root.read(depth_path), self.root.where(depth_path), rgb.shape[:2])
         depth = np.where(np.isfinite(depth), depth, 0.0)
         return Sample(

@@ -25,8 +25,8 @@ from recon.camera import Intrinsics
 from recon.cli_common import IMAGE_SUFFIXES
 from recon.conventions import check_convention, convert_normals
 from recon.errors import InputError
-from recon.evaluation.datasets import split_columns, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_image, decode_npy, decode_rgb
+from recon.evaluation.datasets import RootReader, strip_suffix
+from recon.evaluation.datasets.archive import DataRoot, decode_image, decode_npy
 from recon.evaluation.samples import Sample
 
 SETTINGS_FILE = "eval.json"
@@ -70,24 +70,21 @@ def list_samples(root: DataRoot) -> list[str]:
     return lines
 
 
-class Folder:
+class Folder(RootReader):
     """The generic folder layout of the module docstring; split lines are image paths."""
 
     def __init__(self, root: DataRoot) -> None:
-        self.root = root
+        super().__init__(root)
         self.settings = read_settings(root)
 
     @property
     def depth_range(self) -> tuple[float, float]:
         return self.settings["min_depth"], self.settings["max_depth"]
 
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 1, str(self.root.path))[0])
-
     def load(self, line: str) -> Sample:
-        rgb_path = split_columns(line, 1, str(self.root.path))[0]
+        rgb_path = self.columns_of(line)[0]
         stem = strip_suffix(rgb_path)
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb = self.read_rgb(rgb_path)
         shape = rgb.shape[:2]
         mask = np.ones(shape, dtype=bool)
         if self.root.exists(f"{stem}_mask.png"):

@@ -15,8 +15,8 @@ import numpy as np
 
 from recon.camera import Intrinsics
 from recon.errors import InputError
-from recon.evaluation.datasets import split_columns, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_rgb, decode_uint16
+from recon.evaluation.datasets import RootReader, strip_suffix
+from recon.evaluation.datasets.archive import DataRoot, decode_uint16
 from recon.evaluation.samples import Sample, eigen_crop
 
 KB_HEIGHT, KB_WIDTH = 352, 1216
@@ -49,20 +49,20 @@ def has_ground_truth(line: str) -> bool:
     return len(columns) >= 2 and columns[1] != "None"
 
 
-class Kitti:
+class Kitti(RootReader):
     """KITTI Eigen split; split lines ``rgb gt focal`` relative to the root."""
+
+    columns = 2
 
     def __init__(self, root: DataRoot, crop: str = "eigen") -> None:
         if crop not in CROPS:
             raise ValueError(f"crop must be one of {', '.join(CROPS)}, got {crop!r}")
-        self.root, self.crop = root, crop
-
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 2, str(self.root.path))[0])
+        super().__init__(root)
+        self.crop = crop
 
     def load(self, line: str) -> Sample:
-        rgb_path, gt_path, *rest = split_columns(line, 2, str(self.root.path))
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb_path, gt_path, *rest = self.columns_of(line)
+        rgb = self.read_rgb(rgb_path)
         depth = decode_uint16(self.root.read(gt_path), self.root.where(gt_path)) / 256.0
         if rgb.shape[:2] != depth.shape:
             raise InputError(f"RGB is {rgb.shape[:2]} but depth is {depth.shape}", self.root.where(gt_path))

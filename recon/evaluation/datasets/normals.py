@@ -21,8 +21,8 @@ import numpy as np
 from recon.camera import Intrinsics
 from recon.conventions import convert_normals
 from recon.errors import InputError
-from recon.evaluation.datasets import split_columns, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_exr_rgb, decode_image, decode_npy, decode_rgb
+from recon.evaluation.datasets import RootReader, strip_suffix
+from recon.evaluation.datasets.archive import DataRoot, decode_exr_rgb, decode_image, decode_npy
 from recon.evaluation.samples import Sample
 
 DSINE_CONVENTION = "dsine"
@@ -43,19 +43,17 @@ def _intrinsics(root: DataRoot, path: str, shape: tuple[int, int]) -> Intrinsics
     return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), shape[1], shape[0])
 
 
-class DsineNormals:
+class DsineNormals(RootReader):
     """DSINE's evaluation sets; ``domain`` is the set's (Sintel: outdoor, the rest indoor)."""
 
     def __init__(self, root: DataRoot, domain: str = "indoor") -> None:
-        self.root, self.domain = root, domain
-
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 1, str(self.root.path))[0])
+        super().__init__(root)
+        self.domain = domain
 
     def load(self, line: str) -> Sample:
-        rgb_path = split_columns(line, 1, str(self.root.path))[0]
+        rgb_path = self.columns_of(line)[0]
         stem = _stem(rgb_path)
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb = self.read_rgb(rgb_path)
         png, exr = f"{stem}_normal.png", f"{stem}_normal.exr"
         if self.root.exists(exr) and not self.root.exists(png):
             stored = decode_exr_rgb(self.root.read(exr), self.root.where(exr))
@@ -78,21 +76,19 @@ class DsineNormals:
         )
 
 
-class MarigoldNormals:
+class MarigoldNormals(RootReader):
     """Marigold's normals evaluation copy: ``<name>_img.png`` + ``<name>_normal.npy`` (H, W, 3)."""
 
     def __init__(self, root: DataRoot, domain: str | None = "indoor", convention: str = MARIGOLD_CONVENTION) -> None:
-        self.root, self.domain, self.convention = root, domain, convention
-
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 1, str(self.root.path))[0])
+        super().__init__(root)
+        self.domain, self.convention = domain, convention
 
     def load(self, line: str) -> Sample:
         from recon.evaluation.datasets.diode import path_domain
 
-        rgb_path = split_columns(line, 1, str(self.root.path))[0]
+        rgb_path = self.columns_of(line)[0]
         stem = _stem(rgb_path)
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb = self.read_rgb(rgb_path)
         normal_path = f"{stem}_normal.npy"
         stored = decode_npy(self.root.read(normal_path), self.root.where(normal_path), ndim=(3,)).astype(np.float64)
         if stored.shape != (*rgb.shape[:2], 3):

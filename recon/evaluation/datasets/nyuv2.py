@@ -14,8 +14,8 @@ import numpy as np
 
 from recon.camera import Intrinsics
 from recon.errors import InputError
-from recon.evaluation.datasets import split_columns, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_rgb, decode_uint16
+from recon.evaluation.datasets import RootReader, strip_suffix
+from recon.evaluation.datasets.archive import decode_uint16
 from recon.evaluation.samples import Sample, eigen_crop
 
 EIGEN_ROWS = (45, 471)
@@ -35,18 +35,14 @@ def nyu_sample(sample_id: str, rgb: np.ndarray, depth: np.ndarray, where: str) -
     return Sample(sample_id, rgb, "indoor", depth_gt=depth, depth_valid=valid, intrinsics=intrinsics)
 
 
-class NyuFolder:
+class NyuFolder(RootReader):
     """Marigold's ``nyu_labeled_extracted`` layout; split lines ``rgb depth filled`` (relative paths)."""
 
-    def __init__(self, root: DataRoot) -> None:
-        self.root = root
-
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 2, str(self.root.path))[0])
+    columns = 2
 
     def load(self, line: str) -> Sample:
-        rgb_path, depth_path = split_columns(line, 2, str(self.root.path))[:2]
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb_path, depth_path = self.columns_of(line)[:2]
+        rgb = self.read_rgb(rgb_path)
         depth = decode_uint16(self.root.read(depth_path), self.root.where(depth_path)) / 1000.0
         return nyu_sample(strip_suffix(rgb_path), rgb, depth, self.root.where(depth_path))
 

@@ -6,25 +6,21 @@ Valid: 1e-3 < g < 10 m. The tar's colour frames are already 640×480; raw
 
 from __future__ import annotations
 
-from recon.evaluation.datasets import split_columns, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_rgb, decode_uint16
+from recon.evaluation.datasets import RootReader, strip_suffix
+from recon.evaluation.datasets.archive import decode_uint16
 from recon.evaluation.samples import Sample
 
 MIN_DEPTH, MAX_DEPTH = 1e-3, 10.0
 
 
-class ScanNet:
+class ScanNet(RootReader):
     """ScanNet; split lines ``color depth`` relative to the root."""
 
-    def __init__(self, root: DataRoot) -> None:
-        self.root = root
-
-    def sample_id(self, line: str) -> str:
-        return strip_suffix(split_columns(line, 2, str(self.root.path))[0])
+    columns = 2
 
     def load(self, line: str) -> Sample:
-        rgb_path, depth_path = split_columns(line, 2, str(self.root.path))[:2]
-        rgb = decode_rgb(self.root.read(rgb_path), self.root.where(rgb_path))
+        rgb_path, depth_path = self.columns_of(line)[:2]
+        rgb = self.read_rgb(rgb_path)
         depth = decode_uint16(self.root.read(depth_path), self.root.where(depth_path)) / 1000.0
         valid = (depth > MIN_DEPTH) & (depth < MAX_DEPTH)
         return Sample(strip_suffix(rgb_path), rgb, "indoor", depth_gt=depth, depth_valid=valid)
