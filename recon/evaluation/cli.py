@@ -245,8 +245,10 @@ def _read_summary(folder: Path) -> dict:
     path = folder / "summary.json"
     try:
         return json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise InputError(f"not a finished recon-eval run ({error})", path) from None
+    except OSError as error:
+        raise InputError(f"not a finished recon-eval run ({error.strerror.lower()})", path) from None
+    except ValueError:
+        raise InputError("not a finished recon-eval run (damaged summary)", path) from None
 
 
 def seed_table(folders: list[Path]) -> str:
