@@ -80,25 +80,25 @@ def least_squares_fit(pred: np.ndarray, target: np.ndarray, fit_mask: np.ndarray
     """(s, t) minimising Σ (s·pred + t − target)² over ``fit_mask``, in float64.
 
     The closed form on mean-centred values (as accurate as ``np.linalg.lstsq``,
-    which Marigold calls, and 5× faster on a NYUv2 frame); a constant
-    prediction falls back to ``lstsq``'s minimum-norm solution, as Marigold gets.
+    which Marigold calls), summed by a compiled kernel without masked copies;
+    a constant prediction falls back to ``lstsq``'s minimum-norm solution, as Marigold gets.
 
     Raises
     ------
     ValueError
         Fewer than 2 pixels to fit.
     """
-    p = pred[fit_mask].astype(np.float64)
-    g = target[fit_mask].astype(np.float64)
-    if p.size < 2:
-        raise ValueError(f"alignment needs at least 2 valid pixels, got {p.size}")
-    p_mean, g_mean = p.mean(), g.mean()
-    p_centred = p - p_mean
-    spread = float(p_centred @ p_centred)
+    from recon.evaluation._depth_kernels import moments
+
+    pred, target = np.asarray(pred, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    count, p_mean, g_mean, spread, cross = moments(pred, target, np.asarray(fit_mask, dtype=np.bool_))
+    if count < 2:
+        raise ValueError(f"alignment needs at least 2 valid pixels, got {count}")
     if spread == 0.0:
+        p, g = pred[fit_mask], target[fit_mask]
         (scale, shift), *_ = np.linalg.lstsq(np.stack([p, np.ones_like(p)], axis=1), g, rcond=None)
         return float(scale), float(shift)
-    scale = float(p_centred @ (g - g_mean)) / spread
+    scale = cross / spread
     return scale, float(g_mean - scale * p_mean)
 
 
@@ -160,7 +160,7 @@ def align_depth(
     if method not in ALIGNMENTS:
         raise ValueError(f"unknown alignment {method!r}; choose one of {', '.join(ALIGNMENTS)}")
     valid = valid & np.isfinite(pred)
-    pred64 = pred.astype(np.float64)
+    pred64 = np.asarray(pred, dtype=np.float64)
     if method == "least_square_disparity":
         gt_disparity = np.where(gt > 0, 1.0 / np.where(gt > 0, gt, 1.0), 0.0)
         scale, shift = least_squares_fit(pred64, gt_disparity, valid & (gt > 0) & (pred64 > 0))
@@ -175,5 +175,6 @@ def align_depth(
         else:
             scale, shift = 1.0, 0.0
         depth = scale * pred64 + shift
-    depth = np.maximum(np.clip(depth, min_depth, max_depth), DEPTH_FLOOR)
+    np.clip(depth, min_depth, max_depth, out=depth)
+    np.maximum(depth, DEPTH_FLOOR, out=depth)
     return AlignedDepth(depth, scale, shift)

@@ -18,6 +18,8 @@ range clipping there, and zero-length normals are dropped there but count as
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from recon.camera import Intrinsics
@@ -68,24 +70,28 @@ def depth_errors(depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[s
         as fractions (×100 for the paper's tables), ``rmse`` in metres,
         ``rmse_log`` and ``log10`` in log units, ``i_rmse`` in 1/m, ``silog`` ×100.
     """
-    d = depth[valid].astype(np.float64)
-    g = gt[valid].astype(np.float64)
-    if d.size == 0:
+    from recon.evaluation._depth_kernels import SUMS, depth_sums
+
+    sums = dict(
+        zip(SUMS, depth_sums(np.asarray(depth, np.float64), np.asarray(gt, np.float64), np.asarray(valid, np.bool_)))
+    )
+    n = sums["n"]
+    if n == 0:
         raise ValueError("no valid pixel to score")
-    diff = d - g
-    log_diff = np.log(d) - np.log(g)
-    ratio = np.maximum(d / g, g / d)  # not exp|log_diff|: δ must count the same boundary pixels as the references
+    mean = {name: value / n for name, value in sums.items()}
     return {
-        "abs_rel": float(np.mean(np.abs(diff) / g)),
-        "sq_rel": float(np.mean(diff**2 / g)),
-        "rmse": float(np.sqrt(np.mean(diff**2))),
-        "rmse_log": float(np.sqrt(np.mean(log_diff**2))),
-        "log10": float(np.mean(np.abs(log_diff)) / np.log(10.0)),
-        "delta1": float(np.mean(ratio < 1.25)),
-        "delta2": float(np.mean(ratio < 1.25**2)),
-        "delta3": float(np.mean(ratio < 1.25**3)),
-        "i_rmse": float(np.sqrt(np.mean((1.0 / d - 1.0 / g) ** 2))),
-        "silog": float(100.0 * np.sqrt(np.mean(log_diff**2) - np.mean(log_diff) ** 2)),
+        "abs_rel": mean["abs_rel"],
+        "sq_rel": mean["sq_rel"],
+        "rmse": math.sqrt(mean["sq"]),
+        "rmse_log": math.sqrt(mean["log_sq"]),
+        "log10": mean["log10"],
+        # δ compares max(d/g, g/d) with 1.25ᵏ, not |log d − log g| with log 1.25ᵏ, so that exactly the
+        # references' boundary pixels count
+        "delta1": mean["delta1"],
+        "delta2": mean["delta2"],
+        "delta3": mean["delta3"],
+        "i_rmse": math.sqrt(mean["inv_sq"]),
+        "silog": 100.0 * math.sqrt(max(mean["log_sq"] - mean["log"] ** 2, 0.0)),
     }
 
 

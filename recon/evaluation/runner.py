@@ -18,6 +18,7 @@ folder scored with other settings is refused (use a new ``--out``).
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import json
 import logging
@@ -406,8 +407,7 @@ def evaluate(
     def process(item: tuple[str, str]) -> tuple[str, dict, np.ndarray | None]:
         sample_id, line = item
         begin = time.perf_counter()
-        holder: dict = {}
-        load = lambda: holder.setdefault("sample", reader.load(line))
+        load = functools.cache(lambda: reader.load(line))  # decoded once, only when needed
         maps, where, _ = maps_of(sample_id, load)
         if maps is None:
             row, errors = {"sample_id": sample_id, "status": "missing", "message": "no prediction"}, None
@@ -470,8 +470,7 @@ def _run_frame_check(todo, reader, maps_of, settings, source) -> None:
     rng = np.random.default_rng(0)
     pairs = []
     for sample_id, line in todo[:FRAME_CHECK_SAMPLES]:
-        holder: dict = {}
-        load = lambda line=line: holder.setdefault("sample", reader.load(line))
+        load = functools.cache(lambda line=line: reader.load(line))
         maps, where, _ = maps_of(sample_id, load)
         if maps is None or maps.normal is None:
             continue

@@ -266,3 +266,15 @@ def test_live_geowizard_from_a_tiny_checkpoint_with_two_seeds(tmp_path, capsys):
     a, b = (np.load(out / f"seed-{s}" / "predictions" / "scene0001_00/color/000000_depth.npy") for s in (0, 1))
     assert not np.array_equal(a, b)  # the seeds differ
     assert main(argv) == 0  # a finished run: nothing predicted again, same numbers
+
+
+def test_each_sample_is_decoded_once_when_a_callable_predicts(tmp_path, nyu):
+    _, benchmark, reader, split, samples = nyu
+    loads = []
+    original = reader.load
+    reader.load = lambda line: loads.append(line) or original(line)
+    truth = {s.rgb.tobytes(): s for s in samples}
+    info = PredictionInfo()
+    source = Source(predict=CallablePredictions(lambda rgb: {"depth": truth[rgb.tobytes()].depth_gt}, info), info=info)
+    evaluate(benchmark, reader, split, source, tmp_path / "out", progress=False)
+    assert sorted(loads) == sorted(split.lines)

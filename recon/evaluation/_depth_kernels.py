@@ -1,0 +1,80 @@
+"""Compiled kernels for the depth protocol (numba): the least-squares sums and every depth metric in one pass.
+
+Why hand-written loops: scoring a NYUv2 frame with numpy makes some twenty
+whole-image temporaries (masked copies, differences, logarithms, ratios),
+and the allocations, not the arithmetic, set the speed; they also serialise
+threads on page faults, so a thread pool did not help. Here each pixel is
+read once and its terms go to running sums. Summation runs in float64 in
+pixel order, which differs from numpy's pairwise sums by ~1e-12 relative;
+the tests hold these kernels to the numpy definitions and to an
+independent torch implementation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: Order of the sums :func:`depth_sums` returns.
+SUMS = ("n", "abs_rel", "sq_rel", "sq", "log", "log_sq", "log10", "delta1", "delta2", "delta3", "inv_sq")
+_LOG10 = math.log(10.0)
+
+
+@njit(cache=True, nogil=True)
+def moments(pred, target, mask):
+    """(n, mean p, mean g, Σ (p − p̄)², Σ (p − p̄)(g − ḡ)) over ``mask``; two passes for a centred fit."""
+    n = 0
+    sum_p = 0.0
+    sum_g = 0.0
+    height, width = pred.shape
+    for i in range(height):
+        for j in range(width):
+            if mask[i, j]:
+                n += 1
+                sum_p += pred[i, j]
+                sum_g += target[i, j]
+    if n == 0:
+        return 0, 0.0, 0.0, 0.0, 0.0
+    mean_p = sum_p / n
+    mean_g = sum_g / n
+    spread = 0.0
+    cross = 0.0
+    for i in range(height):
+        for j in range(width):
+            if mask[i, j]:
+                dp = pred[i, j] - mean_p
+                spread += dp * dp
+                cross += dp * (target[i, j] - mean_g)
+    return n, mean_p, mean_g, spread, cross
+
+
+@njit(cache=True, nogil=True)
+def depth_sums(depth, gt, valid):
+    """The sums of :data:`SUMS` over ``valid`` (depth and gt positive there)."""
+    out = np.zeros(len(SUMS))
+    t1, t2, t3 = 1.25, 1.25**2, 1.25**3
+    height, width = depth.shape
+    for i in range(height):
+        for j in range(width):
+            if not valid[i, j]:
+                continue
+            d = depth[i, j]
+            g = gt[i, j]
+            diff = d - g
+            log_diff = math.log(d) - math.log(g)
+            ratio = max(d / g, g / d)
+            inv = 1.0 / d - 1.0 / g
+            out[0] += 1.0
+            out[1] += abs(diff) / g
+            out[2] += diff * diff / g
+            out[3] += diff * diff
+            out[4] += log_diff
+            out[5] += log_diff * log_diff
+            out[6] += abs(log_diff) / _LOG10
+            out[7] += ratio < t1
+            out[8] += ratio < t2
+            out[9] += ratio < t3
+            out[10] += inv * inv
+    return out
