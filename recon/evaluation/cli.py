@@ -6,6 +6,7 @@ Commands::
     recon-eval run --benchmark nyuv2-depth --data ROOT --predictions DIR --out OUT
     recon-eval run --benchmark nyuv2-depth --data ROOT --geowizard --preset geowizard-paper --seeds 0,1,2 --out OUT
     recon-eval run --benchmark diligent-bini --data DILIGENT_ROOT [--out OUT]
+    recon-eval mesh --pred-mesh MESH --gt-mesh GT.obj --scene MONOSDF_SCAN_DIR
     recon-eval summarize OUT [OUT ...]
 
 ``run`` writes the per-image CSV, ``summary.json``, ``summary.md`` and
@@ -79,10 +80,22 @@ def build_parser() -> ArgumentParser:
     PredictorConfig.add_arguments(run)
     add_common_arguments(run)
 
+    mesh = commands.add_parser("mesh", help="the MonoSDF ScanNet mesh protocol on one scene (GeoWizard's Table 4)")
+    mesh.add_argument(
+        "--pred-mesh", required=True, type=Path, help="the reconstructed mesh, MonoSDF's normalised frame"
+    )
+    mesh.add_argument("--gt-mesh", required=True, type=Path, help="the scene's GTmesh_lowres/<id>.obj (world, metres)")
+    mesh.add_argument(
+        "--scene", required=True, type=Path, help="MonoSDF's scan<k>/ folder (cameras.npz, pose/, intrinsic/)"
+    )
+    mesh.add_argument("--no-refuse", action="store_true", help="skip the TSDF re-fusion (not the protocol)")
+    mesh.add_argument("--out", type=Path, help="write summary.json and summary.md here")
+    add_common_arguments(mesh)
+
     summarize = commands.add_parser("summarize", help="print the summaries of runs; seeds: mean ± std and best")
     summarize.add_argument("runs", nargs="+", type=Path, help="output folders of recon-eval run")
     add_common_arguments(summarize)
-    parser.commands = {"list": listing, "run": run, "summarize": summarize}
+    parser.commands = {"list": listing, "run": run, "mesh": mesh, "summarize": summarize}
     return parser
 
 
@@ -241,6 +254,50 @@ def run_diligent(args) -> int:
     return 0
 
 
+def score_mesh(args) -> int:
+    import trimesh
+
+    from recon.evaluation.monosdf import PAPER, read_scene, score_scene
+
+    meshes = []
+    for path in (args.pred_mesh, args.gt_mesh):
+        try:
+            mesh = trimesh.load(path, force="mesh")
+        except Exception as error:  # trimesh raises many types for unreadable files
+            raise InputError(f"not a readable mesh ({' '.join(str(error).split())})", path) from None
+        if len(mesh.vertices) == 0:
+            raise InputError("the mesh has no vertices", path)
+        meshes.append(mesh)
+    scores = score_scene(*meshes, read_scene(args.scene), refuse_mesh=not args.no_refuse)
+    ours = {
+        **{k: v for k, v in scores.as_dict().items() if k in ("acc", "comp", "chamfer_l1")},
+        **{k: 100 * v for k, v in scores.as_dict().items() if k in ("precision", "recall", "fscore")},
+    }
+    names = list(ours)
+    lines = [
+        "| cues | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+        f"| this mesh ({args.scene.name}{', not re-fused' if args.no_refuse else ''}) | "
+        + " | ".join(f"{ours[n]:.3f}" for n in names)
+        + " |",
+    ]
+    lines += [
+        f"| {method} (paper, mean of 4 scenes) | " + " | ".join(f"{values[n]}" for n in names) + " |"
+        for method, values in PAPER.items()
+    ]
+    table = "\n".join(lines) + "\n"
+    if args.out is not None:
+        from recon.io import write_bytes_atomic
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        record = {"scene": str(args.scene), "refused": not args.no_refuse, "scores": scores.as_dict(), "paper": PAPER}
+        write_bytes_atomic(args.out / "summary.json", (json.dumps(record, indent=2) + "\n").encode())
+        write_bytes_atomic(args.out / "summary.md", table.encode())
+    if not args.quiet:
+        print(table, end="")
+    return 0
+
+
 def _read_summary(folder: Path) -> dict:
     path = folder / "summary.json"
     try:
@@ -289,7 +346,7 @@ def main(argv: "list[str] | None" = None) -> int:
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     configure_logging(PROG, args.quiet)
-    work = {"list": list_benchmarks, "run": run_benchmark, "summarize": summarize}[args.command]
+    work = {"list": list_benchmarks, "run": run_benchmark, "mesh": score_mesh, "summarize": summarize}[args.command]
 
     def guarded() -> int:
         with warnings.catch_warnings():
