@@ -7,6 +7,8 @@ Commands::
     recon-eval run --benchmark nyuv2-depth --data ROOT --geowizard --preset geowizard-paper --seeds 0,1,2 --out OUT
     recon-eval run --benchmark diligent-bini --data DILIGENT_ROOT [--out OUT]
     recon-eval mesh --pred-mesh MESH --gt-mesh GT.obj --scene MONOSDF_SCAN_DIR
+    recon-eval run ... --shard K/N | --gpus 0,1,2,3      one shard per process or per GPU
+    recon-eval merge OUT/shard-* --out OUT
     recon-eval summarize OUT [OUT ...]
 
 ``run`` writes the per-image CSV, ``summary.json``, ``summary.md`` and
@@ -76,6 +78,12 @@ def build_parser() -> ArgumentParser:
         "--preset", choices=("geowizard-paper",), help="the paper's live settings: 50 steps, ensemble 10, 768 px"
     )
     run.add_argument("--seeds", help="comma-separated seeds of a live run, one sub-folder each (default: --seed)")
+    run.add_argument("--shard", metavar="K/N", help="score only the samples whose split index is K mod N")
+    run.add_argument(
+        "--gpus",
+        metavar="LIST",
+        help="comma-separated devices: one child process each (CUDA_VISIBLE_DEVICES), shards merged",
+    )
     run.add_argument("--bini-mode", choices=("fast", "reference"), default="fast", help="diligent-bini: BiNI mode")
     PredictorConfig.add_arguments(run)
     add_common_arguments(run)
@@ -92,10 +100,15 @@ def build_parser() -> ArgumentParser:
     mesh.add_argument("--out", type=Path, help="write summary.json and summary.md here")
     add_common_arguments(mesh)
 
+    merge = commands.add_parser("merge", help="combine the shards of one run (recon-eval run --shard K/N)")
+    merge.add_argument("shards", nargs="+", type=Path, help="the shard folders, every K of N once")
+    merge.add_argument("--out", required=True, type=Path, help="where the merged run goes")
+    add_common_arguments(merge)
+
     summarize = commands.add_parser("summarize", help="print the summaries of runs; seeds: mean ± std and best")
     summarize.add_argument("runs", nargs="+", type=Path, help="output folders of recon-eval run")
     add_common_arguments(summarize)
-    parser.commands = {"list": listing, "run": run, "mesh": mesh, "summarize": summarize}
+    parser.commands = {"list": listing, "run": run, "mesh": mesh, "merge": merge, "summarize": summarize}
     return parser
 
 
@@ -187,22 +200,25 @@ def run_benchmark(args) -> int:
     if _same(args.data, args.out):
         raise InputError("--out must not be the dataset root", args.out)
     reader, split, depth_range = _reader_and_split(args, benchmark)
+    if args.gpus:
+        return run_on_devices(args)
+    shard = _shard(args.shard) if args.shard else None
     runs = []
     if args.geowizard:
         from geowizard.config import PredictorConfig
-        from recon.evaluation.live import PAPER_SEEDS, geowizard_source, paper_config
+        from recon.evaluation.live import geowizard_sources, paper_config
 
         config = PredictorConfig.from_args(args)
         if args.preset == "geowizard-paper":
             config = paper_config(config)
-        seeds = _seeds(args.seeds) if args.seeds else (PAPER_SEEDS if args.preset else (config.seed,))
-        for seed in seeds:
-            seeded = replace(config, seed=seed)
-            out = args.out / f"seed-{seed}" if len(seeds) > 1 or args.seeds else args.out
-            runs.append((out, geowizard_source(seeded), {"seed": seed, "preset": args.preset}))
+        seeds = _run_seeds(args, config)
+        for seed, source in zip(seeds, geowizard_sources(config, seeds)):
+            runs.append((_seed_folder(args, seeds, seed), source, {"seed": seed, "preset": args.preset}))
     else:
         runs.append((args.out, _source(args, overrides), None))
     for out, source, run_info in runs:
+        if shard is not None:
+            out = out / f"shard-{shard[0]}-of-{shard[1]}"
         summary = evaluate(
             benchmark,
             reader,
@@ -212,6 +228,7 @@ def run_benchmark(args) -> int:
             settings,
             depth_range=depth_range,
             run_info=run_info,
+            shard=shard,
             progress=not args.quiet,
         )
         if not args.quiet:
@@ -219,6 +236,81 @@ def run_benchmark(args) -> int:
     if len(runs) > 1 and not args.quiet:
         print(seed_table([out for out, _, _ in runs]), end="")
     return 0
+
+
+def _run_seeds(args, config) -> tuple[int, ...]:
+    from recon.evaluation.live import PAPER_SEEDS
+
+    return _seeds(args.seeds) if args.seeds else (PAPER_SEEDS if args.preset else (config.seed,))
+
+
+def _seed_folder(args, seeds: tuple[int, ...], seed: int) -> Path:
+    """Where one seed's run goes: ``OUT/seed-N`` when seeds were asked for, else OUT."""
+    return args.out / f"seed-{seed}" if len(seeds) > 1 or args.seeds else args.out
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise InputError(f"--shard takes K/N (e.g. 0/4), got {text!r}") from None
+    if not (count >= 1 and 0 <= index < count):
+        raise InputError(f"--shard K/N needs 0 <= K < N, got {text!r}")
+    return index, count
+
+
+def run_on_devices(args) -> int:
+    """``--gpus g0,g1,...``: one child per device (``CUDA_VISIBLE_DEVICES``) on shard K of N, then the merge."""
+    import os
+    import subprocess
+
+    from recon.evaluation.runner import markdown_table, merge_runs
+
+    devices = [d for d in args.gpus.split(",") if d]
+    if args.shard:
+        raise InputError("--gpus shards the run itself; leave out --shard")
+    child_argv = _without_option(args.argv, "--gpus")
+    children = []
+    for index, device in enumerate(devices):
+        command = [sys.executable, "-m", "recon.evaluation.cli", *child_argv, "--shard", f"{index}/{len(devices)}"]
+        command += [] if "--quiet" in child_argv else ["--quiet"]
+        children.append(subprocess.Popen(command, env={**os.environ, "CUDA_VISIBLE_DEVICES": device}))
+    failed = [(i, child.wait()) for i, child in enumerate(children)]
+    failed = [(i, code) for i, code in failed if code != 0]
+    if failed:
+        index, code = failed[0]
+        print(
+            f"{PROG}: error: shard {index} (device {devices[index]}) failed with exit status {code}; "
+            "rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return max(code for _, code in failed)
+    folders = [args.out]
+    if args.geowizard:
+        from geowizard.config import PredictorConfig
+
+        seeds = _run_seeds(args, PredictorConfig.from_args(args))
+        folders = [_seed_folder(args, seeds, seed) for seed in seeds]
+    for folder in folders:
+        summary = merge_runs(sorted(folder.glob(f"shard-*-of-{len(devices)}")), folder)
+        if not args.quiet:
+            print(markdown_table(summary), end="")
+    if len(folders) > 1 and not args.quiet:
+        print(seed_table(folders), end="")
+    return 0
+
+
+def _without_option(argv: list[str], option: str) -> list[str]:
+    """``argv`` without ``option`` and its value (either ``--opt v`` or ``--opt=v``)."""
+    out, skip = [], False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item == option:
+            skip = True
+        elif not item.startswith(option + "="):
+            out.append(item)
+    return out
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -332,6 +424,15 @@ def seed_table(folders: list[Path]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def merge_shards(args) -> int:
+    from recon.evaluation.runner import markdown_table, merge_runs
+
+    summary = merge_runs(args.shards, args.out)
+    if not args.quiet:
+        print(markdown_table(summary), end="")
+    return 0
+
+
 def summarize(args) -> int:
     from recon.evaluation.runner import markdown_table
 
@@ -345,8 +446,10 @@ def summarize(args) -> int:
 def main(argv: "list[str] | None" = None) -> int:
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     configure_logging(PROG, args.quiet)
-    work = {"list": list_benchmarks, "run": run_benchmark, "mesh": score_mesh, "summarize": summarize}[args.command]
+    commands = {"list": list_benchmarks, "run": run_benchmark, "mesh": score_mesh, "merge": merge_shards}
+    work = {**commands, "summarize": summarize}[args.command]
 
     def guarded() -> int:
         with warnings.catch_warnings():

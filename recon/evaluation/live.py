@@ -1,13 +1,16 @@
 """GeoWizard run live inside an evaluation: the one place :mod:`recon.evaluation` reaches the predictor.
 
 Each sample is predicted from its decoded frame (the KITTI crop included)
-with the sample's domain and the config's seed, so results do not depend on
-the order of the samples or on how a split is sharded; the reference CLI
-seeds once per run instead, so the two cannot agree bit for bit.
+with the sample's domain and the run's seed, so results do not depend on the
+order of the samples or on how a split is sharded; the reference CLI seeds
+once per run instead, so the two cannot agree bit for bit. The pipeline is
+loaded on the first sample that needs a prediction and shared by all seeds:
+a resumed or re-scored run whose predictions are saved loads no model.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 from recon.evaluation.predictions import Maps, PredictionInfo
@@ -23,23 +26,28 @@ def paper_config(config):
     return replace(config, **PAPER_PRESET)
 
 
-def geowizard_source(config) -> Source:
-    """A :class:`~recon.evaluation.runner.Source` that predicts with GeoWizard as ``config`` describes.
+def geowizard_sources(config, seeds: tuple[int, ...]) -> list[Source]:
+    """One :class:`~recon.evaluation.runner.Source` per seed, predicting with GeoWizard as ``config`` describes.
 
     Parameters
     ----------
     config : geowizard.config.PredictorConfig
+    seeds : tuple of int
     """
-    predict = config.load_predictor(progress=False)
+    pipeline = functools.cache(lambda: config.load_pipeline(progress=False))
+    sources = []
+    for seed in seeds:
+        seeded = replace(config, seed=seed)
 
-    def run(sample) -> Maps:
-        prediction = predict(sample.rgb, sample.domain)
-        return Maps(prediction.depth, prediction.normal)
+        def run(sample, seeded=seeded) -> Maps:
+            prediction = pipeline()(sample.rgb, **seeded.call_options(sample.domain))
+            return Maps(prediction.depth, prediction.normal)
 
-    info = PredictionInfo(
-        depth_kind="depth",
-        normal_convention="opencv",
-        predictor=f"GeoWizard {config.model_version}",
-        settings={**config.settings(), "per_image_seeding": True},
-    )
-    return Source(predict=run, info=info)
+        info = PredictionInfo(
+            depth_kind="depth",
+            normal_convention="opencv",
+            predictor=f"GeoWizard {config.model_version}",
+            settings={**seeded.settings(), "per_image_seeding": True},
+        )
+        sources.append(Source(predict=run, info=info))
+    return sources

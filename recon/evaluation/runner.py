@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import functools
 import hashlib
+import itertools
 import json
 import logging
 import math
@@ -312,6 +313,7 @@ def evaluate(
     *,
     depth_range: tuple[float, float] | None = None,
     run_info: dict | None = None,
+    shard: tuple[int, int] | None = None,
     progress: bool = True,
 ) -> dict:
     """Score every sample of ``split`` into ``out`` (module docstring); return the summary.
@@ -328,6 +330,10 @@ def evaluate(
         Overrides the benchmark's clipping range (the generic folder's ``eval.json``).
     run_info : dict, optional
         Extra provenance for ``run.json`` (the live predictor's settings).
+    shard : (int, int), optional
+        (K, N): score only the samples whose index in the split is K mod N
+        (a pure function of the split, so shards can run anywhere and
+        :func:`merge_runs` combines them).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -337,6 +343,12 @@ def evaluate(
         raise InputError(f"the split lists sample {duplicates[0]!r} more than once", split.source)
     if source.folder is not None:
         source.folder.check_ids(ids)
+    lines = list(split.lines)
+    if shard is not None:
+        index, count = shard
+        if not 0 <= index < count:
+            raise ValueError(f"shard {index}/{count}: the index must lie in 0..{count - 1}")
+        ids, lines = ids[index::count], lines[index::count]
     record = {
         "benchmark": benchmark.id,
         "split_sha256": split.sha256,
@@ -353,7 +365,7 @@ def evaluate(
             previous = json.loads(run_path.read_text())
         except ValueError:
             raise InputError("the run record is damaged; score into a new --out", run_path) from None
-        if previous.get("config_hash") != digest:
+        if previous.get("config_hash") != digest or previous.get("shard") != (list(shard) if shard else None):
             raise InputError(
                 "this folder holds a run with other settings (config hash "
                 f"{previous.get('config_hash')} vs {digest}); score into a new --out",
@@ -363,6 +375,7 @@ def evaluate(
     run = {
         **record,
         "config_hash": digest,
+        "shard": list(shard) if shard else None,
         "published_split": split.published,
         "split_source": split.source,
         "n_samples": len(ids),
@@ -394,12 +407,10 @@ def evaluate(
         _save_maps(saved, sample_id, maps)
         return maps, f"prediction of {sample_id}", sample
 
-    todo = [(i, line) for i, line in zip(ids, split.lines) if rows.get(i, {}).get("status") != "ok"]
+    todo = [(i, line) for i, line in zip(ids, lines) if rows.get(i, {}).get("status") != "ok"]
     if benchmark.task == "normal":
         todo += [
-            (i, line)
-            for i, line in zip(ids, split.lines)
-            if rows.get(i, {}).get("status") == "ok" and i not in pooled_ids
+            (i, line) for i, line in zip(ids, lines) if rows.get(i, {}).get("status") == "ok" and i not in pooled_ids
         ]
     if benchmark.task == "normal" and settings.frame_check and todo:
         _run_frame_check(todo, reader, maps_of, settings, source)
@@ -586,6 +597,52 @@ def summarise(
         summary["metrics"]["gc"] = gc
     summary["paper"] = {method: dict(values) for method, values in benchmark.paper.items()}
     summary["delta_to_paper"] = _deltas(summary["metrics"], benchmark)
+    return summary
+
+
+def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[str]") -> dict:
+    """Combine the finished shards of one run (``--shard K/N`` for every K) into ``out``'s summary.
+
+    The shards must share their settings (config hash) and cover 0..N−1 once
+    each; rows are interleaved back into split order and pooled normal
+    statistics are summed. Writes ``per_image.csv``, ``summary.json``,
+    ``summary.md`` and ``run.json`` into ``out``.
+    """
+    from recon.evaluation.benchmarks import get_benchmark
+
+    folders = [Path(f) for f in folders]
+    runs = []
+    for folder in folders:
+        try:
+            runs.append(json.loads((folder / "run.json").read_text()))
+        except (OSError, ValueError):
+            raise InputError("not a recon-eval run (no readable run.json)", folder) from None
+    if len({run["config_hash"] for run in runs}) != 1:
+        raise InputError("the shards were scored with different settings", folders[0])
+    shards = sorted((tuple(run["shard"] or (0, 1)), folder) for run, folder in zip(runs, folders))
+    count = shards[0][0][1]
+    if [k for (k, _), _ in shards] != list(range(count)) or any(n != count for (_, n), _ in shards):
+        raise InputError(
+            f"expected shards 0..{count - 1} of {count} once each, got {[s for s, _ in shards]}", folders[0]
+        )
+    per_shard = [list(_read_rows(folder / "per_image.csv").values()) for _, folder in shards]
+    rows = [row for group in itertools.zip_longest(*per_shard) for row in group if row is not None]
+    pooled = PooledNormalErrors()
+    for _, folder in shards:
+        pooled = pooled + _read_pooled(folder / "normal_hist.npz")[0]
+    run = runs[0]
+    benchmark = get_benchmark(run["benchmark"])
+    split = Split((), run["split_sha256"], run["split_source"], run["published_split"])
+    summary = summarise(
+        benchmark, rows, pooled if benchmark.task == "normal" else None, EvalSettings(**run["settings"]), split
+    )
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _rewrite_csv(out / "per_image.csv", rows)
+    _write_json(out / "summary.json", summary)
+    write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
+    merged_run = {**run, "shard": None, "merged_from": [str(f) for _, f in shards], "n_samples": len(rows)}
+    _write_json(out / "run.json", merged_run)
     return summary
 
 

@@ -278,3 +278,66 @@ def test_each_sample_is_decoded_once_when_a_callable_predicts(tmp_path, nyu):
     source = Source(predict=CallablePredictions(lambda rgb: {"depth": truth[rgb.tobytes()].depth_gt}, info), info=info)
     evaluate(benchmark, reader, split, source, tmp_path / "out", progress=False)
     assert sorted(loads) == sorted(split.lines)
+
+
+def _scores(out):
+    """The CSV rows without the timing column, and the summary's metrics."""
+    rows = [{k: v for k, v in row.items() if k != "seconds"} for row in rows_of(out)]
+    return rows, json.loads((out / "summary.json").read_text())["metrics"]
+
+
+def test_shards_merge_to_the_unsharded_run(tmp_path, nyu):
+    fixture, _, _, _, samples = nyu
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred", seed=3)
+    for sample in samples[1:]:  # imperfect predictions, so the numbers mean something
+        depth = np.load(pred / f"{sample.id}_depth.npy")
+        np.save(
+            pred / f"{sample.id}_depth.npy", depth * (1 + 0.01 * np.sin(np.arange(depth.size)).reshape(depth.shape))
+        )
+    common = [
+        "run",
+        "--benchmark",
+        "nyuv2-depth",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+        "--predictions",
+        str(pred),
+        "--quiet",
+    ]
+    assert main([*common, "--out", str(tmp_path / "whole")]) == 0
+    for k in (0, 1):
+        assert main([*common, "--out", str(tmp_path / "sharded"), "--shard", f"{k}/2"]) == 0
+    assert len(rows_of(tmp_path / "sharded" / "shard-0-of-2")) == 2  # samples 0 and 2
+    shards = [str(tmp_path / "sharded" / f"shard-{k}-of-2") for k in (1, 0)]
+    assert main(["merge", *shards, "--out", str(tmp_path / "merged"), "--quiet"]) == 0
+    assert _scores(tmp_path / "merged") == _scores(tmp_path / "whole")
+    assert main(["merge", shards[0], "--out", str(tmp_path / "partial"), "--quiet"]) == 2  # shard 0 missing
+
+
+@pytest.mark.slow
+def test_gpus_runs_one_child_per_device_and_merges(tmp_path, nyu):
+    fixture, _, _, _, samples = nyu
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    argv = [
+        "run",
+        "--benchmark",
+        "nyuv2-depth",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+        "--predictions",
+        str(pred),
+        "--quiet",
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    assert main([*argv, "--gpus", "cpu0,cpu1"]) == 0
+    rows, metrics = _scores(tmp_path / "out")
+    assert [r["sample_id"] for r in rows] == [s.id for s in samples] and metrics["abs_rel"] < 1e-12
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert len(run["merged_from"]) == 2
