@@ -29,18 +29,11 @@ sys.path.insert(0, str(ROOT))
 
 from _timing import timed  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
-from recon.bini import integrate, read_bini_folder  # noqa: E402
+from recon.bini import integrate  # noqa: E402
+from recon.evaluation.diligent import OBJECTS, REFERENCE_ITERATIONS, REFERENCE_MADE, made, read_object  # noqa: E402
 from tests.recon.bini_oracle import integrate_oracle  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "diligent"
-OBJECTS = ["bear", "buddha", "cat", "cow", "goblet", "harvest", "pot1", "pot2", "reading"]
-REFERENCE_MADE = [0.334, 1.098, 0.074, 0.058, 9.018, 1.838, 0.635, 0.220, 0.257]
-REFERENCE_ITERATIONS = [13, 55, 11, 16, 16, 55, 28, 31, 19]
-
-
-def made(depth: np.ndarray, gt: np.ndarray) -> float:
-    scale = np.nanmedian(gt / depth)
-    return float(np.nanmean(np.abs(scale * depth - gt)))
 
 
 def main() -> None:
@@ -51,7 +44,7 @@ def main() -> None:
     if not DATA.is_dir():
         sys.exit(f"{DATA} is absent: this benchmark needs the shared DiLiGenT data")
 
-    warm = read_bini_folder(DATA / "cow")
+    warm = read_object(DATA, "cow")
     for mode in ("reference", "fast"):
         integrate(warm.normals, warm.mask, warm.intrinsics, max_iter=2, mode=mode)  # compile
 
@@ -64,25 +57,25 @@ def main() -> None:
     print("-" * len(header))
     totals = {"baseline": [], "reference": [], "fast": []}
     errors = {"baseline": [], "reference": [], "fast": []}
-    for name, ref_made, ref_it in zip(OBJECTS, REFERENCE_MADE, REFERENCE_ITERATIONS):
-        data = read_bini_folder(DATA / name)
-        gt = np.load(DATA / name / "depth_gt.npz")["depth_gt"]
+    for name in OBJECTS:
+        data = read_object(DATA, name)
+        gt, ref_made, ref_it = data.depth_gt, REFERENCE_MADE[name], REFERENCE_ITERATIONS[name]
         row = f"{name:8s} {int(data.mask.sum()):7d} |"
         oracle, seconds = timed(
             lambda: integrate_oracle(data.normals, data.mask, data.intrinsics.matrix, max_iter=100),
             args.baseline_repeats,
         )
         totals["baseline"].append(seconds)
-        errors["baseline"].append(made(oracle.depth, gt))
+        errors["baseline"].append(made(oracle.depth, gt, data.mask))
         row += f" {len(oracle.energies):11d} {errors['baseline'][-1]:7.4f} {seconds:6.2f} |"
         for mode, width in (("reference", 12), ("fast", 7)):
             result, seconds = timed(
                 lambda: integrate(data.normals, data.mask, data.intrinsics, max_iter=100, mode=mode), args.repeats
             )
             totals[mode].append(seconds)
-            errors[mode].append(made(result.depth, gt))
+            errors[mode].append(made(result.depth, gt, data.mask))
             row += f" {result.iterations:{width}d} {errors[mode][-1]:7.4f} {seconds:6.2f} |"
-        print(row + f" {ref_made:9.3f} {ref_it:7d}", flush=True)
+        print(row + f" {ref_made:9.5f} {ref_it:7d}", flush=True)
     print("-" * len(header))
     print(
         f"{'total s':16s} | {sum(totals['baseline']):27.2f} | {sum(totals['reference']):28.2f} | "
@@ -91,14 +84,14 @@ def main() -> None:
     print(
         f"{'mean MADE':16s} | {np.mean(errors['baseline']):20.4f} {'':6s} | "
         f"{np.mean(errors['reference']):21.4f} {'':6s} | {np.mean(errors['fast']):16.4f} {'':6s} | "
-        f"{np.mean(REFERENCE_MADE):9.4f}"
+        f"{np.mean(list(REFERENCE_MADE.values())):9.4f}"
     )
     base = sum(totals["baseline"])
     print(
         f"speed-up over the baseline: reference mode {base / sum(totals['reference']):.1f}x, "
         f"fast mode {base / sum(totals['fast']):.1f}x"
     )
-    worst = max(e / r for e, r in zip(errors["fast"], REFERENCE_MADE))
+    worst = max(e / r for e, r in zip(errors["fast"], REFERENCE_MADE.values()))
     print(f"fast mode worst MADE / reference MADE: {worst:.3f}")
 
 

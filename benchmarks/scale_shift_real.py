@@ -33,21 +33,17 @@ from _geowizard_grid import GRID_FOCAL_PX, grid_baseline  # noqa: E402  (benchma
 from _timing import timed  # noqa: E402
 
 from recon.camera import Intrinsics  # noqa: E402
-from recon.io import read_bini_folder  # noqa: E402
+from recon.evaluation.diligent import OBJECTS, read_object  # noqa: E402
 from recon.scale_shift import fit_depth_geometry  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "diligent"
-OBJECTS = ["bear", "buddha", "cat", "cow", "goblet", "harvest", "pot1", "pot2", "reading"]
 
 
 def load(name: str):
     """(normals_cv, mask, K, affine depth, true t/s) of one DiLiGenT object."""
-    data = read_bini_folder(DATA / name)
-    depth = np.load(DATA / name / "depth_gt.npz")["depth_gt"].astype(np.float64)
-    mask = data.mask & np.isfinite(depth)
-    lo, hi = depth[mask].min(), depth[mask].max()
-    affine = np.where(mask, (depth - lo) / (hi - lo), np.nan)
-    return data.normals, mask, data.intrinsics, affine, lo / (hi - lo)
+    data = read_object(DATA, name)
+    affine, true_ratio = data.affine_depth()
+    return data.normals, data.mask & np.isfinite(data.depth_gt), data.intrinsics, affine, true_ratio
 
 
 def main() -> None:

@@ -31,7 +31,7 @@ from recon.cli_common import ArgumentParser, add_common_arguments, configure_log
 from recon.errors import InputError
 
 PROG = "recon-eval"
-PROTOCOL_BENCHMARKS = ("diligent-bini",)
+PROTOCOL_BENCHMARKS = ("diligent-bini", "diligent-scale-shift")
 
 
 def build_parser() -> ArgumentParser:
@@ -173,7 +173,7 @@ def run_benchmark(args) -> int:
     from recon.evaluation.benchmarks import get_benchmark
     from recon.evaluation.runner import EvalSettings, evaluate, markdown_table
 
-    if args.benchmark == "diligent-bini":
+    if args.benchmark in PROTOCOL_BENCHMARKS:
         return run_diligent(args)
     if args.out is None:
         raise InputError("--out is required")
@@ -328,17 +328,21 @@ def _seeds(text: str) -> tuple[int, ...]:
 
 
 def run_diligent(args) -> int:
-    from recon.evaluation.diligent import diligent_table, score_diligent
+    from recon.evaluation.diligent import diligent_table, scale_shift_table, score_diligent, score_scale_shift
 
-    rows = score_diligent(args.data, mode=args.bini_mode)
-    table = diligent_table(rows)
+    if args.benchmark == "diligent-bini":
+        rows = score_diligent(args.data, mode=args.bini_mode)
+        table = diligent_table(rows)
+    else:
+        rows = score_scale_shift(args.data)
+        table = scale_shift_table(rows)
     if args.out is not None:
         from recon.io import write_bytes_atomic
 
         args.out.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(
             args.out / "summary.json",
-            (json.dumps({"benchmark": "diligent-bini", "rows": rows}, indent=2) + "\n").encode(),
+            (json.dumps({"benchmark": args.benchmark, "rows": rows}, indent=2) + "\n").encode(),
         )
         write_bytes_atomic(args.out / "summary.md", table.encode())
     if not args.quiet:
