@@ -68,8 +68,26 @@ def build_parser() -> argparse.ArgumentParser:
     add_normal_convention_argument(predict, "<stem>_normal.npy/.png")
     add_common_arguments(predict)
     PredictorConfig.add_arguments(predict)
+    commands.add_parser(
+        "evaluate",
+        add_help=False,
+        help="score GeoWizard on a benchmark: recon-eval run --geowizard with the same options "
+        "(recon-eval run --help lists them)",
+    )
     parser.commands = {"predict": predict}
     return parser
+
+
+def evaluate(argv: list[str]) -> int:
+    """``geowizard evaluate ARGS`` runs ``recon-eval run --geowizard ARGS`` in a child process.
+
+    The scoring lives in :mod:`recon.evaluation`, which this package must not
+    import (it uses the reconstruction chain's normal fitter); a process
+    boundary keeps the dependency one way.
+    """
+    import subprocess
+
+    return subprocess.run([sys.executable, "-m", "recon.evaluation.cli", "run", "--geowizard", *argv]).returncode
 
 
 # --------------------------------------------------------------------------- inputs and outputs
@@ -217,6 +235,8 @@ def predict(args: argparse.Namespace) -> int:
 def main(argv: "list[str] | None" = None) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "evaluate":
+        return evaluate(argv[1:])
     if argv and argv[0] in parser.commands:  # options may come anywhere among a command's paths
         args = parser.commands[argv[0]].parse_intermixed_args(argv[1:])
         args.command = argv[0]

@@ -341,3 +341,19 @@ def test_gpus_runs_one_child_per_device_and_merges(tmp_path, nyu):
     assert [r["sample_id"] for r in rows] == [s.id for s in samples] and metrics["abs_rel"] < 1e-12
     run = json.loads((tmp_path / "out" / "run.json").read_text())
     assert len(run["merged_from"]) == 2
+
+
+@pytest.mark.slow
+def test_geowizard_evaluate_is_recon_eval_run_geowizard(tmp_path, capfd):
+    from geowizard.cli import main as geowizard_main
+    from geowizard.testing import save_tiny_checkpoint
+
+    fixture = fixtures.write_scannet(tmp_path)
+    common = ["--benchmark", "scannet-depth", "--data", str(fixture.root), "--split-file", str(fixture.split)]
+    assert geowizard_main(["evaluate", *common, "--out", str(tmp_path / "x")]) == 2  # the published split is checked
+    assert "split checksum mismatch" in capfd.readouterr().err
+    checkpoint = save_tiny_checkpoint(tmp_path / "tiny")
+    argv = ["evaluate", *common, "--custom-split", *tiny_predictor_options(checkpoint), "--out", str(tmp_path / "out")]
+    assert geowizard_main(argv) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["n_scored"] == 1 and (tmp_path / "out" / "predictions" / "predictions.json").is_file()
