@@ -32,6 +32,15 @@ from recon.errors import InputError
 
 PROG = "recon-eval"
 PROTOCOL_BENCHMARKS = ("diligent-bini", "diligent-scale-shift")
+#: The published protocols by name: what each sets (options given explicitly still win).
+PROTOCOLS = {
+    "marigold-depth": {"alignment": "least_square"},
+    "marigold-normal": {"aggregation": "per-image", "decimals": 4},
+    "dsine-normal": {"aggregation": "pooled", "decimals": False},
+    "geowizard-paper": {"preset": "geowizard-paper"},
+    "diligent-bini": {"benchmark": "diligent-bini"},
+    "diligent-scale-shift": {"benchmark": "diligent-scale-shift"},
+}
 
 
 def build_parser() -> ArgumentParser:
@@ -49,7 +58,6 @@ def build_parser() -> ArgumentParser:
     run = commands.add_parser("run", help="score one benchmark into an output folder")
     run.add_argument(
         "--benchmark",
-        required=True,
         choices=[*BENCHMARKS, *PROTOCOL_BENCHMARKS],
         metavar="ID",
         help="benchmark id (recon-eval list)",
@@ -76,6 +84,12 @@ def build_parser() -> ArgumentParser:
     run.add_argument("--layout", choices=LAYOUTS, help="override predictions.json's file layout")
     run.add_argument(
         "--preset", choices=("geowizard-paper",), help="the paper's live settings: 50 steps, ensemble 10, 768 px"
+    )
+    run.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        help="a published protocol: marigold-depth, marigold-normal (per image, 4 decimals), dsine-normal (pooled), "
+        "geowizard-paper (the live preset), diligent-bini, diligent-scale-shift",
     )
     run.add_argument("--seeds", help="comma-separated seeds of a live run, one sub-folder each (default: --seed)")
     run.add_argument("--shard", metavar="K/N", help="score only the samples whose split index is K mod N")
@@ -173,6 +187,14 @@ def run_benchmark(args) -> int:
     from recon.evaluation.benchmarks import get_benchmark
     from recon.evaluation.runner import EvalSettings, evaluate, markdown_table
 
+    protocol = PROTOCOLS.get(args.protocol, {})
+    for name in ("benchmark", "preset", "alignment", "aggregation"):
+        if name in protocol and getattr(args, name) is None:
+            setattr(args, name, protocol[name])
+    if args.protocol == "geowizard-paper" and args.predictions is None and args.predictor is None:
+        args.geowizard = True
+    if args.benchmark is None:
+        raise InputError("--benchmark is required (or a --protocol that names one)")
     if args.benchmark in PROTOCOL_BENCHMARKS:
         return run_diligent(args)
     if args.out is None:
@@ -182,6 +204,7 @@ def run_benchmark(args) -> int:
         alignment=args.alignment,
         resize_predictions=args.resize_predictions,
         aggregation=args.aggregation,
+        decimals=protocol.get("decimals"),
         frame_check=not args.skip_frame_check,
         gc=args.gc,
     )

@@ -96,6 +96,8 @@ class EvalSettings:
         Normal aggregation reported first; None: the benchmark's.
     frame_check : bool
         Run the normal frame self-check before scoring.
+    decimals : int, False or None
+        Per-image rounding of normal statistics: None the benchmark's, False none (Marigold rounds to 4).
     gc : bool
         Also score geometric consistency (needs depth and normal predictions and intrinsics).
     gc_window : int
@@ -104,6 +106,7 @@ class EvalSettings:
     alignment: str | None = None
     resize_predictions: str | None = None
     aggregation: str | None = None
+    decimals: int | bool | None = None
     frame_check: bool = True
     gc: bool = False
     gc_window: int = 5
@@ -221,7 +224,8 @@ def score_sample(
                 undefined = ~np.all(np.isfinite(normal[valid]), axis=-1) | (np.linalg.norm(normal[valid], axis=-1) == 0)
                 row.update(normal_n_valid=int(valid.sum()), normal_n_undefined=int(undefined.sum()))
                 if errors.size:
-                    stats = normal_stats(errors, decimals=benchmark.decimals)
+                    decimals = benchmark.decimals if settings.decimals is None else (settings.decimals or None)
+                    stats = normal_stats(errors, decimals=decimals)
                     row.update({f"normal_{k}": v for k, v in stats.items()})
                 else:
                     row.update(status="failed", message="no valid ground-truth normal")

@@ -357,3 +357,37 @@ def test_geowizard_evaluate_is_recon_eval_run_geowizard(tmp_path, capfd):
     assert geowizard_main(argv) == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["n_scored"] == 1 and (tmp_path / "out" / "predictions" / "predictions.json").is_file()
+
+
+def test_protocols_set_the_aggregation_and_rounding(tmp_path):
+    fixture = fixtures.write_dsine(tmp_path)
+    benchmark = get_benchmark("nyuv2-normal")
+    root = DataRoot(fixture.root)
+    sample = benchmark.make_reader(root).load(fixture.split.read_text().split()[0])
+    pred = tmp_path / "pred"
+    (pred / "test").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    noisy = sample.normal_gt + rng.normal(0, 0.05, sample.normal_gt.shape)
+    np.save(pred / f"{sample.id}_normal.npy", noisy)
+    common = [
+        "run",
+        "--benchmark",
+        "nyuv2-normal",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+        "--predictions",
+        str(pred),
+        "--quiet",
+    ]
+    summaries = {}
+    for protocol in ("dsine-normal", "marigold-normal"):
+        assert main([*common, "--protocol", protocol, "--out", str(tmp_path / protocol)]) == 0
+        summaries[protocol] = json.loads((tmp_path / protocol / "summary.json").read_text())
+    assert summaries["dsine-normal"]["aggregation"] == "pooled"
+    assert summaries["marigold-normal"]["aggregation"] == "per-image"
+    per_image = summaries["marigold-normal"]["metrics"]["mean"]
+    assert per_image == round(per_image, 4)  # Marigold's 4-decimal rounding
+    assert per_image == pytest.approx(summaries["dsine-normal"]["per_image"]["mean"], abs=5e-5)
