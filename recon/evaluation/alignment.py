@@ -81,20 +81,21 @@ def least_squares_fit(pred: np.ndarray, target: np.ndarray, fit_mask: np.ndarray
 
     The closed form on mean-centred values (as accurate as ``np.linalg.lstsq``,
     which Marigold calls), summed by a compiled kernel without masked copies;
-    a constant prediction falls back to ``lstsq``'s minimum-norm solution, as Marigold gets.
+    a single pixel or a constant prediction (an underdetermined fit) gets
+    ``lstsq``'s minimum-norm solution, as Marigold does.
 
     Raises
     ------
     ValueError
-        Fewer than 2 pixels to fit.
+        No pixel to fit.
     """
     from recon.evaluation._depth_kernels import moments
 
     pred, target = np.asarray(pred, dtype=np.float64), np.asarray(target, dtype=np.float64)
     count, p_mean, g_mean, spread, cross = moments(pred, target, np.asarray(fit_mask, dtype=np.bool_))
-    if count < 2:
-        raise ValueError(f"alignment needs at least 2 valid pixels, got {count}")
-    if spread == 0.0:
+    if count == 0:
+        raise ValueError("alignment needs at least 1 valid pixel, got none")
+    if count < 2 or spread == 0.0:
         p, g = pred[fit_mask], target[fit_mask]
         (scale, shift), *_ = np.linalg.lstsq(np.stack([p, np.ones_like(p)], axis=1), g, rcond=None)
         return float(scale), float(shift)

@@ -301,10 +301,27 @@ def _json_default(value):
 
 
 def versions() -> dict:
-    """Versions of Python, numpy and the toolkit, for ``run.json``."""
+    """Versions of Python, numpy, torch (when loaded) and the toolkit, and its git commit when run from a checkout."""
+    import subprocess
+
     import recon
 
-    return {"python": platform.python_version(), "numpy": np.__version__, "geowizard-recon": recon.__version__}
+    found = {"python": platform.python_version(), "numpy": np.__version__, "geowizard-recon": recon.__version__}
+    if "torch" in sys.modules:
+        torch = sys.modules["torch"]
+        found["torch"] = torch.__version__
+        if torch.cuda.is_available():
+            found["gpu"] = torch.cuda.get_device_name(0)
+    source = Path(recon.__file__).resolve().parents[1]
+    if (source / ".git").exists():
+        try:
+            commit = subprocess.run(
+                ["git", "-C", str(source), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
+            )
+            found["git_commit"] = commit.stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            pass  # not a usable checkout: the version above still says what ran
+    return found
 
 
 def evaluate(
@@ -466,7 +483,7 @@ def evaluate(
     )
     _write_json(out / "summary.json", summary)
     write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
-    _write_json(run_path, {**run, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    _write_json(run_path, {**run, "versions": versions(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     return summary
 
 

@@ -115,7 +115,10 @@ def test_eth3d_raw_float_with_inf_and_subsampled_alignment(tmp_path):
 def test_scannet(tmp_path):
     fixture = fixtures.write_scannet(tmp_path)
     benchmark, reader, split, samples = load_all("scannet-depth", fixture)
-    assert samples[0].id == "scene0001_00/color/000000" and not samples[0].depth_valid[5:8, 5:8].any()
+    sample = samples[0]
+    assert sample.id == "scene0001_00/color/000000" and not sample.depth_valid[5:8, 5:8].any()
+    good = sample.depth_valid  # layout: the depth of pixel (i, j) encodes (i, j), to the millimetre
+    np.testing.assert_allclose(sample.depth_gt[good], fixtures.encoded_depth(48, 64)[good], atol=5e-4 + 1e-9)
     assert_perfect_depth(planted_score(tmp_path, benchmark, reader, split, samples))
 
 
@@ -126,6 +129,10 @@ def test_diode_file_mask_only_and_clip(tmp_path):
     sample = samples[0]
     assert sample.depth_valid[3, 4] and sample.depth_gt[3, 4] == pytest.approx(0.4)  # under 0.6 m, mask 1: valid
     assert not sample.depth_valid[:2].any()
+    assert_rgb_origin(sample)
+    good = sample.depth_valid.copy()
+    good[3, 4] = False
+    np.testing.assert_allclose(sample.depth_gt[good], fixtures.encoded_depth(24, 32)[good], rtol=1e-6)
     summary = planted_score(tmp_path, benchmark, reader, split, samples)
     # the 0.4 m pixel: the aligned prediction is clipped up to 0.6 m, so that pixel alone errs by 50 %
     n_valid = sample.depth_valid.sum()

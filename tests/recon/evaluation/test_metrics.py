@@ -202,3 +202,34 @@ def test_geometric_consistency_of_a_consistent_plane_is_zero():
     assert geometric_consistency(depth, tilted, K, valid) == pytest.approx(
         np.degrees(np.arccos(np.dot(normal, tilted[0, 0]))), abs=1e-4
     )
+
+
+def test_underdetermined_fits_take_lstsqs_minimum_norm_solution_as_marigold_does():
+    gt = np.full((4, 5), 3.0)
+    pred = np.arange(20.0).reshape(4, 5)
+    one = np.zeros((4, 5), dtype=bool)
+    one[2, 3] = True
+    aligned = align_depth(pred, gt, one, min_depth=1e-3, max_depth=10.0)
+    p = pred[2, 3]
+    expected = np.array([p, 1.0]) * 3.0 / (p * p + 1)  # the minimum-norm (s, t) with s·p + t = 3
+    assert (aligned.scale, aligned.shift) == pytest.approx(tuple(expected), rel=1e-12)
+    assert depth_errors(aligned.depth, gt, one)["abs_rel"] == pytest.approx(0.0, abs=1e-12)
+    constant = align_depth(
+        np.full((4, 5), 2.0),
+        gt + np.arange(20.0).reshape(4, 5) / 10,
+        np.ones((4, 5), bool),
+        min_depth=1e-3,
+        max_depth=10.0,
+    )
+    assert constant.scale * 2.0 + constant.shift == pytest.approx(np.mean(gt + np.arange(20.0).reshape(4, 5) / 10))
+    with pytest.raises(ValueError, match="at least 1 valid pixel"):
+        align_depth(pred, gt, np.zeros((4, 5), dtype=bool), min_depth=1e-3, max_depth=10.0)
+
+
+def test_a_negative_scale_is_kept_not_replaced_by_median_scaling():
+    rng = np.random.default_rng(11)
+    gt = rng.uniform(1, 9, (30, 40))
+    aligned = align_depth(10.0 - gt, gt, np.ones_like(gt, dtype=bool), min_depth=1e-3, max_depth=10.0)
+    assert aligned.scale == pytest.approx(-1.0) and aligned.shift == pytest.approx(10.0)
+    polyfit = align_depth(10.0 - gt, gt, np.ones_like(gt, dtype=bool), method="polyfit", min_depth=1e-3, max_depth=10)
+    assert polyfit.scale == pytest.approx(-1.0)  # Metric3D would fall back to the median; the protocol does not
