@@ -286,8 +286,16 @@ def _read_rows(path: Path) -> dict[str, dict]:
     """The last row of each sample in an existing CSV (a resumed run may have appended a retry)."""
     if not path.is_file():
         return {}
-    with open(path, newline="") as f:
-        return {row["sample_id"]: row for row in csv.DictReader(f)}
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if tuple(reader.fieldnames or ()) != CSV_COLUMNS:
+                raise ValueError("other columns")
+            rows = list(reader)
+    except (ValueError, UnicodeDecodeError, csv.Error):
+        raise InputError("not a per-image CSV of this version of recon-eval; score into a new --out", path) from None
+    # a run killed while writing a row leaves it incomplete: such a row is scored again
+    return {row["sample_id"]: row for row in rows if row.get("message") is not None and row["sample_id"]}
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -384,7 +392,9 @@ def evaluate(
     if run_path.is_file():
         try:
             previous = json.loads(run_path.read_text())
-        except ValueError:
+            if not isinstance(previous, dict):
+                raise ValueError("not an object")
+        except (ValueError, UnicodeDecodeError):
             raise InputError("the run record is damaged; score into a new --out", run_path) from None
         if previous.get("config_hash") != digest or previous.get("shard") != (list(shard) if shard else None):
             raise InputError(
@@ -530,8 +540,11 @@ def _save_maps(saved: PredictionFolder, sample_id: str, maps: Maps) -> None:
 def _read_pooled(path: Path) -> tuple[PooledNormalErrors, set[str]]:
     if not path.is_file():
         return PooledNormalErrors(), set()
-    with np.load(path, allow_pickle=False) as arrays:
-        return PooledNormalErrors.from_arrays(arrays), set(arrays["ids"].tolist())
+    try:
+        with np.load(path, allow_pickle=False) as arrays:
+            return PooledNormalErrors.from_arrays(arrays), set(arrays["ids"].tolist())
+    except (OSError, ValueError, KeyError, EOFError):
+        raise InputError("the pooled normal statistics are damaged; score into a new --out", path) from None
 
 
 def _write_pooled(path: Path, pooled: PooledNormalErrors, ids: set[str]) -> None:

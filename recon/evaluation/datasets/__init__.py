@@ -59,7 +59,11 @@ class RootReader:
         return f"{type(self).__name__}({self.root!r})"
 
     def columns_of(self, line: str) -> list[str]:
-        return split_columns(line, self.columns, str(self.root.path))
+        """The line's columns; the paths among them (every column but a number) must stay inside the root."""
+        columns = split_columns(line, self.columns, str(self.root.path))
+        for column in columns:
+            self.root.check_inside(column)
+        return columns
 
     def sample_id(self, line: str) -> str:
         return strip_suffix(self.columns_of(line)[0])

@@ -52,13 +52,26 @@ class DataRoot:
         """How messages name a member: the folder path, or ``archive.tar:member``."""
         return f"{self.path}:{relative}" if self._tar is not None else str(self.path / relative)
 
+    def check_inside(self, relative: str) -> str:
+        """``relative`` if it names a file inside the root; absolute paths and ``..`` are refused.
+
+        Sample ids come from these paths and predictions are saved under them, so a
+        split line must not lead outside the root (or a run's folder) either way.
+        """
+        parts = PurePosixPath(relative.replace("\\", "/")).parts
+        if not parts or relative.startswith(("/", "\\")) or ".." in parts or ":" in parts[0]:
+            raise InputError(f"the path {relative!r} leaves the dataset root", self.path)
+        return relative
+
     def exists(self, relative: str) -> bool:
+        self.check_inside(relative)
         if self._tar is not None:
             return _normalise(relative) in self._members
         return (self.path / relative).is_file()
 
     def read(self, relative: str) -> bytes:
         """The bytes of one file; a missing file is an :class:`InputError` naming it."""
+        self.check_inside(relative)
         if self._tar is not None:
             member = self._members.get(_normalise(relative))
             if member is None:

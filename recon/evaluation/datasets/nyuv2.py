@@ -72,7 +72,10 @@ class NyuMat:
 
     def _scene(self, index: int) -> str:
         reference = self._scenes[0, index - 1] if self._scenes.shape[0] == 1 else self._scenes[index - 1, 0]
-        return "".join(map(chr, np.asarray(self._file[reference]).ravel()))
+        name = "".join(map(chr, np.asarray(self._file[reference]).ravel()))
+        if not name or not all(c.isalnum() or c in "_-." for c in name) or name.startswith("."):
+            raise InputError(f"scene name {name!r} of frame {index} is not a plain folder name", self.path)
+        return name
 
     def _index(self, line: str) -> int:
         try:

@@ -391,3 +391,68 @@ def test_protocols_set_the_aggregation_and_rounding(tmp_path):
     per_image = summaries["marigold-normal"]["metrics"]["mean"]
     assert per_image == round(per_image, 4)  # Marigold's 4-decimal rounding
     assert per_image == pytest.approx(summaries["dsine-normal"]["per_image"]["mean"], abs=5e-5)
+
+
+@pytest.mark.parametrize("line", ["../outside/rgb_0001.png ../outside/depth_0001.png", "/etc/rgb.png /etc/d.png"])
+def test_split_lines_cannot_leave_the_dataset_root(tmp_path, capsys, line):
+    fixture = fixtures.write_nyu_folder(tmp_path / "data", frames=1)
+    fixture.split.write_text(line + "\n")
+    out = tmp_path / "out"
+    argv = [
+        "run",
+        "--benchmark",
+        "nyuv2-depth",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+        "--predictor",
+        "numpy:ones_like",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 2
+    assert "leaves the dataset root" in capsys.readouterr().err
+    assert not any(p.suffix == ".npy" for p in tmp_path.rglob("*"))
+
+
+@pytest.mark.parametrize("damage", ["csv", "run", "hist"])
+def test_a_damaged_run_folder_is_refused_in_one_line(tmp_path, capsys, damage):
+    fixture = fixtures.write_dsine(tmp_path)
+    benchmark = get_benchmark("nyuv2-normal")
+    sample = benchmark.make_reader(DataRoot(fixture.root)).load(fixture.split.read_text().split()[0])
+    pred = fixtures.write_planted_predictions([sample], tmp_path / "pred")
+    out = tmp_path / "out"
+    argv = [
+        "run",
+        "--benchmark",
+        "nyuv2-normal",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+        "--predictions",
+        str(pred),
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    assert main(argv) == 0
+    target = {"csv": "per_image.csv", "run": "run.json", "hist": "normal_hist.npz"}[damage]
+    (out / target).write_bytes(b"[1, 2]" if damage == "run" else b"\x00garbage\xff")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("recon-eval: error: ") and "new --out" in err and err.count("\n") == 1
+
+
+def test_a_row_cut_short_by_a_killed_run_is_scored_again(tmp_path, nyu):
+    _, benchmark, reader, split, samples = nyu
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    out = tmp_path / "out"
+    evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    text = (out / "per_image.csv").read_text().splitlines()
+    (out / "per_image.csv").write_text("\n".join(text[:-1] + [text[-1][:30]]) + "\n")  # the last row half-written
+    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    assert summary["n_scored"] == 3 and len(rows_of(out)) == 3
