@@ -30,6 +30,26 @@ def nyu(tmp_path):
     return fixture, benchmark, reader, split, samples
 
 
+def run_args(benchmark_id, fixture):
+    """``recon-eval run`` on a fixture, its custom split accepted."""
+    return [
+        "run",
+        "--benchmark",
+        benchmark_id,
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(fixture.split),
+        "--custom-split",
+    ]
+
+
+def score_folder(benchmark, reader, split, pred, out, **settings):
+    """``evaluate`` of a prediction folder, quietly."""
+    source = Source(folder=PredictionFolder(pred))
+    return evaluate(benchmark, reader, split, source, out, EvalSettings(**settings), progress=False)
+
+
 def rows_of(out):
     with open(out / "per_image.csv", newline="") as f:
         return list(csv.DictReader(f))
@@ -41,12 +61,12 @@ def test_a_missing_prediction_is_a_row_and_a_rerun_scores_only_it(tmp_path, nyu)
     held_back = pred / f"{samples[1].id}_depth.npy"
     held_back.rename(tmp_path / "held.npy")
     out = tmp_path / "out"
-    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    summary = score_folder(benchmark, reader, split, pred, out)
     assert summary["n_missing"] == 1 and summary["n_scored"] == 2 and not summary["comparable"]
     assert [r["status"] for r in rows_of(out)] == ["ok", "missing", "ok"]
     first = rows_of(out)[0]
     (tmp_path / "held.npy").rename(held_back)
-    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    summary = score_folder(benchmark, reader, split, pred, out)
     assert summary["n_missing"] == 0 and summary["metrics"]["abs_rel"] < 1e-12
     rows = rows_of(out)
     assert [r["sample_id"] for r in rows] == [s.id for s in samples]  # one row each, split order
@@ -74,17 +94,9 @@ def test_a_callable_is_called_once_per_sample_across_reruns(tmp_path, nyu):
 def test_other_settings_into_the_same_folder_are_refused(tmp_path, nyu):
     _, benchmark, reader, split, samples = nyu
     pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
-    evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "out", progress=False)
+    score_folder(benchmark, reader, split, pred, tmp_path / "out")
     with pytest.raises(InputError, match="other settings"):
-        evaluate(
-            benchmark,
-            reader,
-            split,
-            Source(folder=PredictionFolder(pred)),
-            tmp_path / "out",
-            EvalSettings(alignment="median"),
-            progress=False,
-        )
+        score_folder(benchmark, reader, split, pred, tmp_path / "out", alignment="median")
 
 
 def test_a_wrong_shape_names_the_file_and_keeps_what_was_scored(tmp_path, nyu):
@@ -94,18 +106,10 @@ def test_a_wrong_shape_names_the_file_and_keeps_what_was_scored(tmp_path, nyu):
     np.save(bad, np.ones((240, 320)))
     out = tmp_path / "out"
     with pytest.raises(InputError, match="240x320 but the ground truth is 480x640") as caught:
-        evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+        score_folder(benchmark, reader, split, pred, out)
     assert str(bad) in str(caught.value)
     assert [r["status"] for r in rows_of(out)] == ["ok"]
-    summary = evaluate(
-        benchmark,
-        reader,
-        split,
-        Source(folder=PredictionFolder(pred)),
-        tmp_path / "resized",
-        EvalSettings(resize_predictions="bilinear"),
-        progress=False,
-    )
+    summary = score_folder(benchmark, reader, split, pred, tmp_path / "resized", resize_predictions="bilinear")
     assert summary["n_scored"] == 3
 
 
@@ -116,12 +120,10 @@ def test_disparity_declared_as_depth_warns_of_negative_scales(tmp_path, nyu):
         (pred / sample.id).parent.mkdir(parents=True, exist_ok=True)
         np.save(pred / f"{sample.id}_depth.npy", 1.0 / np.where(sample.depth_gt > 0, sample.depth_gt, 5.0))
     with pytest.warns(UserWarning, match="probably disparity"):
-        summary = evaluate(
-            benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "a", progress=False
-        )
+        summary = score_folder(benchmark, reader, split, pred, tmp_path / "a")
     assert summary["n_negative_scale"] == 3
     (pred / "predictions.json").write_text('{"depth_kind": "disparity"}')
-    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "b", progress=False)
+    summary = score_folder(benchmark, reader, split, pred, tmp_path / "b")
     assert summary["metrics"]["abs_rel"] < 1e-9
 
 
@@ -136,9 +138,9 @@ def test_the_frame_self_check_names_the_convention(tmp_path):
     (pred / "test").mkdir(parents=True)
     np.save(pred / f"{sample.id}_normal.npy", convert_normals(sample.normal_gt, "opencv", "geowizard"))
     with pytest.raises(InputError, match="look like the geowizard / dsine convention"):
-        evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "a", progress=False)
+        score_folder(benchmark, reader, split, pred, tmp_path / "a")
     (pred / "predictions.json").write_text('{"normal_convention": "geowizard"}')
-    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), tmp_path / "b", progress=False)
+    summary = score_folder(benchmark, reader, split, pred, tmp_path / "b")
     assert summary["metrics"]["mean"] < 1e-5
 
 
@@ -149,14 +151,7 @@ def test_the_flat_reference_layout_is_refused_when_stems_collide(tmp_path):
     (pred / "predictions.json").write_text('{"layout": "geowizard-ref"}')
     code = main(
         [
-            "run",
-            "--benchmark",
-            "kitti-eigen",
-            "--data",
-            str(fixture.root),
-            "--split-file",
-            str(fixture.split),
-            "--custom-split",
+            *run_args("kitti-eigen", fixture),
             "--predictions",
             str(pred),
             "--out",
@@ -209,14 +204,7 @@ def test_the_cli_scores_a_folder_and_summarize_reads_it(tmp_path, capsys):
     pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
     out = tmp_path / "out"
     argv = [
-        "run",
-        "--benchmark",
-        "scannet-depth",
-        "--data",
-        str(fixture.root),
-        "--split-file",
-        str(fixture.split),
-        "--custom-split",
+        *run_args("scannet-depth", fixture),
         "--predictions",
         str(pred),
         "--out",
@@ -240,14 +228,7 @@ def test_live_geowizard_from_a_tiny_checkpoint_with_two_seeds(tmp_path, capsys):
     fixture = fixtures.write_scannet(tmp_path)
     out = tmp_path / "out"
     argv = [
-        "run",
-        "--benchmark",
-        "scannet-depth",
-        "--data",
-        str(fixture.root),
-        "--split-file",
-        str(fixture.split),
-        "--custom-split",
+        *run_args("scannet-depth", fixture),
         "--geowizard",
         *tiny_predictor_options(checkpoint),
         "--seeds",
@@ -295,14 +276,7 @@ def test_shards_merge_to_the_unsharded_run(tmp_path, nyu):
             pred / f"{sample.id}_depth.npy", depth * (1 + 0.01 * np.sin(np.arange(depth.size)).reshape(depth.shape))
         )
     common = [
-        "run",
-        "--benchmark",
-        "nyuv2-depth",
-        "--data",
-        str(fixture.root),
-        "--split-file",
-        str(fixture.split),
-        "--custom-split",
+        *run_args("nyuv2-depth", fixture),
         "--predictions",
         str(pred),
         "--quiet",
@@ -322,14 +296,7 @@ def test_gpus_runs_one_child_per_device_and_merges(tmp_path, nyu):
     fixture, _, _, _, samples = nyu
     pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
     argv = [
-        "run",
-        "--benchmark",
-        "nyuv2-depth",
-        "--data",
-        str(fixture.root),
-        "--split-file",
-        str(fixture.split),
-        "--custom-split",
+        *run_args("nyuv2-depth", fixture),
         "--predictions",
         str(pred),
         "--quiet",
@@ -370,14 +337,7 @@ def test_protocols_set_the_aggregation_and_rounding(tmp_path):
     noisy = sample.normal_gt + rng.normal(0, 0.05, sample.normal_gt.shape)
     np.save(pred / f"{sample.id}_normal.npy", noisy)
     common = [
-        "run",
-        "--benchmark",
-        "nyuv2-normal",
-        "--data",
-        str(fixture.root),
-        "--split-file",
-        str(fixture.split),
-        "--custom-split",
+        *run_args("nyuv2-normal", fixture),
         "--predictions",
         str(pred),
         "--quiet",
@@ -399,14 +359,7 @@ def test_split_lines_cannot_leave_the_dataset_root(tmp_path, capsys, line):
     fixture.split.write_text(line + "\n")
     out = tmp_path / "out"
     argv = [
-        "run",
-        "--benchmark",
-        "nyuv2-depth",
-        "--data",
-        str(fixture.root),
-        "--split-file",
-        str(fixture.split),
-        "--custom-split",
+        *run_args("nyuv2-depth", fixture),
         "--predictor",
         "numpy:ones_like",
         "--out",
@@ -425,14 +378,7 @@ def test_a_damaged_run_folder_is_refused_in_one_line(tmp_path, capsys, damage):
     pred = fixtures.write_planted_predictions([sample], tmp_path / "pred")
     out = tmp_path / "out"
     argv = [
-        "run",
-        "--benchmark",
-        "nyuv2-normal",
-        "--data",
-        str(fixture.root),
-        "--split-file",
-        str(fixture.split),
-        "--custom-split",
+        *run_args("nyuv2-normal", fixture),
         "--predictions",
         str(pred),
         "--out",
@@ -451,8 +397,8 @@ def test_a_row_cut_short_by_a_killed_run_is_scored_again(tmp_path, nyu):
     _, benchmark, reader, split, samples = nyu
     pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
     out = tmp_path / "out"
-    evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    score_folder(benchmark, reader, split, pred, out)
     text = (out / "per_image.csv").read_text().splitlines()
     (out / "per_image.csv").write_text("\n".join(text[:-1] + [text[-1][:30]]) + "\n")  # the last row half-written
-    summary = evaluate(benchmark, reader, split, Source(folder=PredictionFolder(pred)), out, progress=False)
+    summary = score_folder(benchmark, reader, split, pred, out)
     assert summary["n_scored"] == 3 and len(rows_of(out)) == 3
