@@ -6,7 +6,7 @@ Commands::
     recon-eval run --benchmark nyuv2-depth --data ROOT --predictions DIR --out OUT
     recon-eval run --benchmark nyuv2-depth --data ROOT --geowizard --preset geowizard-paper --seeds 0,1,2 --out OUT
     recon-eval run --benchmark diligent-bini --data DILIGENT_ROOT [--out OUT]
-    recon-eval mesh --pred-mesh MESH --gt-mesh GT.obj --scene MONOSDF_SCAN_DIR
+    recon-eval mesh --pred-mesh MESH --gt-mesh GT.obj --scene MONOSDF_SCAN_DIR [...per scene]
     recon-eval run ... --shard K/N | --gpus 0,1,2,3      one shard per process or per GPU
     recon-eval merge OUT/shard-* --out OUT
     recon-eval summarize OUT [OUT ...]
@@ -104,11 +104,21 @@ def build_parser() -> ArgumentParser:
 
     mesh = commands.add_parser("mesh", help="the MonoSDF ScanNet mesh protocol on one scene (GeoWizard's Table 4)")
     mesh.add_argument(
-        "--pred-mesh", required=True, type=Path, help="the reconstructed mesh, MonoSDF's normalised frame"
+        "--pred-mesh",
+        required=True,
+        action="append",
+        type=Path,
+        help="a reconstructed mesh, MonoSDF's normalised frame",
     )
-    mesh.add_argument("--gt-mesh", required=True, type=Path, help="the scene's GTmesh_lowres/<id>.obj (world, metres)")
     mesh.add_argument(
-        "--scene", required=True, type=Path, help="MonoSDF's scan<k>/ folder (cameras.npz, pose/, intrinsic/)"
+        "--gt-mesh", required=True, action="append", type=Path, help="its GTmesh_lowres/<id>.obj (world, metres)"
+    )
+    mesh.add_argument(
+        "--scene",
+        required=True,
+        action="append",
+        type=Path,
+        help="its MonoSDF scan<k>/ folder (cameras.npz, pose/, intrinsic/); repeat the three options per scene",
     )
     mesh.add_argument("--no-refuse", action="store_true", help="skip the TSDF re-fusion (not the protocol)")
     mesh.add_argument("--out", type=Path, help="write summary.json and summary.md here")
@@ -373,33 +383,35 @@ def run_diligent(args) -> int:
     return 0
 
 
-def score_mesh(args) -> int:
+def _read_mesh(path: Path):
     import trimesh
 
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as error:  # trimesh raises many types for unreadable files
+        raise InputError(f"not a readable mesh ({' '.join(str(error).split())})", path) from None
+    if len(mesh.vertices) == 0:
+        raise InputError("the mesh has no vertices", path)
+    return mesh
+
+
+def score_mesh(args) -> int:
+    """The MonoSDF protocol on each (--pred-mesh, --gt-mesh, --scene) triple, and their mean (the paper's number)."""
     from recon.evaluation.monosdf import PAPER, read_scene, score_scene
 
-    meshes = []
-    for path in (args.pred_mesh, args.gt_mesh):
-        try:
-            mesh = trimesh.load(path, force="mesh")
-        except Exception as error:  # trimesh raises many types for unreadable files
-            raise InputError(f"not a readable mesh ({' '.join(str(error).split())})", path) from None
-        if len(mesh.vertices) == 0:
-            raise InputError("the mesh has no vertices", path)
-        meshes.append(mesh)
-    scores = score_scene(*meshes, read_scene(args.scene), refuse_mesh=not args.no_refuse)
-    ours = {
-        **{k: v for k, v in scores.as_dict().items() if k in ("acc", "comp", "chamfer_l1")},
-        **{k: 100 * v for k, v in scores.as_dict().items() if k in ("precision", "recall", "fscore")},
-    }
-    names = list(ours)
-    lines = [
-        "| cues | " + " | ".join(names) + " |",
-        "|---|" + "---|" * len(names),
-        f"| this mesh ({args.scene.name}{', not re-fused' if args.no_refuse else ''}) | "
-        + " | ".join(f"{ours[n]:.3f}" for n in names)
-        + " |",
-    ]
+    if not len(args.pred_mesh) == len(args.gt_mesh) == len(args.scene):
+        raise InputError("give --pred-mesh, --gt-mesh and --scene once per scene, in the same order")
+    rows = {}
+    for pred, gt, scene in zip(args.pred_mesh, args.gt_mesh, args.scene):
+        scores = score_scene(_read_mesh(pred), _read_mesh(gt), read_scene(scene), refuse_mesh=not args.no_refuse)
+        rows[scene.name] = scores.as_dict()
+    names = list(next(iter(rows.values())))
+    table_value = lambda name, value: 100 * value if name in ("precision", "recall", "fscore") else value
+    mean = {name: float(np.mean([row[name] for row in rows.values()])) for name in names}
+    lines = ["| cues | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    label = "" if not args.no_refuse else ", not re-fused"
+    for scene, row in [*rows.items(), (f"mean of {len(rows)}", mean)]:
+        lines.append(f"| {scene}{label} | " + " | ".join(f"{table_value(n, row[n]):.3f}" for n in names) + " |")
     lines += [
         f"| {method} (paper, mean of 4 scenes) | " + " | ".join(f"{values[n]}" for n in names) + " |"
         for method, values in PAPER.items()
@@ -409,7 +421,7 @@ def score_mesh(args) -> int:
         from recon.io import write_bytes_atomic
 
         args.out.mkdir(parents=True, exist_ok=True)
-        record = {"scene": str(args.scene), "refused": not args.no_refuse, "scores": scores.as_dict(), "paper": PAPER}
+        record = {"refused": not args.no_refuse, "scenes": rows, "mean": mean, "paper": PAPER}
         write_bytes_atomic(args.out / "summary.json", (json.dumps(record, indent=2) + "\n").encode())
         write_bytes_atomic(args.out / "summary.md", table.encode())
     if not args.quiet:

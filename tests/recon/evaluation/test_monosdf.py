@@ -107,27 +107,22 @@ def test_a_scene_folder_and_the_whole_protocol(tmp_path, small_renders):
 def test_recon_eval_mesh(tmp_path, small_renders, capsys):
     from recon.evaluation.cli import main
 
-    scene = write_scene(tmp_path / "scan1")
     trimesh.creation.box(extents=(0.5, 0.5, 0.5)).export(tmp_path / "pred.ply")
+    trimesh.creation.box(extents=(0.45, 0.45, 0.45)).export(tmp_path / "smaller.ply")  # 5 cm inside, after scaling
     dense_box(1.0).export(tmp_path / "gt.obj")
-    argv = [
-        "mesh",
-        "--pred-mesh",
-        str(tmp_path / "pred.ply"),
-        "--gt-mesh",
-        str(tmp_path / "gt.obj"),
-        "--scene",
-        str(scene),
-        "--out",
-        str(tmp_path / "out"),
-    ]
-    assert main(argv) == 0
-    assert (
-        "| GeoWizard (paper, mean of 4 scenes) | 0.033 | 0.042 | 0.038 | 80.0 | 70.7 | 75.1 |"
-        in capsys.readouterr().out
-    )
-    assert json.loads((tmp_path / "out" / "summary.json").read_text())["scores"]["precision"] > 0.95
+    triples = []
+    for name, pred in (("scan1", "pred.ply"), ("scan2", "smaller.ply")):
+        scene = write_scene(tmp_path / name)
+        triples += ["--pred-mesh", str(tmp_path / pred), "--gt-mesh", str(tmp_path / "gt.obj"), "--scene", str(scene)]
+    assert main(["mesh", *triples, "--out", str(tmp_path / "out")]) == 0
+    printed = capsys.readouterr().out
+    assert "| GeoWizard (paper, mean of 4 scenes) | 0.033 | 0.042 | 0.038 | 80.0 | 70.7 | 75.1 |" in printed
+    record = json.loads((tmp_path / "out" / "summary.json").read_text())
+    scan1, scan2 = record["scenes"]["scan1"], record["scenes"]["scan2"]
+    assert scan1["precision"] > 0.95 and scan2["acc"] > scan1["acc"] + 0.03  # the shrunken box is ~5 cm off
+    assert record["mean"]["acc"] == pytest.approx((scan1["acc"] + scan2["acc"]) / 2)
+    assert "| mean of 2 |" in printed
+    assert main(["mesh", *triples[:6], "--scene", str(tmp_path / "scan2")]) == 2  # one --scene too many
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat nonsense\n")
-    argv[2] = str(tmp_path / "bad.ply")
-    assert main(argv) == 2
-    assert capsys.readouterr().err.startswith("recon-eval: error: ")
+    assert main(["mesh", "--pred-mesh", str(tmp_path / "bad.ply"), *triples[2:6]]) == 2
+    assert capsys.readouterr().err.count("recon-eval: error: ") == 2
