@@ -1,11 +1,12 @@
-"""Scoring throughput of recon-eval, prediction excluded: NYUv2-size depth images per second on this machine.
+"""Scoring throughput of recon-eval, prediction excluded: NYUv2-size images per second on this machine.
 
-Writes a 480×640 NYUv2 extract fixture (``recon.evaluation.fixtures``) of
-``--frames`` frames and planted predictions, then times the whole runner
-(decode the PNGs, mask, align, clip, every depth metric, CSV row) into a
-fresh output folder, ``--repeats`` times; prints the median images/s. The
-baseline in the same run is the metric computation alone (no I/O), so the
-share of time spent reading files shows.
+Writes 480×640 fixtures (``recon.evaluation.fixtures``) of ``--frames``
+frames with planted predictions: a NYUv2 depth extract and a DSINE-layout
+normal set. It times the whole runner (decode the PNGs, mask, align, clip,
+every metric, CSV row; for normals the pooled statistics too) into a fresh
+output folder, ``--repeats`` times, and prints the median images/s. The
+baseline in the same run is the depth metric computation alone (no I/O), so
+the share of time spent reading files shows.
 
     python benchmarks/eval_throughput.py [--frames 60] [--repeats 3]
 """
@@ -62,10 +63,26 @@ def main() -> None:
 
         _, run_s = timed(score_run, args.repeats)
         _, metric_s = timed(metrics_only, args.repeats)
+
+        normals = fixtures.write_dsine(tmp / "normals", frames=args.frames, shape=(480, 640))
+        normal_benchmark = get_benchmark("nyuv2-normal")
+        normal_root = DataRoot(normals.root)
+        normal_reader = normal_benchmark.make_reader(normal_root)
+        normal_split = load_split(normal_benchmark, normal_root, normals.split, custom=True)
+        normal_samples = [normal_reader.load(line) for line in normal_split.lines]
+        normal_predictions = fixtures.write_planted_predictions(normal_samples, tmp / "normal_pred")
+
+        def score_normals():
+            out = tmp / f"normal_out{next(runs)}"
+            source = Source(folder=PredictionFolder(normal_predictions))
+            evaluate(normal_benchmark, normal_reader, normal_split, source, out, progress=False)
+
+        _, normal_s = timed(score_normals, args.repeats)
     n = args.frames
-    print(f"{'stage':34s} {'s (median)':>10s} {'images/s':>9s}")
-    print(f"{'metrics alone (baseline, no I/O)':34s} {metric_s:10.3f} {n / metric_s:9.1f}")
-    print(f"{'recon-eval runner (PNG + npy + CSV)':34s} {run_s:10.3f} {n / run_s:9.1f}")
+    print(f"{'stage':40s} {'s (median)':>10s} {'images/s':>9s}")
+    print(f"{'depth metrics alone (baseline, no I/O)':40s} {metric_s:10.3f} {n / metric_s:9.1f}")
+    print(f"{'recon-eval, NYUv2 depth (PNG + npy + CSV)':40s} {run_s:10.3f} {n / run_s:9.1f}")
+    print(f"{'recon-eval, DSINE normals (PNG + npy + CSV)':40s} {normal_s:10.3f} {n / normal_s:9.1f}")
 
 
 if __name__ == "__main__":

@@ -89,7 +89,7 @@ def least_squares_fit(pred: np.ndarray, target: np.ndarray, fit_mask: np.ndarray
     ValueError
         No pixel to fit.
     """
-    from recon.evaluation._depth_kernels import moments
+    from recon.evaluation._metric_kernels import moments
 
     pred, target = np.asarray(pred, dtype=np.float64), np.asarray(target, dtype=np.float64)
     count, p_mean, g_mean, spread, cross = moments(pred, target, np.asarray(fit_mask, dtype=np.bool_))

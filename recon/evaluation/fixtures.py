@@ -179,27 +179,35 @@ def random_normals(shape: tuple[int, int], seed: int = 0) -> np.ndarray:
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
-def write_dsine(base: Path, *, exr: bool = False) -> Fixture:
-    """A DSINE set: ``<name>_img.png``, ``_normal.png`` (8-bit, black = invalid) or iBims' EXR, ``_intrins.npy``."""
+def write_dsine(base: Path, *, exr: bool = False, frames: int = 1, shape: tuple[int, int] = (30, 40)) -> Fixture:
+    """A DSINE set: ``<name>_img.png``, ``_normal.png`` (8-bit, black = invalid) or iBims' EXR, ``_intrins.npy``.
+
+    The first three rows of each frame are invalid; frame k's normals are ``random_normals(shape, seed=k)``.
+    """
     from recon.conventions import convert_normals
 
     root = base / ("ibims" if exr else "nyuv2")
-    name = "ibims/corridor_01" if exr else "test/000000"
-    (root / name).parent.mkdir(parents=True, exist_ok=True)
-    _png(root / f"{name}_img.png", encoded_rgb(30, 40))
-    normal = convert_normals(random_normals((30, 40)), "opencv", "dsine")
-    if exr:
-        import OpenEXR
+    height, width = shape
+    lines = []
+    for k in range(frames):
+        name = f"ibims/corridor_{k + 1:02d}" if exr else f"test/{k:06d}"
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        _png(root / f"{name}_img.png", encoded_rgb(height, width))
+        normal = convert_normals(random_normals(shape, seed=k), "opencv", "dsine")
+        if exr:
+            import OpenEXR
 
-        stored = normal.astype(np.float32)
-        stored[:3] *= 0.3  # ‖n‖ = 0.3: masked
-        OpenEXR.File({"type": OpenEXR.scanlineimage}, {"RGB": stored}).write(str(root / f"{name}_normal.exr"))
-    else:
-        stored = np.rint((normal + 1) / 2 * 255).astype(np.uint8)
-        stored[:3] = 0  # invalid
-        _png(root / f"{name}_normal.png", stored)
-    np.save(root / f"{name}_intrins.npy", np.array([[40.0, 0, 19.5], [0, 40.0, 14.5], [0, 0, 1]]))
-    return Fixture(root, _lines(base / f"{root.name}.txt", [f"{name}_img.png"]), {"frame": (30, 40)})
+            stored = normal.astype(np.float32)
+            stored[:3] *= 0.3  # ‖n‖ = 0.3: masked
+            OpenEXR.File({"type": OpenEXR.scanlineimage}, {"RGB": stored}).write(str(root / f"{name}_normal.exr"))
+        else:
+            stored = np.rint((normal + 1) / 2 * 255).astype(np.uint8)
+            stored[:3] = 0  # invalid
+            _png(root / f"{name}_normal.png", stored)
+        K = np.array([[width, 0, (width - 1) / 2], [0, width, (height - 1) / 2], [0, 0, 1]], dtype=np.float64)
+        np.save(root / f"{name}_intrins.npy", K)
+        lines.append(f"{name}_img.png")
+    return Fixture(root, _lines(base / f"{root.name}.txt", lines), {"frame": shape})
 
 
 def write_marigold_normals(base: Path) -> Fixture:

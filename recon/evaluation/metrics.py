@@ -70,7 +70,7 @@ def depth_errors(depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict[s
         as fractions (×100 for the paper's tables), ``rmse`` in metres,
         ``rmse_log`` and ``log10`` in log units, ``i_rmse`` in 1/m, ``silog`` ×100.
     """
-    from recon.evaluation._depth_kernels import SUMS, depth_sums
+    from recon.evaluation._metric_kernels import SUMS, depth_sums
 
     sums = dict(
         zip(SUMS, depth_sums(np.asarray(depth, np.float64), np.asarray(gt, np.float64), np.asarray(valid, np.bool_)))
@@ -112,13 +112,14 @@ def normal_error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     -------
     (...,) float64 degrees in [0, 180].
     """
+    from recon.evaluation._metric_kernels import angular_errors
+
     p = np.asarray(pred, dtype=np.float64)
     g = np.asarray(gt, dtype=np.float64)
-    norms = np.linalg.norm(p, axis=-1) * np.linalg.norm(g, axis=-1)
-    defined = np.isfinite(norms) & (norms > 0)
-    cosine = np.einsum("...c,...c->...", np.where(defined[..., None], p, 0.0), g) / np.where(defined, norms, 1.0)
-    angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-    return np.where(defined, angle, UNDEFINED_ERROR_DEG)
+    shape = np.broadcast_shapes(p.shape, g.shape)[:-1]
+    p = np.ascontiguousarray(np.broadcast_to(p, (*shape, 3))).reshape(-1, 3)
+    g = np.ascontiguousarray(np.broadcast_to(g, (*shape, 3))).reshape(-1, 3)
+    return angular_errors(p, g, UNDEFINED_ERROR_DEG).reshape(shape)
 
 
 def normal_stats(errors: np.ndarray, *, decimals: int | None = None) -> dict[str, float]:

@@ -73,8 +73,11 @@ CSV_COLUMNS = (
     "seconds",
     "message",
 )
-#: Samples the normal frame self-check looks at, and the margin (degrees) a sign pattern must win by.
-FRAME_CHECK_SAMPLES, FRAME_CHECK_MARGIN = 20, 10.0
+#: Samples the normal frame self-check looks at, pixels it takes from each, and the margin (degrees) a sign
+#: pattern must win by.
+FRAME_CHECK_SAMPLES, FRAME_CHECK_PIXELS, FRAME_CHECK_MARGIN = 20, 20_000, 10.0
+#: How often (images) the pooled normal statistics are saved; a resumed run re-scores the images not in them.
+POOLED_SAVE_EVERY = 20
 #: Threads that decode and score prediction files at once.
 SCORING_THREADS = 4
 #: Share of images with a negative fitted scale above which a depth file is probably disparity.
@@ -220,9 +223,11 @@ def score_sample(
             )
             if benchmark.task == "normal":
                 valid = sample.normal_valid
-                errors = normal_error_map(normal[valid], sample.normal_gt[valid])
-                undefined = ~np.all(np.isfinite(normal[valid]), axis=-1) | (np.linalg.norm(normal[valid], axis=-1) == 0)
-                row.update(normal_n_valid=int(valid.sum()), normal_n_undefined=int(undefined.sum()))
+                pred = pixels(normal, valid)
+                errors = normal_error_map(pred, pixels(sample.normal_gt, valid))
+                squared = np.einsum("ij,ij->i", pred, pred)
+                undefined = int(np.count_nonzero(~(np.isfinite(squared) & (squared > 0))))
+                row.update(normal_n_valid=int(valid.sum()), normal_n_undefined=undefined)
                 if errors.size:
                     decimals = benchmark.decimals if settings.decimals is None else (settings.decimals or None)
                     stats = normal_stats(errors, decimals=decimals)
@@ -234,6 +239,11 @@ def score_sample(
                     aligned.depth, normal, sample.intrinsics, sample.depth_valid, window=settings.gc_window
                 )
     return row, errors
+
+
+def pixels(array: np.ndarray, mask: np.ndarray, step: int = 1) -> np.ndarray:
+    """(N, C) values of an (H, W, C) array where ``mask`` is True, every ``step``-th (5x faster than ``a[mask]``)."""
+    return np.take(array.reshape(-1, array.shape[-1]), np.flatnonzero(mask)[::step], axis=0)
 
 
 # --------------------------------------------------------------------------- the normal frame self-check
@@ -443,22 +453,30 @@ def evaluate(
         todo += [
             (i, line) for i, line in zip(ids, lines) if rows.get(i, {}).get("status") == "ok" and i not in pooled_ids
         ]
-    if benchmark.task == "normal" and settings.frame_check and todo:
-        _run_frame_check(todo, reader, maps_of, settings, source)
+    # The frame self-check looks at the first samples scored; their rows wait until it has passed.
+    checking = benchmark.task == "normal" and settings.frame_check and bool(todo)
+    check_count = min(FRAME_CHECK_SAMPLES, len(todo))
 
-    def process(item: tuple[str, str]) -> tuple[str, dict, np.ndarray | None]:
+    def process(item: tuple[str, str]) -> tuple[str, dict, np.ndarray | None, tuple | None]:
         sample_id, line = item
         begin = time.perf_counter()
         load = functools.cache(lambda: reader.load(line))  # decoded once, only when needed
         maps, where, _ = maps_of(sample_id, load)
+        pair = None
         if maps is None:
             row, errors = {"sample_id": sample_id, "status": "missing", "message": "no prediction"}, None
         else:
+            sample = load()
             row, errors = score_sample(
-                load(), maps, benchmark, settings, source.info, where=where, depth_range=depth_range
+                sample, maps, benchmark, settings, source.info, where=where, depth_range=depth_range
             )
+            if checking and maps.normal is not None:
+                normal = _fit_shape(maps.normal, sample.shape, settings.resize_predictions, "normal", where, True)
+                step = max(1, int(sample.normal_valid.sum()) // FRAME_CHECK_PIXELS)
+                valid = sample.normal_valid
+                pair = (pixels(normal, valid, step), pixels(sample.normal_gt, valid, step))
         row["seconds"] = round(time.perf_counter() - begin, 4)
-        return sample_id, row, errors
+        return sample_id, row, errors, pair
 
     # Files are decoded and scored by a few threads (numpy and Pillow release the GIL); a live predictor
     # runs one sample at a time. Results are taken in split order, so the CSV is the same either way.
@@ -469,18 +487,32 @@ def evaluate(
         writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
         if new_file:
             writer.writeheader()
-        for sample_id, row, errors in _ordered(pool, process, todo, window=2 * workers):
-            if errors is not None and row["status"] == "ok" and sample_id not in pooled_ids:
-                pooled.add(errors)
-                pooled_ids.add(sample_id)
+        held, pairs = [], []
+        for done, (sample_id, row, errors, pair) in enumerate(_ordered(pool, process, todo, window=2 * workers), 1):
+            held.append((sample_id, row, errors))
+            pairs += [] if pair is None else [pair]
+            if checking:
+                if done < check_count:
+                    continue
+                if pairs:
+                    frame_check(pairs, source.info.normal_convention)
+                checking = False
+            for held_id, held_row, held_errors in held:
+                if held_errors is not None and held_row["status"] == "ok" and held_id not in pooled_ids:
+                    pooled.add(held_errors)
+                    pooled_ids.add(held_id)
+                if rows.get(held_id, {}).get("status") != "ok":
+                    writer.writerow(held_row)
+                    f.flush()
+                    rows[held_id] = {k: "" if v is None else str(v) for k, v in held_row.items()}
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(_running(rows, benchmark))
+            held = []
+            if benchmark.task == "normal" and done % POOLED_SAVE_EVERY == 0:
                 _write_pooled(hist_path, pooled, pooled_ids)
-            if rows.get(sample_id, {}).get("status") != "ok":
-                writer.writerow(row)
-                f.flush()
-                rows[sample_id] = {k: "" if v is None else str(v) for k, v in row.items()}
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(_running(rows, benchmark))
+        if benchmark.task == "normal":
+            _write_pooled(hist_path, pooled, pooled_ids)
     if bar is not None:
         bar.close()
     _rewrite_csv(csv_path, [rows[i] for i in ids if i in rows])
@@ -506,23 +538,6 @@ def _ordered(pool: ThreadPoolExecutor, fn: Callable, items: list, *, window: int
             yield pending.popleft().result()
     while pending:
         yield pending.popleft().result()
-
-
-def _run_frame_check(todo, reader, maps_of, settings, source) -> None:
-    rng = np.random.default_rng(0)
-    pairs = []
-    for sample_id, line in todo[:FRAME_CHECK_SAMPLES]:
-        load = functools.cache(lambda line=line: reader.load(line))
-        maps, where, _ = maps_of(sample_id, load)
-        if maps is None or maps.normal is None:
-            continue
-        sample = load()
-        normal = _fit_shape(maps.normal, sample.shape, settings.resize_predictions, "normal prediction", where, True)
-        pred, gt = normal[sample.normal_valid], sample.normal_gt[sample.normal_valid]
-        keep = rng.permutation(len(pred))[:20_000]
-        pairs.append((pred[keep], gt[keep]))
-    if pairs:
-        frame_check(pairs, source.info.normal_convention)
 
 
 def _save_maps(saved: PredictionFolder, sample_id: str, maps: Maps) -> None:

@@ -402,3 +402,21 @@ def test_a_row_cut_short_by_a_killed_run_is_scored_again(tmp_path, nyu):
     (out / "per_image.csv").write_text("\n".join(text[:-1] + [text[-1][:30]]) + "\n")  # the last row half-written
     summary = score_folder(benchmark, reader, split, pred, out)
     assert summary["n_scored"] == 3 and len(rows_of(out)) == 3
+
+
+def test_zero_and_non_finite_normal_predictions_are_counted_and_score_90_degrees(tmp_path):
+    fixture = fixtures.write_dsine(tmp_path)
+    benchmark = get_benchmark("nyuv2-normal")
+    root = DataRoot(fixture.root)
+    reader = benchmark.make_reader(root)
+    split = load_split(benchmark, root, fixture.split, custom=True)
+    sample = reader.load(split.lines[0])
+    pred = fixtures.write_planted_predictions([sample], tmp_path / "pred")
+    normal = np.load(pred / f"{sample.id}_normal.npy")
+    normal[10, :5] = 0.0
+    normal[11, :3] = np.nan
+    np.save(pred / f"{sample.id}_normal.npy", normal)
+    summary = score_folder(benchmark, reader, split, pred, tmp_path / "out", frame_check=False)
+    n_valid = int(sample.normal_valid.sum())
+    assert summary["n_undefined_normals"] == 8
+    assert summary["metrics"]["mean"] == pytest.approx(8 * 90.0 / n_valid, abs=1e-6)

@@ -1,10 +1,10 @@
-"""Compiled kernels for the depth protocol (numba): the least-squares sums and every depth metric in one pass.
+"""Compiled kernels for the protocol metrics (numba): least-squares sums, every depth metric, normal angles.
 
 Why hand-written loops: scoring a NYUv2 frame with numpy makes some twenty
-whole-image temporaries (masked copies, differences, logarithms, ratios),
-and the allocations, not the arithmetic, set the speed; they also serialise
-threads on page faults, so a thread pool did not help. Here each pixel is
-read once and its terms go to running sums. Summation runs in float64 in
+whole-image temporaries (masked copies, differences, logarithms, ratios,
+norms), and the allocations, not the arithmetic, set the speed; they also
+serialise threads on page faults, so a thread pool did not help. Here each
+pixel is read once and its terms go to running sums or one output value. Summation runs in float64 in
 pixel order, which differs from numpy's pairwise sums by ~1e-12 relative;
 the tests hold these kernels to the numpy definitions and to an
 independent torch implementation.
@@ -77,4 +77,20 @@ def depth_sums(depth, gt, valid):
             out[8] += ratio < t2
             out[9] += ratio < t3
             out[10] += inv * inv
+    return out
+
+
+@njit(cache=True, nogil=True)
+def angular_errors(pred, gt, undefined):
+    """arccos(clamp(p·g / (‖p‖‖g‖), −1, 1)) in degrees per row of (N, 3); ``undefined`` where ‖p‖‖g‖ is 0 or inf/NaN."""
+    out = np.empty(pred.shape[0])
+    for k in range(pred.shape[0]):
+        px, py, pz = pred[k, 0], pred[k, 1], pred[k, 2]
+        gx, gy, gz = gt[k, 0], gt[k, 1], gt[k, 2]
+        norms = math.sqrt(px * px + py * py + pz * pz) * math.sqrt(gx * gx + gy * gy + gz * gz)
+        if not (norms > 0.0 and norms < math.inf):
+            out[k] = undefined
+            continue
+        cosine = (px * gx + py * gy + pz * gz) / norms
+        out[k] = math.degrees(math.acos(min(1.0, max(-1.0, cosine))))
     return out
