@@ -420,3 +420,22 @@ def test_zero_and_non_finite_normal_predictions_are_counted_and_score_90_degrees
     n_valid = int(sample.normal_valid.sum())
     assert summary["n_undefined_normals"] == 8
     assert summary["metrics"]["mean"] == pytest.approx(8 * 90.0 / n_valid, abs=1e-6)
+
+
+def test_pooled_statistics_are_rebuilt_for_images_scored_but_not_yet_saved(tmp_path):
+    fixture = fixtures.write_dsine(tmp_path, frames=3)
+    benchmark = get_benchmark("nyuv2-normal")
+    root = DataRoot(fixture.root)
+    reader = benchmark.make_reader(root)
+    split = load_split(benchmark, root, fixture.split, custom=True)
+    samples = [reader.load(line) for line in split.lines]
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    for k, sample in enumerate(samples):  # a different error per image, so a lost image would show
+        normal = np.load(pred / f"{sample.id}_normal.npy")
+        normal[..., 0] += 0.05 * (k + 1)
+        np.save(pred / f"{sample.id}_normal.npy", normal)
+    first = score_folder(benchmark, reader, split, pred, tmp_path / "out")
+    (tmp_path / "out" / "normal_hist.npz").unlink()  # as if killed after the rows, before the pooled state
+    rows_before = rows_of(tmp_path / "out")
+    again = score_folder(benchmark, reader, split, pred, tmp_path / "out")
+    assert again["pooled"] == first["pooled"] and rows_of(tmp_path / "out") == rows_before
