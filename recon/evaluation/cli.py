@@ -195,7 +195,9 @@ def _reader_and_split(args, benchmark):
 
 def run_benchmark(args) -> int:
     from recon.evaluation.benchmarks import get_benchmark
-    from recon.evaluation.runner import EvalSettings, evaluate, markdown_table
+    from recon.evaluation.runner import evaluate
+    from recon.evaluation.scoring import EvalSettings
+    from recon.evaluation.summary import markdown_table
 
     protocol = PROTOCOLS.get(args.protocol, {})
     for name in ("benchmark", "preset", "alignment", "aggregation"):
@@ -297,7 +299,8 @@ def run_on_devices(args) -> int:
     import os
     import subprocess
 
-    from recon.evaluation.runner import markdown_table, merge_runs
+    from recon.evaluation.runner import merge_runs
+    from recon.evaluation.summary import markdown_table
 
     devices = [d for d in args.gpus.split(",") if d]
     if args.shard:
@@ -464,7 +467,8 @@ def seed_table(folders: list[Path]) -> str:
 
 
 def merge_shards(args) -> int:
-    from recon.evaluation.runner import markdown_table, merge_runs
+    from recon.evaluation.runner import merge_runs
+    from recon.evaluation.summary import markdown_table
 
     summary = merge_runs(args.shards, args.out)
     if not args.quiet:
@@ -473,7 +477,7 @@ def merge_shards(args) -> int:
 
 
 def summarize(args) -> int:
-    from recon.evaluation.runner import markdown_table
+    from recon.evaluation.summary import markdown_table
 
     if len(args.runs) > 1:
         print(seed_table(args.runs), end="")

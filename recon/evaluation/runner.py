@@ -23,36 +23,34 @@ import hashlib
 import itertools
 import json
 import logging
-import math
 import os
 import platform
 import sys
 import time
-import warnings
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from recon.errors import InputError
-from recon.evaluation.alignment import ALIGNMENTS, align_depth
 from recon.evaluation.benchmarks import Benchmark, Split
 from recon.evaluation.datasets import Reader
-from recon.evaluation.metrics import (
-    DEPTH_METRICS,
-    NORMAL_METRICS,
-    PooledNormalErrors,
-    depth_errors,
-    geometric_consistency,
-    normal_error_map,
-    normal_stats,
-)
-from recon.evaluation.predictions import ALIGNMENT_OF_KIND, MANIFEST, Maps, PredictionFolder, PredictionInfo
-from recon.evaluation.resize import resize_depth, resize_normals
+from recon.evaluation.metrics import DEPTH_METRICS, NORMAL_METRICS, PooledNormalErrors
+from recon.evaluation.predictions import MANIFEST, Maps, PredictionFolder, PredictionInfo
 from recon.evaluation.samples import Sample
+from recon.evaluation.scoring import (
+    FRAME_CHECK_PIXELS,
+    FRAME_CHECK_SAMPLES,
+    EvalSettings,
+    _fit_shape,
+    frame_check,
+    pixels,
+    score_sample,
+)
+from recon.evaluation.summary import markdown_table, summarise
 from recon.io import save_npy_atomic, write_bytes_atomic
 
 log = logging.getLogger("recon.evaluation")
@@ -73,54 +71,10 @@ CSV_COLUMNS = (
     "seconds",
     "message",
 )
-#: Samples the normal frame self-check looks at, pixels it takes from each, and the margin (degrees) a sign
-#: pattern must win by.
-FRAME_CHECK_SAMPLES, FRAME_CHECK_PIXELS, FRAME_CHECK_MARGIN = 20, 20_000, 10.0
 #: How often (images) the pooled normal statistics are saved; a resumed run re-scores the images not in them.
 POOLED_SAVE_EVERY = 20
 #: Threads that decode and score prediction files at once.
 SCORING_THREADS = 4
-#: Share of images with a negative fitted scale above which a depth file is probably disparity.
-NEGATIVE_SCALE_SHARE = 0.05
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    """How predictions are scored (everything that changes a number goes into the run's hash).
-
-    Attributes
-    ----------
-    alignment : str or None
-        One of :data:`~recon.evaluation.alignment.ALIGNMENTS`; None: from the prediction's depth kind.
-    resize_predictions : {'bilinear', 'nearest'} or None
-        Resize predictions whose shape differs from the ground truth (None: refuse them).
-        Depth uses this mode; normals always nearest, then renormalised.
-    aggregation : {'per-image', 'pooled'} or None
-        Normal aggregation reported first; None: the benchmark's.
-    frame_check : bool
-        Run the normal frame self-check before scoring.
-    decimals : int, False or None
-        Per-image rounding of normal statistics: None the benchmark's, False none (Marigold rounds to 4).
-    gc : bool
-        Also score geometric consistency (needs depth and normal predictions and intrinsics).
-    gc_window : int
-    """
-
-    alignment: str | None = None
-    resize_predictions: str | None = None
-    aggregation: str | None = None
-    decimals: int | bool | None = None
-    frame_check: bool = True
-    gc: bool = False
-    gc_window: int = 5
-
-    def __post_init__(self) -> None:
-        if self.alignment is not None and self.alignment not in ALIGNMENTS:
-            raise ValueError(f"alignment must be one of {', '.join(ALIGNMENTS)}, got {self.alignment!r}")
-        if self.resize_predictions not in (None, "bilinear", "nearest"):
-            raise ValueError(f"resize_predictions must be bilinear or nearest, got {self.resize_predictions!r}")
-        if self.aggregation not in (None, "per-image", "pooled"):
-            raise ValueError(f"aggregation must be per-image or pooled, got {self.aggregation!r}")
 
 
 class Source:
@@ -155,133 +109,7 @@ class Source:
 # --------------------------------------------------------------------------- scoring one sample
 
 
-def _fit_shape(array: np.ndarray, shape: tuple[int, int], mode: str | None, what: str, where: str, normals: bool):
-    if array.shape[:2] == shape:
-        return array
-    if mode is None:
-        raise InputError(
-            f"the {what} is {array.shape[0]}x{array.shape[1]} but the ground truth is {shape[0]}x{shape[1]}; "
-            "pass --resize-predictions bilinear to resize predictions",
-            where,
-        )
-    return resize_normals(array, shape) if normals else resize_depth(array, shape, mode)
-
-
-def score_sample(
-    sample: Sample,
-    maps: Maps,
-    benchmark: Benchmark,
-    settings: EvalSettings,
-    info: PredictionInfo,
-    *,
-    where: str,
-    depth_range: tuple[float, float] | None = None,
-) -> tuple[dict, np.ndarray | None]:
-    """One sample's CSV row and its normal errors (None for depth benchmarks).
-
-    Raises
-    ------
-    InputError
-        A prediction of the wrong shape (without resizing) or without the map the benchmark scores.
-    """
-    row: dict = {"sample_id": sample.id, "domain": sample.domain, "status": "ok"}
-    errors = None
-    aligned = None
-    low, high = depth_range or (benchmark.min_depth, benchmark.max_depth)
-    if benchmark.task == "depth" or (settings.gc and maps.depth is not None and sample.depth_gt is not None):
-        if maps.depth is None:
-            raise InputError("the prediction has no depth map", where)
-        depth = _fit_shape(maps.depth, sample.shape, settings.resize_predictions, "depth prediction", where, False)
-        valid = sample.depth_valid
-        if not np.all(np.isfinite(depth[valid])):
-            row.update(status="nonfinite", n_valid=int(valid.sum()), message="non-finite depth on valid pixels")
-            return row, None
-        method = settings.alignment or ALIGNMENT_OF_KIND[info.depth_kind]
-        try:
-            aligned = align_depth(
-                depth,
-                sample.depth_gt,
-                valid,
-                method=method,
-                min_depth=low,
-                max_depth=high,
-                max_resolution=benchmark.max_resolution,
-            )
-        except ValueError as error:
-            row.update(status="failed", n_valid=int(valid.sum()), message=str(error))
-            return row, None
-        row.update(n_valid=int(valid.sum()), scale=aligned.scale, shift=aligned.shift)
-        if benchmark.task == "depth":
-            row.update(depth_errors(aligned.depth, sample.depth_gt, valid))
-    if benchmark.task == "normal" or settings.gc:
-        if maps.normal is None:
-            if benchmark.task == "normal":
-                raise InputError("the prediction has no normal map", where)
-        else:
-            normal = _fit_shape(
-                maps.normal, sample.shape, settings.resize_predictions, "normal prediction", where, True
-            )
-            if benchmark.task == "normal":
-                valid = sample.normal_valid
-                pred = pixels(normal, valid)
-                errors = normal_error_map(pred, pixels(sample.normal_gt, valid))
-                squared = np.einsum("ij,ij->i", pred, pred)
-                undefined = int(np.count_nonzero(~(np.isfinite(squared) & (squared > 0))))
-                row.update(normal_n_valid=int(valid.sum()), normal_n_undefined=undefined)
-                if errors.size:
-                    decimals = benchmark.decimals if settings.decimals is None else (settings.decimals or None)
-                    stats = normal_stats(errors, decimals=decimals)
-                    row.update({f"normal_{k}": v for k, v in stats.items()})
-                else:
-                    row.update(status="failed", message="no valid ground-truth normal")
-            if settings.gc and aligned is not None and sample.intrinsics is not None:
-                row["gc"] = geometric_consistency(
-                    aligned.depth, normal, sample.intrinsics, sample.depth_valid, window=settings.gc_window
-                )
-    return row, errors
-
-
-def pixels(array: np.ndarray, mask: np.ndarray, step: int = 1) -> np.ndarray:
-    """(N, C) values of an (H, W, C) array where ``mask`` is True, every ``step``-th (5x faster than ``a[mask]``)."""
-    return np.take(array.reshape(-1, array.shape[-1]), np.flatnonzero(mask)[::step], axis=0)
-
-
 # --------------------------------------------------------------------------- the normal frame self-check
-
-_SIGN_PATTERNS = [np.array([sx, sy, sz]) for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)]
-
-
-def frame_check(pairs: list[tuple[np.ndarray, np.ndarray]], declared: str) -> None:
-    """Stop when a sign flip of the predictions fits the ground truth much better than the declared convention.
-
-    Parameters
-    ----------
-    pairs : list of ((N, 3), (N, 3))
-        Predicted and ground-truth normals (canonical frame) of the first samples, valid pixels.
-    declared : str
-        The convention the predictions were read in.
-
-    Raises
-    ------
-    InputError
-        The best of the 8 sign patterns is not the identity and beats it by more than 10°.
-    """
-    from recon.conventions import _SIGNS_TO_OPENCV
-
-    pred = np.concatenate([p for p, _ in pairs])
-    gt = np.concatenate([g for _, g in pairs])
-    means = [float(np.mean(normal_error_map(pred * signs, gt))) for signs in _SIGN_PATTERNS]
-    best = int(np.argmin(means))
-    if best == 0 or means[0] - means[best] <= FRAME_CHECK_MARGIN:
-        return
-    true_signs = tuple(np.array(_SIGNS_TO_OPENCV[declared]) * _SIGN_PATTERNS[best])
-    likely = [name for name, signs in _SIGNS_TO_OPENCV.items() if tuple(signs) == true_signs and name != "omnidata"]
-    hint = f"the predictions look like the {' / '.join(likely)} convention" if likely else "the axes look flipped"
-    raise InputError(
-        f"normal frame self-check failed: read as {declared}, the mean error is {means[0]:.1f}°, but flipping "
-        f"the signs {tuple(int(s) for s in _SIGN_PATTERNS[best])} gives {means[best]:.1f}°: {hint} "
-        "(set normal_convention in predictions.json, or --skip-frame-check)"
-    )
 
 
 # --------------------------------------------------------------------------- the run
@@ -376,18 +204,7 @@ def evaluate(
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ids = [reader.sample_id(line) for line in split.lines]
-    duplicates = sorted({i for i in ids if ids.count(i) > 1}) if len(set(ids)) != len(ids) else []
-    if duplicates:
-        raise InputError(f"the split lists sample {duplicates[0]!r} more than once", split.source)
-    if source.folder is not None:
-        source.folder.check_ids(ids)
-    lines = list(split.lines)
-    if shard is not None:
-        index, count = shard
-        if not 0 <= index < count:
-            raise ValueError(f"shard {index}/{count}: the index must lie in 0..{count - 1}")
-        ids, lines = ids[index::count], lines[index::count]
+    ids, lines = _run_samples(reader, split, source, shard)
     record = {
         "benchmark": benchmark.id,
         "split_sha256": split.sha256,
@@ -396,60 +213,15 @@ def evaluate(
         "predictions": source.info.to_json(),
         "per_image_seeding": True,
     }
-    digest = config_hash(record)
     run_path = out / "run.json"
-    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    if run_path.is_file():
-        try:
-            previous = json.loads(run_path.read_text())
-            if not isinstance(previous, dict):
-                raise ValueError("not an object")
-        except (ValueError, UnicodeDecodeError):
-            raise InputError("the run record is damaged; score into a new --out", run_path) from None
-        if previous.get("config_hash") != digest or previous.get("shard") != (list(shard) if shard else None):
-            raise InputError(
-                "this folder holds a run with other settings (config hash "
-                f"{previous.get('config_hash')} vs {digest}); score into a new --out",
-                run_path,
-            )
-        started = previous.get("started", started)
-    run = {
-        **record,
-        "config_hash": digest,
-        "shard": list(shard) if shard else None,
-        "published_split": split.published,
-        "split_source": split.source,
-        "n_samples": len(ids),
-        "versions": versions(),
-        "started": started,
-        "run_info": run_info or {},
-    }
-    _write_json(run_path, run)
-
+    run = _open_run(run_path, record, shard, split, len(ids), run_info)
     csv_path = out / "per_image.csv"
     rows = _read_rows(csv_path)
     hist_path = out / "normal_hist.npz"
     pooled, pooled_ids = _read_pooled(hist_path)
-    saved = PredictionFolder(out / "predictions", source.info) if (out / "predictions").is_dir() else None
-    if source.predict is not None:
-        (out / "predictions").mkdir(exist_ok=True)
-        _write_json(out / "predictions" / MANIFEST, {**source.info.to_json(), "layout": "toolkit"})
-        saved = PredictionFolder(out / "predictions", PredictionInfo(**{**source.info.to_json(), "layout": "toolkit"}))
-
-    def maps_of(sample_id: str, load: Callable[[], Sample]) -> tuple[Maps | None, str, Sample | None]:
-        """The prediction of a sample (from a folder, the saved predictions, or predicted now and saved)."""
-        if source.folder is not None:
-            return source.folder.predict(sample_id, (1 << 14, 1 << 14)), str(source.folder.paths(sample_id)[0]), None
-        found = saved.predict(sample_id, (1 << 14, 1 << 14)) if saved is not None else None
-        if found is not None:
-            return found, str(saved.paths(sample_id)[0]), None
-        sample = load()
-        maps = source.predict(sample)
-        _save_maps(saved, sample_id, maps)
-        return maps, f"prediction of {sample_id}", sample
-
+    maps_of = _prediction_lookup(source, out / "predictions")
     todo = [(i, line) for i, line in zip(ids, lines) if rows.get(i, {}).get("status") != "ok"]
-    if benchmark.task == "normal":
+    if benchmark.task == "normal":  # scored, but not yet in the saved pooled statistics
         todo += [
             (i, line) for i, line in zip(ids, lines) if rows.get(i, {}).get("status") == "ok" and i not in pooled_ids
         ]
@@ -461,7 +233,7 @@ def evaluate(
         sample_id, line = item
         begin = time.perf_counter()
         load = functools.cache(lambda: reader.load(line))  # decoded once, only when needed
-        maps, where, _ = maps_of(sample_id, load)
+        maps, where = maps_of(sample_id, load)
         pair = None
         if maps is None:
             row, errors = {"sample_id": sample_id, "status": "missing", "message": "no prediction"}, None
@@ -527,6 +299,81 @@ def evaluate(
     write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
     _write_json(run_path, {**run, "versions": versions(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     return summary
+
+
+def _run_samples(reader: Reader, split: Split, source: Source, shard) -> tuple[list[str], list[str]]:
+    """(sample ids, split lines) of this run: duplicates refused, the shard's share when sharded."""
+    ids = [reader.sample_id(line) for line in split.lines]
+    if len(set(ids)) != len(ids):
+        duplicate = next(i for i in ids if ids.count(i) > 1)
+        raise InputError(f"the split lists sample {duplicate!r} more than once", split.source)
+    if source.folder is not None:
+        source.folder.check_ids(ids)
+    lines = list(split.lines)
+    if shard is None:
+        return ids, lines
+    index, count = shard
+    if not 0 <= index < count:
+        raise ValueError(f"shard {index}/{count}: the index must lie in 0..{count - 1}")
+    return ids[index::count], lines[index::count]
+
+
+def _open_run(run_path: Path, record: dict, shard, split: Split, n_samples: int, run_info: dict | None) -> dict:
+    """Write ``run.json`` for this run; a folder holding a run with other settings (or a damaged one) is refused."""
+    digest = config_hash(record)
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    shard_record = list(shard) if shard else None
+    if run_path.is_file():
+        try:
+            previous = json.loads(run_path.read_text())
+            if not isinstance(previous, dict):
+                raise ValueError("not an object")
+        except (ValueError, UnicodeDecodeError):
+            raise InputError("the run record is damaged; score into a new --out", run_path) from None
+        if previous.get("config_hash") != digest or previous.get("shard") != shard_record:
+            raise InputError(
+                "this folder holds a run with other settings (config hash "
+                f"{previous.get('config_hash')} vs {digest}); score into a new --out",
+                run_path,
+            )
+        started = previous.get("started", started)
+    run = {
+        **record,
+        "config_hash": digest,
+        "shard": shard_record,
+        "published_split": split.published,
+        "split_source": split.source,
+        "n_samples": n_samples,
+        "versions": versions(),
+        "started": started,
+        "run_info": run_info or {},
+    }
+    _write_json(run_path, run)
+    return run
+
+
+def _prediction_lookup(source: Source, saved_folder: Path) -> Callable:
+    """``maps_of(sample_id, load) -> (Maps or None, where)``: from the source's folder, the run's saved
+    predictions, or predicted now (``load()`` decodes the sample) and saved for the next run."""
+    saved = PredictionFolder(saved_folder, source.info) if saved_folder.is_dir() else None
+    if source.predict is not None:
+        info = PredictionInfo(**{**source.info.to_json(), "layout": "toolkit"})
+        saved_folder.mkdir(exist_ok=True)
+        _write_json(saved_folder / MANIFEST, info.to_json())
+        saved = PredictionFolder(saved_folder, info)
+    no_limit = (1 << 14, 1 << 14)
+
+    def maps_of(sample_id: str, load: Callable[[], Sample]) -> tuple[Maps | None, str]:
+        if source.folder is not None:
+            return source.folder.predict(sample_id, no_limit), str(source.folder.paths(sample_id)[0])
+        found = saved.predict(sample_id, no_limit) if saved is not None else None
+        if found is not None:
+            return found, str(saved.paths(sample_id)[0])
+        maps = source.predict(load())
+        _save_maps(saved, sample_id, maps)
+        return maps, f"prediction of {sample_id}"
+
+    return maps_of
 
 
 def _ordered(pool: ThreadPoolExecutor, fn: Callable, items: list, *, window: int):
@@ -597,58 +444,6 @@ def _running(rows: dict, benchmark: Benchmark) -> str:
 # --------------------------------------------------------------------------- summaries
 
 
-def _mean_of(rows: Iterable[dict], column: str) -> float | None:
-    values = [float(r[column]) for r in rows if r.get(column) not in (None, "")]
-    values = [v for v in values if math.isfinite(v)]
-    return float(np.mean(values)) if values else None
-
-
-def summarise(
-    benchmark: Benchmark, rows: list[dict], pooled: PooledNormalErrors | None, settings: EvalSettings, split: Split
-) -> dict:
-    """The dataset values from the per-image rows (and the pooled normal state)."""
-    scored = [r for r in rows if r.get("status") == "ok"]
-    counts = {
-        status: sum(r.get("status") == status for r in rows) for status in ("ok", "missing", "failed", "nonfinite")
-    }
-    summary: dict = {
-        "benchmark": benchmark.id,
-        "task": benchmark.task,
-        "n": len(rows),
-        "n_scored": counts["ok"],
-        "n_missing": counts["missing"],
-        "n_failed": counts["failed"] + counts["nonfinite"],
-        "comparable": counts["ok"] == len(rows) and split.published,
-        "published_split": split.published,
-    }
-    if benchmark.task == "depth":
-        summary["aggregation"] = "per-image"
-        summary["metrics"] = {name: _mean_of(scored, name) for name in DEPTH_METRICS}
-        negative = sum(float(r["scale"]) < 0 for r in scored if r.get("scale") not in (None, ""))
-        summary["n_negative_scale"] = negative
-        if scored and negative / len(scored) > NEGATIVE_SCALE_SHARE:
-            warnings.warn(
-                f"{negative} of {len(scored)} images were fitted with a negative scale: the predictions are "
-                "probably disparity (set depth_kind to disparity in predictions.json)",
-                stacklevel=2,
-            )
-    else:
-        per_image = {name: _mean_of(scored, f"normal_{name}") for name in NORMAL_METRICS}
-        pooled_stats = pooled.stats() if pooled is not None and pooled.count else dict.fromkeys(NORMAL_METRICS)
-        primary = settings.aggregation or benchmark.aggregation
-        summary["aggregation"] = primary
-        summary["metrics"] = pooled_stats if primary == "pooled" else per_image
-        summary["per_image"] = per_image
-        summary["pooled"] = pooled_stats
-        summary["n_undefined_normals"] = int(sum(int(r.get("normal_n_undefined") or 0) for r in scored))
-    gc = _mean_of(scored, "gc")
-    if gc is not None:
-        summary["metrics"]["gc"] = gc
-    summary["paper"] = {method: dict(values) for method, values in benchmark.paper.items()}
-    summary["delta_to_paper"] = _deltas(summary["metrics"], benchmark)
-    return summary
-
-
 def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[str]") -> dict:
     """Combine the finished shards of one run (``--shard K/N`` for every K) into ``out``'s summary.
 
@@ -693,46 +488,3 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
     merged_run = {**run, "shard": None, "merged_from": [str(f) for _, f in shards], "n_samples": len(rows)}
     _write_json(out / "run.json", merged_run)
     return summary
-
-
-def _table_value(metric: str, value: float) -> float:
-    """Depth AbsRel and δ are fractions in the metrics and ×100 in the paper's tables."""
-    return 100.0 * value if metric in ("abs_rel", "sq_rel", "delta1", "delta2", "delta3") else value
-
-
-def _deltas(metrics: dict, benchmark: Benchmark) -> dict:
-    out = {}
-    for method, values in benchmark.paper.items():
-        out[method] = {
-            name: round(_table_value(name, metrics[name]) - ref, 4)
-            for name, ref in values.items()
-            if metrics.get(name) is not None
-        }
-    return out
-
-
-def markdown_table(summary: dict) -> str:
-    """The summary as Markdown: our value of each metric beside the published ones (×100 as in the paper)."""
-    methods = list(summary["paper"])
-    header = ["metric", "this run", *(f"{m} (paper)" for m in methods)]
-    lines = [
-        f"# {summary['benchmark']}: {summary['n_scored']} of {summary['n']} scored"
-        f" ({summary['aggregation']}{'' if summary['comparable'] else '; not comparable to the paper'})",
-        "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
-    ]
-    for name, value in summary["metrics"].items():
-        ours = "–" if value is None else f"{_table_value(name, value):.3f}"
-        refs = [f"{summary['paper'][m][name]:.1f}" if name in summary["paper"][m] else "" for m in methods]
-        lines.append("| " + " | ".join([name, ours, *refs]) + " |")
-    notes = []
-    if summary["n_missing"]:
-        notes.append(f"{summary['n_missing']} predictions missing")
-    if summary["n_failed"]:
-        notes.append(f"{summary['n_failed']} samples failed")
-    if not summary["published_split"]:
-        notes.append("custom split")
-    if notes:
-        lines += ["", "Not comparable: " + ", ".join(notes) + "."]
-    return "\n".join(lines) + "\n"

@@ -14,7 +14,8 @@ from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.datasets.kitti import KB_HEIGHT, KB_WIDTH
 from recon.evaluation.datasets.nyuv2 import NyuMat, read_mat_split
 from recon.evaluation.predictions import PredictionFolder
-from recon.evaluation.runner import EvalSettings, Source, evaluate
+from recon.evaluation.runner import Source, evaluate
+from recon.evaluation.scoring import EvalSettings
 
 
 def load_all(benchmark_id, fixture, reader=None):

@@ -15,7 +15,8 @@ from recon.evaluation.benchmarks import get_benchmark, load_split
 from recon.evaluation.cli import main
 from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.predictions import CallablePredictions, PredictionFolder, PredictionInfo
-from recon.evaluation.runner import EvalSettings, Source, evaluate
+from recon.evaluation.runner import Source, evaluate
+from recon.evaluation.scoring import EvalSettings
 from tests.conftest import tiny_predictor_options
 
 
