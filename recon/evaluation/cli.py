@@ -63,7 +63,7 @@ def build_parser() -> ArgumentParser:
         help="benchmark id (recon-eval list)",
     )
     run.add_argument("--data", required=True, type=Path, help="the benchmark root: folder, tar, or NYUv2 .mat")
-    run.add_argument("--out", type=Path, help="output folder (required except for diligent-bini)")
+    run.add_argument("--out", type=Path, help="output folder (required except for the diligent protocols)")
     where = run.add_mutually_exclusive_group()
     where.add_argument("--predictions", type=Path, help="a folder of predictions (with predictions.json)")
     where.add_argument("--predictor", metavar="MODULE:FUNCTION", help="a Python function rgb -> {depth, normal}")
@@ -102,7 +102,9 @@ def build_parser() -> ArgumentParser:
     PredictorConfig.add_arguments(run)
     add_common_arguments(run)
 
-    mesh = commands.add_parser("mesh", help="the MonoSDF ScanNet mesh protocol on one scene (GeoWizard's Table 4)")
+    mesh = commands.add_parser(
+        "mesh", help="the MonoSDF ScanNet mesh protocol, per scene and their mean (GeoWizard's Table 4)"
+    )
     mesh.add_argument(
         "--pred-mesh",
         required=True,

@@ -440,3 +440,45 @@ def test_pooled_statistics_are_rebuilt_for_images_scored_but_not_yet_saved(tmp_p
     rows_before = rows_of(tmp_path / "out")
     again = score_folder(benchmark, reader, split, pred, tmp_path / "out")
     assert again["pooled"] == first["pooled"] and rows_of(tmp_path / "out") == rows_before
+
+
+def test_geometric_consistency_of_consistent_and_inconsistent_predictions(tmp_path):
+    """A tilted plane: predicted normals that fit the predicted depth score GC ≈ 0°, tilted ones their tilt."""
+    root = tmp_path / "plane"
+    root.mkdir()
+    height, width, f = 48, 64, 60.0
+    cols = np.mgrid[0:height, 0:width][1].astype(float)
+    depth = 2.0 / (1 - 0.2 * (cols - (width - 1) / 2) / f)  # the plane z = 2 + 0.2 x
+    normal = np.broadcast_to(np.array([0.2, 0.0, -1.0]) / np.hypot(0.2, 1.0), (height, width, 3)).copy()
+    fixtures._png(root / "a.png", fixtures.encoded_rgb(height, width))
+    np.save(root / "a_depth.npy", depth)
+    np.save(root / "a_normal.npy", normal)
+    (root / "eval.json").write_text(json.dumps({"fx": f}))
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    np.save(pred / "a_depth.npy", (depth - 1.0) / 3.0)  # affine-invariant depth
+    tilt = np.radians(10)
+    tilted = normal @ np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]]).T
+    gcs = {}
+    for name, normals in (("consistent", normal), ("tilted", tilted)):
+        np.save(pred / "a_normal.npy", normals)
+        out = tmp_path / name
+        argv = [
+            "run",
+            "--benchmark",
+            "folder-normal",
+            "--data",
+            str(root),
+            "--predictions",
+            str(pred),
+            "--gc",
+            "--out",
+            str(out),
+            "--quiet",
+            "--skip-frame-check",
+        ]
+        assert main(argv) == 0
+        gcs[name] = json.loads((out / "summary.json").read_text())["metrics"]["gc"]
+    assert gcs["consistent"] < 0.01
+    expected = np.degrees(np.arccos(np.dot(normal[0, 0], tilted[0, 0])))  # 10° about x, for a normal off the y-z plane
+    assert gcs["tilted"] == pytest.approx(expected, abs=0.01)
