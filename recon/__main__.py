@@ -1,12 +1,13 @@
-"""``python -m recon mesh ...`` runs ``recon-mesh``, ``python -m recon cues ...`` runs ``recon-cues``."""
+"""``python -m recon mesh|cues|eval ...`` runs ``recon-mesh``, ``recon-cues`` or ``recon-eval``."""
 
 import sys
 
-TOOLS = {"mesh": "recon.cli", "cues": "recon.cues.cli"}
+TOOLS = {"mesh": "recon.cli", "cues": "recon.cues.cli", "eval": "recon.evaluation.cli"}
 USAGE = (
-    "usage: python -m recon {mesh,cues} ...  (the same as recon-mesh ... and recon-cues ...)\n"
+    "usage: python -m recon {mesh,cues,eval} ...  (the same as recon-mesh, recon-cues and recon-eval ...)\n"
     "  mesh   a photo (or a folder of photos) to a mesh\n"
-    "  cues   monocular cues for MonoSDF, SDFStudio, nerfstudio and dn-splatter"
+    "  cues   monocular cues for MonoSDF, SDFStudio, nerfstudio and dn-splatter\n"
+    "  eval   score depth and normal predictions on the benchmarks"
 )
 
 
@@ -21,7 +22,7 @@ def main(argv: "list[str] | None" = None) -> int:
         print(f"geowizard-recon {__version__}")
         return 0
     if argv[0] not in TOOLS:
-        print(f"python -m recon: error: unknown tool {argv[0]!r}; choose mesh or cues", file=sys.stderr)
+        print(f"python -m recon: error: unknown tool {argv[0]!r}; choose mesh, cues or eval", file=sys.stderr)
         return 2
     import importlib
 

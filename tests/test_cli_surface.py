@@ -28,7 +28,9 @@ def parsers():
         ["recon-mesh", "--version"],
         ["recon-cues", "--version"],
         ["geowizard", "--version"],
+        ["recon-eval", "--version"],
         [sys.executable, "-m", "recon", "--version"],
+        [sys.executable, "-m", "recon", "eval", "--version"],
         [sys.executable, "-m", "recon", "mesh", "--version"],
         [sys.executable, "-m", "recon", "cues", "--version"],
         [sys.executable, "-m", "geowizard", "--version"],
@@ -43,7 +45,7 @@ def test_every_tool_has_a_version_and_runs_as_a_module(command):
 
 def test_python_m_recon_lists_its_tools():
     done = subprocess.run([sys.executable, "-m", "recon"], capture_output=True, text=True)
-    assert done.returncode == 2 and "mesh" in done.stdout and "cues" in done.stdout
+    assert done.returncode == 2 and all(tool in done.stdout for tool in ("mesh", "cues", "eval"))
     done = subprocess.run([sys.executable, "-m", "recon", "paint"], capture_output=True, text=True)
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown tool" in done.stderr
 

@@ -45,12 +45,14 @@ PROTOCOLS = {
 
 def build_parser() -> ArgumentParser:
     from geowizard.config import PredictorConfig
+    from recon import __version__
     from recon.conventions import CONVENTIONS
     from recon.evaluation.alignment import ALIGNMENTS
     from recon.evaluation.benchmarks import BENCHMARKS
     from recon.evaluation.predictions import DEPTH_KINDS, LAYOUTS
 
     parser = ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].split(": ", 1)[1])
+    parser.add_argument("--version", action="version", version=f"%(prog)s (geowizard-recon) {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     listing = commands.add_parser("list", help="the benchmarks, their splits and published numbers")
     add_common_arguments(listing)
