@@ -27,8 +27,6 @@ from _timing import timed  # noqa: E402  (benchmarks/ is on sys.path when run as
 
 from recon.evaluation import fixtures  # noqa: E402
 from recon.evaluation.alignment import align_depth  # noqa: E402
-from recon.evaluation.benchmarks import get_benchmark, load_split  # noqa: E402
-from recon.evaluation.datasets.archive import DataRoot  # noqa: E402
 from recon.evaluation.metrics import depth_errors  # noqa: E402
 from recon.evaluation.predictions import PredictionFolder  # noqa: E402
 from recon.evaluation.runner import Source, evaluate  # noqa: E402
@@ -42,11 +40,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         fixture = fixtures.write_nyu_folder(tmp / "data", frames=args.frames)
-        benchmark = get_benchmark("nyuv2-depth")
-        root = DataRoot(fixture.root)
-        reader = benchmark.make_reader(root)
-        split = load_split(benchmark, root, fixture.split, custom=True)
-        samples = [reader.load(line) for line in split.lines]
+        benchmark, reader, split, samples = fixtures.open_fixture("nyuv2-depth", fixture)
         predictions = fixtures.write_planted_predictions(samples, tmp / "pred")
         runs = iter(range(1_000_000))
 
@@ -65,11 +59,7 @@ def main() -> None:
         _, metric_s = timed(metrics_only, args.repeats)
 
         normals = fixtures.write_dsine(tmp / "normals", frames=args.frames, shape=(480, 640))
-        normal_benchmark = get_benchmark("nyuv2-normal")
-        normal_root = DataRoot(normals.root)
-        normal_reader = normal_benchmark.make_reader(normal_root)
-        normal_split = load_split(normal_benchmark, normal_root, normals.split, custom=True)
-        normal_samples = [normal_reader.load(line) for line in normal_split.lines]
+        normal_benchmark, normal_reader, normal_split, normal_samples = fixtures.open_fixture("nyuv2-normal", normals)
         normal_predictions = fixtures.write_planted_predictions(normal_samples, tmp / "normal_pred")
 
         def score_normals():

@@ -223,6 +223,18 @@ def write_marigold_normals(base: Path) -> Fixture:
     return Fixture(root, _lines(base / "marigold_nyuv2.txt", ["test/000000_img.png"]), {"frame": (30, 40)})
 
 
+def open_fixture(benchmark_id: str, fixture: Fixture):
+    """(benchmark, reader, split, samples) of a fixture, its custom split accepted."""
+    from recon.evaluation.benchmarks import get_benchmark, load_split
+    from recon.evaluation.datasets.archive import DataRoot
+
+    benchmark = get_benchmark(benchmark_id)
+    root = DataRoot(fixture.root)
+    reader = benchmark.make_reader(root)
+    split = load_split(benchmark, root, fixture.split, custom=True)
+    return benchmark, reader, split, [reader.load(line) for line in split.lines]
+
+
 def write_planted_predictions(samples, folder: Path, *, scale: float = 0.37, shift: float = 0.8, seed: int = 0) -> Path:
     """Toolkit-layout predictions: (g − shift) / scale on valid depth, the GT on valid normals, garbage elsewhere.
 

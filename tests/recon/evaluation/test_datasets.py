@@ -18,14 +18,6 @@ from recon.evaluation.runner import Source, evaluate
 from recon.evaluation.scoring import EvalSettings
 
 
-def load_all(benchmark_id, fixture, reader=None):
-    benchmark = get_benchmark(benchmark_id)
-    root = DataRoot(fixture.root)
-    reader = reader or benchmark.make_reader(root)
-    split = load_split(benchmark, root, fixture.split, custom=True)
-    return benchmark, reader, split, [reader.load(line) for line in split.lines]
-
-
 def planted_score(tmp_path, benchmark, reader, split, samples, **settings):
     folder = fixtures.write_planted_predictions(samples, tmp_path / "pred")
     source = Source(folder=PredictionFolder(folder))
@@ -49,7 +41,7 @@ def assert_rgb_origin(sample, top=0, left=0):
 @pytest.mark.parametrize("tar", [False, True])
 def test_nyu_extract(tmp_path, tar):
     fixture = fixtures.write_nyu_folder(tmp_path, tar=tar)
-    benchmark, reader, split, samples = load_all("nyuv2-depth", fixture)
+    benchmark, reader, split, samples = fixtures.open_fixture("nyuv2-depth", fixture)
     assert [s.id for s in samples] == ["test/kitchen_0001/rgb_0001", "test/kitchen_0002/rgb_0003"]
     sample = samples[0]
     assert_rgb_origin(sample)
@@ -72,7 +64,7 @@ def test_nyu_mat_agrees_with_the_extract(tmp_path, user_block):
     sample = reader.load(lines[0])
     assert_rgb_origin(sample)
     assert not sample.depth_valid[200:210, 300:310].any()  # raw depth's holes: the filled map was not used
-    extract = load_all("nyuv2-depth", fixtures.write_nyu_folder(tmp_path / "extract"))[3][0]
+    extract = fixtures.open_fixture("nyuv2-depth", fixtures.write_nyu_folder(tmp_path / "extract"))[3][0]
     both = sample.depth_valid & extract.depth_valid
     assert both.sum() > 0.9 * extract.depth_valid.sum()
     # half a millimetre of PNG quantisation, plus the float32 storage of the .mat
@@ -81,7 +73,7 @@ def test_nyu_mat_agrees_with_the_extract(tmp_path, user_block):
 
 def test_kitti_kb_crop_then_eigen_crop(tmp_path):
     fixture = fixtures.write_kitti(tmp_path)
-    benchmark, reader, split, samples = load_all("kitti-eigen", fixture)
+    benchmark, reader, split, samples = fixtures.open_fixture("kitti-eigen", fixture)
     assert len(split.lines) == 2  # the None line is dropped
     for sample, (height, width) in zip(samples, fixture.sizes.values()):
         assert sample.shape == (KB_HEIGHT, KB_WIDTH)  # the prediction input is the crop
@@ -99,7 +91,7 @@ def test_kitti_kb_crop_then_eigen_crop(tmp_path):
 
 def test_eth3d_raw_float_with_inf_and_subsampled_alignment(tmp_path):
     fixture = fixtures.write_eth3d(tmp_path)
-    benchmark, reader, split, samples = load_all("eth3d", fixture)
+    benchmark, reader, split, samples = fixtures.open_fixture("eth3d", fixture)
     sample = samples[0]
     assert sample.domain == "indoor"  # kicker
     assert not sample.depth_valid[::3, ::4].any() and sample.depth_valid.sum() == 40 * 60 - 14 * 15
@@ -115,7 +107,7 @@ def test_eth3d_raw_float_with_inf_and_subsampled_alignment(tmp_path):
 
 def test_scannet(tmp_path):
     fixture = fixtures.write_scannet(tmp_path)
-    benchmark, reader, split, samples = load_all("scannet-depth", fixture)
+    benchmark, reader, split, samples = fixtures.open_fixture("scannet-depth", fixture)
     sample = samples[0]
     assert sample.id == "scene0001_00/color/000000" and not sample.depth_valid[5:8, 5:8].any()
     good = sample.depth_valid  # layout: the depth of pixel (i, j) encodes (i, j), to the millimetre
@@ -125,7 +117,7 @@ def test_scannet(tmp_path):
 
 def test_diode_file_mask_only_and_clip(tmp_path):
     fixture = fixtures.write_diode(tmp_path)
-    benchmark, reader, split, samples = load_all("diode-depth", fixture)
+    benchmark, reader, split, samples = fixtures.open_fixture("diode-depth", fixture)
     assert [s.domain for s in samples] == ["indoor", "outdoor"]
     sample = samples[0]
     assert sample.depth_valid[3, 4] and sample.depth_gt[3, 4] == pytest.approx(0.4)  # under 0.6 m, mask 1: valid
@@ -145,7 +137,7 @@ def test_diode_file_mask_only_and_clip(tmp_path):
 def test_dsine_png_and_ibims_exr(tmp_path):
     for exr, benchmark_id in ((False, "nyuv2-normal"), (True, "ibims-normal")):
         fixture = fixtures.write_dsine(tmp_path / benchmark_id, exr=exr)
-        benchmark, reader, split, samples = load_all(benchmark_id, fixture)
+        benchmark, reader, split, samples = fixtures.open_fixture(benchmark_id, fixture)
         sample = samples[0]
         assert not sample.normal_valid[:3].any() and sample.normal_valid[3:].all()
         expected = fixtures.random_normals((30, 40))
@@ -159,7 +151,7 @@ def test_dsine_png_and_ibims_exr(tmp_path):
 
 def test_marigold_normals_layout_and_chw_predictions(tmp_path):
     fixture = fixtures.write_marigold_normals(tmp_path)
-    benchmark, reader, split, samples = load_all("nyuv2-normal-marigold", fixture)
+    benchmark, reader, split, samples = fixtures.open_fixture("nyuv2-normal-marigold", fixture)
     sample = samples[0]
     np.testing.assert_allclose(sample.normal_gt[2:], fixtures.random_normals((30, 40), seed=1)[2:], atol=1e-6)
     # a Marigold-layout prediction: <id>.npy in CHW order, OpenGL frame

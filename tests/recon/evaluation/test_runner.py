@@ -11,7 +11,7 @@ import pytest
 from recon.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation import fixtures
-from recon.evaluation.benchmarks import get_benchmark, load_split
+from recon.evaluation.benchmarks import get_benchmark
 from recon.evaluation.cli import main
 from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.predictions import CallablePredictions, PredictionFolder, PredictionInfo
@@ -23,12 +23,7 @@ from tests.conftest import tiny_predictor_options
 @pytest.fixture
 def nyu(tmp_path):
     fixture = fixtures.write_nyu_folder(tmp_path / "data", frames=3)
-    benchmark = get_benchmark("nyuv2-depth")
-    root = DataRoot(fixture.root)
-    reader = benchmark.make_reader(root)
-    split = load_split(benchmark, root, fixture.split, custom=True)
-    samples = [reader.load(line) for line in split.lines]
-    return fixture, benchmark, reader, split, samples
+    return (fixture, *fixtures.open_fixture("nyuv2-depth", fixture))
 
 
 def run_args(benchmark_id, fixture):
@@ -130,11 +125,7 @@ def test_disparity_declared_as_depth_warns_of_negative_scales(tmp_path, nyu):
 
 def test_the_frame_self_check_names_the_convention(tmp_path):
     fixture = fixtures.write_dsine(tmp_path)
-    benchmark = get_benchmark("nyuv2-normal")
-    root = DataRoot(fixture.root)
-    reader = benchmark.make_reader(root)
-    split = load_split(benchmark, root, fixture.split, custom=True)
-    sample = reader.load(split.lines[0])
+    benchmark, reader, split, (sample,) = fixtures.open_fixture("nyuv2-normal", fixture)
     pred = tmp_path / "pred"
     (pred / "test").mkdir(parents=True)
     np.save(pred / f"{sample.id}_normal.npy", convert_normals(sample.normal_gt, "opencv", "geowizard"))
@@ -407,11 +398,7 @@ def test_a_row_cut_short_by_a_killed_run_is_scored_again(tmp_path, nyu):
 
 def test_zero_and_non_finite_normal_predictions_are_counted_and_score_90_degrees(tmp_path):
     fixture = fixtures.write_dsine(tmp_path)
-    benchmark = get_benchmark("nyuv2-normal")
-    root = DataRoot(fixture.root)
-    reader = benchmark.make_reader(root)
-    split = load_split(benchmark, root, fixture.split, custom=True)
-    sample = reader.load(split.lines[0])
+    benchmark, reader, split, (sample,) = fixtures.open_fixture("nyuv2-normal", fixture)
     pred = fixtures.write_planted_predictions([sample], tmp_path / "pred")
     normal = np.load(pred / f"{sample.id}_normal.npy")
     normal[10, :5] = 0.0
@@ -425,11 +412,7 @@ def test_zero_and_non_finite_normal_predictions_are_counted_and_score_90_degrees
 
 def test_pooled_statistics_are_rebuilt_for_images_scored_but_not_yet_saved(tmp_path):
     fixture = fixtures.write_dsine(tmp_path, frames=3)
-    benchmark = get_benchmark("nyuv2-normal")
-    root = DataRoot(fixture.root)
-    reader = benchmark.make_reader(root)
-    split = load_split(benchmark, root, fixture.split, custom=True)
-    samples = [reader.load(line) for line in split.lines]
+    benchmark, reader, split, samples = fixtures.open_fixture("nyuv2-normal", fixture)
     pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
     for k, sample in enumerate(samples):  # a different error per image, so a lost image would show
         normal = np.load(pred / f"{sample.id}_normal.npy")
