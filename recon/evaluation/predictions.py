@@ -176,7 +176,8 @@ class PredictionFolder:
                 stored = stored.transpose(1, 2, 0)
             if stored.ndim != 3 or stored.shape[2] != 3:
                 raise InputError(f"a normal prediction is (H, W, 3), got {stored.shape}", normal_path)
-            normal = convert_normals(stored.astype(np.float64), self.info.normal_convention, "opencv")
+            # kept in the file's float dtype (scoring converts the pixels it uses to float64)
+            normal = convert_normals(stored, self.info.normal_convention, "opencv")
         return Maps(depth, normal)
 
 

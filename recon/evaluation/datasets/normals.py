@@ -29,6 +29,18 @@ DSINE_CONVENTION = "dsine"
 MARIGOLD_CONVENTION = "opengl"
 
 
+#: Each 8-bit code v of a DSINE normal PNG decoded, v/255·2 − 1, and converted to the OpenCV frame, per channel:
+#: looking codes up costs a third of decoding and converting whole images.
+_PNG_LEVELS = convert_normals(
+    np.repeat((np.arange(256) / 255.0 * 2.0 - 1.0)[:, None], 3, axis=1), DSINE_CONVENTION, "opencv"
+)
+
+
+def png_normals(raw: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float64 OpenCV normals of a DSINE normal PNG's (H, W, 3) uint8 codes."""
+    return np.stack([_PNG_LEVELS[raw[..., c], c] for c in range(3)], axis=-1)
+
+
 def _stem(rgb_path: str) -> str:
     """The prefix of the sample's files: ``<name>`` of ``<name>_img.png`` (DIODE's copy: the path without suffix)."""
     return rgb_path.rsplit("_img.", 1)[0] if "_img." in rgb_path else strip_suffix(rgb_path)
@@ -58,18 +70,16 @@ class DsineNormals(RootReader):
         if self.root.exists(exr) and not self.root.exists(png):
             stored = decode_exr_rgb(self.root.read(exr), self.root.where(exr))
             valid = np.linalg.norm(stored, axis=-1) > 0.5
-            where = self.root.where(exr)
+            normal, where = convert_normals(stored, DSINE_CONVENTION, "opencv"), self.root.where(exr)
         else:
             image = decode_image(self.root.read(png), self.root.where(png))
             if image.mode != "RGB":
                 raise InputError(f"expected an 8-bit RGB normal PNG, got mode {image.mode}", self.root.where(png))
             raw = np.asarray(image)
-            valid = raw.sum(axis=-1) > 0
-            stored = raw.astype(np.float64) / 255.0 * 2.0 - 1.0
-            where = self.root.where(png)
-        if stored.shape != (*rgb.shape[:2], 3):
-            raise InputError(f"normals are {stored.shape}, the RGB {rgb.shape[:2]}", where)
-        normal = convert_normals(stored, DSINE_CONVENTION, "opencv")
+            valid = raw.any(axis=-1)
+            normal, where = png_normals(raw), self.root.where(png)
+        if normal.shape != (*rgb.shape[:2], 3):
+            raise InputError(f"normals are {normal.shape}, the RGB {rgb.shape[:2]}", where)
         intrinsics = _intrinsics(self.root, f"{stem}_intrins.npy", rgb.shape[:2])
         return Sample(
             strip_suffix(rgb_path), rgb, self.domain, normal_gt=normal, normal_valid=valid, intrinsics=intrinsics

@@ -195,3 +195,12 @@ def test_generic_folder(tmp_path):
         summary = planted_score(tmp_path / benchmark_id, benchmark, reader, split, [sample])
         key = "abs_rel" if benchmark.task == "depth" else "mean"
         assert summary["metrics"][key] < 1e-6
+
+
+def test_png_normal_lookup_equals_decoding_then_converting():
+    from recon.conventions import convert_normals
+    from recon.evaluation.datasets.normals import png_normals
+
+    raw = np.random.default_rng(4).integers(0, 256, (7, 9, 3), dtype=np.uint8)
+    expected = convert_normals(raw.astype(np.float64) / 255.0 * 2.0 - 1.0, "dsine", "opencv")
+    np.testing.assert_array_equal(png_normals(raw), expected)
