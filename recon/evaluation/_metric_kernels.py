@@ -94,3 +94,36 @@ def angular_errors(pred, gt, undefined):
         cosine = (px * gx + py * gy + pz * gz) / norms
         out[k] = math.degrees(math.acos(min(1.0, max(-1.0, cosine))))
     return out
+
+
+@njit(cache=True, nogil=True)
+def error_moments(errors, thresholds, histogram, bin_width):
+    """(Σe, Σe², counts of e < each threshold) of degrees ``errors``; adds them into ``histogram`` when it is nonempty.
+
+    The histogram's bin is ⌊e / bin_width⌋, the last bin taking everything above.
+    """
+    total = 0.0
+    total_sq = 0.0
+    below = np.zeros(thresholds.shape[0], dtype=np.int64)
+    last = histogram.shape[0] - 1
+    for k in range(errors.shape[0]):
+        e = errors[k]
+        total += e
+        total_sq += e * e
+        for t in range(thresholds.shape[0]):
+            if e < thresholds[t]:
+                below[t] += 1
+        if last >= 0:
+            histogram[min(int(e / bin_width), last)] += 1
+    return total, total_sq, below
+
+
+@njit(cache=True, nogil=True)
+def count_undefined(vectors):
+    """Rows of (N, 3) whose squared length is zero or not finite (scored 90° by :func:`angular_errors`)."""
+    count = 0
+    for k in range(vectors.shape[0]):
+        squared = vectors[k, 0] * vectors[k, 0] + vectors[k, 1] * vectors[k, 1] + vectors[k, 2] * vectors[k, 2]
+        if not (squared > 0.0 and squared < math.inf):
+            count += 1
+    return count

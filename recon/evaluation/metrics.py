@@ -46,6 +46,8 @@ NORMAL_THRESHOLDS: tuple[tuple[str, float], ...] = (
     ("a30", 30.0),
 )
 NORMAL_METRICS: tuple[str, ...] = ("mean", "median", "rmse", *(name for name, _ in NORMAL_THRESHOLDS))
+_THRESHOLDS = np.array([threshold for _, threshold in NORMAL_THRESHOLDS])
+_NO_HISTOGRAM = np.zeros(0, dtype=np.int64)
 AGGREGATIONS: tuple[str, ...] = ("per-image", "pooled")
 #: Errors given to pixels whose predicted normal has zero length or is not finite (the references' 90°).
 UNDEFINED_ERROR_DEG = 90.0
@@ -132,16 +134,19 @@ def normal_stats(errors: np.ndarray, *, decimals: int | None = None) -> dict[str
     decimals : int, optional
         Round each value (Marigold rounds its per-image values to 4).
     """
-    errors = np.asarray(errors, dtype=np.float64).ravel()
+    from recon.evaluation._metric_kernels import error_moments
+
+    errors = np.ascontiguousarray(errors, dtype=np.float64).ravel()
     if errors.size == 0:
         raise ValueError("no valid pixel to score")
+    total, total_sq, below = error_moments(errors, _THRESHOLDS, _NO_HISTOGRAM, 1.0)
     stats = {
-        "mean": float(np.mean(errors)),
+        "mean": total / errors.size,
         "median": float(np.median(errors)),
-        "rmse": float(np.sqrt(np.mean(errors**2))),
+        "rmse": math.sqrt(total_sq / errors.size),
     }
-    for name, threshold in NORMAL_THRESHOLDS:
-        stats[name] = float(100.0 * np.count_nonzero(errors < threshold) / errors.size)
+    for (name, _), count in zip(NORMAL_THRESHOLDS, below):
+        stats[name] = float(100.0 * count / errors.size)
     if decimals is not None:
         stats = {name: round(value, decimals) for name, value in stats.items()}
     return stats
@@ -170,13 +175,14 @@ class PooledNormalErrors:
 
     def add(self, errors: np.ndarray) -> None:
         """Add one image's errors (degrees)."""
-        errors = np.asarray(errors, dtype=np.float64).ravel()
+        from recon.evaluation._metric_kernels import error_moments
+
+        errors = np.ascontiguousarray(errors, dtype=np.float64).ravel()
+        total, total_sq, below = error_moments(errors, _THRESHOLDS, self.histogram, self.BIN_DEG)
         self.count += errors.size
-        self.total += float(errors.sum())
-        self.total_sq += float(np.sum(errors**2))
-        self.below += [np.count_nonzero(errors < threshold) for _, threshold in NORMAL_THRESHOLDS]
-        bins = np.minimum((errors / self.BIN_DEG).astype(np.int64), self.BINS - 1)
-        self.histogram += np.bincount(bins, minlength=self.BINS)
+        self.total += total
+        self.total_sq += total_sq
+        self.below += below
 
     def __add__(self, other: "PooledNormalErrors") -> "PooledNormalErrors":
         merged = PooledNormalErrors()

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from recon.errors import InputError
+from recon.evaluation._metric_kernels import count_undefined
 from recon.evaluation.alignment import ALIGNMENTS, align_depth
 from recon.evaluation.benchmarks import Benchmark
 from recon.evaluation.metrics import depth_errors, geometric_consistency, normal_error_map, normal_stats
@@ -136,8 +137,7 @@ def score_sample(
                 valid = sample.normal_valid
                 pred = pixels(normal, valid)
                 errors = normal_error_map(pred, pixels(sample.normal_gt, valid))
-                squared = np.einsum("ij,ij->i", pred, pred)
-                undefined = int(np.count_nonzero(~(np.isfinite(squared) & (squared > 0))))
+                undefined = count_undefined(np.ascontiguousarray(pred, dtype=np.float64))
                 row.update(normal_n_valid=int(valid.sum()), normal_n_undefined=undefined)
                 if errors.size:
                     decimals = benchmark.decimals if settings.decimals is None else (settings.decimals or None)
