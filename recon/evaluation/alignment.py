@@ -119,10 +119,9 @@ def _fit_polyfit(pred, gt, valid, max_depth):
 
 
 def _fit_median(pred, gt, valid):
-    fit_mask = valid & (pred > 0)
-    if not fit_mask.any():
-        raise ValueError("median alignment needs at least 1 valid pixel with a positive prediction")
-    return float(np.median(gt[fit_mask].astype(np.float64) / pred[fit_mask].astype(np.float64))), 0.0
+    from recon.metrics import align_median_ratio  # here: recon.metrics loads torch, listing ALIGNMENTS must not
+
+    return align_median_ratio(pred, gt, valid & (pred > 0)), 0.0
 
 
 def align_depth(

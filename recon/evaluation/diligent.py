@@ -33,8 +33,10 @@ REFERENCE_ITERATIONS = dict(zip(OBJECTS, (13, 55, 11, 16, 16, 55, 28, 31, 19)))
 
 def made(depth: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float:
     """Mean absolute depth error after median-ratio scaling, over ``mask`` where both are finite."""
+    from recon.metrics import align_median_ratio
+
     valid = mask & np.isfinite(depth) & np.isfinite(gt) & (depth != 0)
-    scale = np.median(gt[valid] / depth[valid])
+    scale = align_median_ratio(depth, gt, valid)
     return float(np.mean(np.abs(scale * depth[valid] - gt[valid])))
 
 
