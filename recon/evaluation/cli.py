@@ -151,7 +151,8 @@ def list_benchmarks(args) -> int:
             f"{m} {', '.join(f'{k} {v}' for k, v in vals.items())}" for m, vals in benchmark.paper.items()
         )
         print(f"{benchmark.id:24s} {benchmark.task:7s} {benchmark.aggregation:9s} {paper}")
-    print(f"{'diligent-bini':24s} {'normal integration (BiNI MADE, mm) on ../DiLiGenT'}")
+    print(f"{'diligent-bini':24s} BiNI on DiLiGenT's normals: MADE (mm) beside the BiNI reference code")
+    print(f"{'diligent-scale-shift':24s} shift/scale and focal recovery on DiLiGenT's real normals")
     return 0
 
 
@@ -233,9 +234,8 @@ def run_benchmark(args) -> int:
         )
         if v is not None
     }
-    for folder in (args.predictions,):
-        if folder is not None and _same(folder, args.out):
-            raise InputError("--out must not be the predictions folder", args.out)
+    if args.predictions is not None and _same(args.predictions, args.out):
+        raise InputError("--out must not be the predictions folder", args.out)
     if _same(args.data, args.out):
         raise InputError("--out must not be the dataset root", args.out)
     reader, split, depth_range = _reader_and_split(args, benchmark)
@@ -289,12 +289,11 @@ def _seed_folder(args, seeds: tuple[int, ...], seed: int) -> Path:
 
 
 def _shard(text: str) -> tuple[int, int]:
+    """``K/N`` as (K, N); the runner checks 0 <= K < N."""
     try:
         index, count = (int(part) for part in text.split("/"))
     except ValueError:
         raise InputError(f"--shard takes K/N (e.g. 0/4), got {text!r}") from None
-    if not (count >= 1 and 0 <= index < count):
-        raise InputError(f"--shard K/N needs 0 <= K < N, got {text!r}")
     return index, count
 
 

@@ -22,7 +22,6 @@ import functools
 import hashlib
 import itertools
 import json
-import logging
 import os
 import platform
 import sys
@@ -45,15 +44,13 @@ from recon.evaluation.scoring import (
     FRAME_CHECK_PIXELS,
     FRAME_CHECK_SAMPLES,
     EvalSettings,
-    _fit_shape,
+    fit_maps,
     frame_check,
     pixels,
     score_sample,
 )
 from recon.evaluation.summary import markdown_table, summarise
 from recon.io import save_npy_atomic, write_bytes_atomic
-
-log = logging.getLogger("recon.evaluation")
 
 NORMAL_COLUMNS = tuple(f"normal_{name}" for name in NORMAL_METRICS)
 CSV_COLUMNS = (
@@ -104,12 +101,6 @@ class Source:
 
     def __repr__(self) -> str:
         return f"Source({self.folder!r})" if self.folder is not None else f"Source(predict={self.predict!r})"
-
-
-# --------------------------------------------------------------------------- scoring one sample
-
-
-# --------------------------------------------------------------------------- the normal frame self-check
 
 
 # --------------------------------------------------------------------------- the run
@@ -202,9 +193,9 @@ def evaluate(
         (a pure function of the split, so shards can run anywhere and
         :func:`merge_runs` combines them).
     """
+    ids, lines = _run_samples(reader, split, source, shard)  # checked before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ids, lines = _run_samples(reader, split, source, shard)
     record = {
         "benchmark": benchmark.id,
         "split_sha256": split.sha256,
@@ -239,14 +230,14 @@ def evaluate(
             row, errors = {"sample_id": sample_id, "status": "missing", "message": "no prediction"}, None
         else:
             sample = load()
+            maps = fit_maps(maps, sample, settings, where=where)  # once: score_sample then finds them fitted
             row, errors = score_sample(
                 sample, maps, benchmark, settings, source.info, where=where, depth_range=depth_range
             )
             if checking and maps.normal is not None:
-                normal = _fit_shape(maps.normal, sample.shape, settings.resize_predictions, "normal", where, True)
-                step = max(1, int(sample.normal_valid.sum()) // FRAME_CHECK_PIXELS)
                 valid = sample.normal_valid
-                pair = (pixels(normal, valid, step), pixels(sample.normal_gt, valid, step))
+                step = max(1, int(valid.sum()) // FRAME_CHECK_PIXELS)
+                pair = (pixels(maps.normal, valid, step), pixels(sample.normal_gt, valid, step))
         row["seconds"] = round(time.perf_counter() - begin, 4)
         return sample_id, row, errors, pair
 
@@ -255,6 +246,7 @@ def evaluate(
     workers = 1 if source.predict is not None else min(SCORING_THREADS, os.cpu_count() or 1)
     new_file = not csv_path.is_file()
     bar = _progress_bar(len(todo), progress)
+    running = _RunningMean("abs_rel" if benchmark.task == "depth" else "normal_mean", rows.values())
     with open(csv_path, "a", newline="") as f, ThreadPoolExecutor(max_workers=workers) as pool:
         writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
         if new_file:
@@ -277,9 +269,10 @@ def evaluate(
                     writer.writerow(held_row)
                     f.flush()
                     rows[held_id] = {k: "" if v is None else str(v) for k, v in held_row.items()}
+                    running.add(rows[held_id])
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix_str(_running(rows, benchmark))
+                    bar.set_postfix_str(str(running))
             held = []
             if benchmark.task == "normal" and done % POOLED_SAVE_EVERY == 0:
                 _write_pooled(hist_path, pooled, pooled_ids)
@@ -287,7 +280,6 @@ def evaluate(
             _write_pooled(hist_path, pooled, pooled_ids)
     if bar is not None:
         bar.close()
-    _rewrite_csv(csv_path, [rows[i] for i in ids if i in rows])
     summary = summarise(
         benchmark,
         [rows.get(i, {"sample_id": i, "status": "missing"}) for i in ids],
@@ -295,8 +287,7 @@ def evaluate(
         settings,
         split,
     )
-    _write_json(out / "summary.json", summary)
-    write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
+    _write_results(out, [rows[i] for i in ids if i in rows], summary)
     _write_json(run_path, {**run, "versions": versions(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     return summary
 
@@ -314,7 +305,7 @@ def _run_samples(reader: Reader, split: Split, source: Source, shard) -> tuple[l
         return ids, lines
     index, count = shard
     if not 0 <= index < count:
-        raise ValueError(f"shard {index}/{count}: the index must lie in 0..{count - 1}")
+        raise ValueError(f"a shard K/N needs 0 <= K < N, got {index}/{count}")
     return ids[index::count], lines[index::count]
 
 
@@ -435,13 +426,31 @@ def _progress_bar(total: int, enabled: bool):
     return tqdm(total=total, file=sys.stderr, desc="recon-eval", leave=False, disable=not sys.stderr.isatty())
 
 
-def _running(rows: dict, benchmark: Benchmark) -> str:
-    column = "abs_rel" if benchmark.task == "depth" else "normal_mean"
-    values = [float(r[column]) for r in rows.values() if r.get("status") == "ok" and r.get(column) not in (None, "")]
-    return f"{column} {np.mean(values):.4f}" if values else ""
+class _RunningMean:
+    """The mean of one CSV column over the ``ok`` rows so far, for the progress bar (one update per row)."""
+
+    def __init__(self, column: str, rows) -> None:
+        self.column, self.total, self.count = column, 0.0, 0
+        for row in rows:
+            self.add(row)
+
+    def add(self, row: dict) -> None:
+        if row.get("status") == "ok" and row.get(self.column) not in (None, ""):
+            self.total += float(row[self.column])
+            self.count += 1
+
+    def __str__(self) -> str:
+        return f"{self.column} {self.total / self.count:.4f}" if self.count else ""
 
 
-# --------------------------------------------------------------------------- summaries
+# --------------------------------------------------------------------------- results and merging
+
+
+def _write_results(out: Path, rows: list[dict], summary: dict) -> None:
+    """The per-image CSV (split order, one row per sample), ``summary.json`` and ``summary.md`` of a run."""
+    _rewrite_csv(out / "per_image.csv", rows)
+    _write_json(out / "summary.json", summary)
+    write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
 
 
 def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[str]") -> dict:
@@ -458,9 +467,12 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
     runs = []
     for folder in folders:
         try:
-            runs.append(json.loads((folder / "run.json").read_text()))
-        except (OSError, ValueError):
+            run = json.loads((folder / "run.json").read_text())
+            if not isinstance(run, dict) or not all(key in run for key in ("config_hash", "shard", "benchmark")):
+                raise ValueError("not a run record")
+        except (OSError, ValueError, UnicodeDecodeError):
             raise InputError("not a recon-eval run (no readable run.json)", folder) from None
+        runs.append(run)
     if len({run["config_hash"] for run in runs}) != 1:
         raise InputError("the shards were scored with different settings", folders[0])
     shards = sorted((tuple(run["shard"] or (0, 1)), folder) for run, folder in zip(runs, folders))
@@ -482,9 +494,7 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
     )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _rewrite_csv(out / "per_image.csv", rows)
-    _write_json(out / "summary.json", summary)
-    write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
+    _write_results(out, rows, summary)
     merged_run = {**run, "shard": None, "merged_from": [str(f) for _, f in shards], "n_samples": len(rows)}
     _write_json(out / "run.json", merged_run)
     return summary

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recon.conventions import CONVENTIONS, convert_normals, encodes_unit_range
 from recon.errors import InputError
 from recon.evaluation._metric_kernels import count_undefined
 from recon.evaluation.alignment import ALIGNMENTS, align_depth
@@ -79,6 +80,22 @@ def _fit_shape(array: np.ndarray, shape: tuple[int, int], mode: str | None, what
     return resize_normals(array, shape) if normals else resize_depth(array, shape, mode)
 
 
+def fit_maps(maps: Maps, sample: Sample, settings: EvalSettings, *, where: str) -> Maps:
+    """``maps`` at the ground truth's shape: unchanged when they have it, resized when asked, else refused.
+
+    Raises
+    ------
+    InputError
+        A map of another shape without ``settings.resize_predictions``.
+    """
+    mode = settings.resize_predictions
+    depth = None if maps.depth is None else _fit_shape(maps.depth, sample.shape, mode, "depth prediction", where, False)
+    normal = (
+        None if maps.normal is None else _fit_shape(maps.normal, sample.shape, mode, "normal prediction", where, True)
+    )
+    return maps if depth is maps.depth and normal is maps.normal else Maps(depth, normal)
+
+
 def score_sample(
     sample: Sample,
     maps: Maps,
@@ -96,6 +113,7 @@ def score_sample(
     InputError
         A prediction of the wrong shape (without resizing) or without the map the benchmark scores.
     """
+    maps = fit_maps(maps, sample, settings, where=where)
     row: dict = {"sample_id": sample.id, "domain": sample.domain, "status": "ok"}
     errors = None
     aligned = None
@@ -103,7 +121,7 @@ def score_sample(
     if benchmark.task == "depth" or (settings.gc and maps.depth is not None and sample.depth_gt is not None):
         if maps.depth is None:
             raise InputError("the prediction has no depth map", where)
-        depth = _fit_shape(maps.depth, sample.shape, settings.resize_predictions, "depth prediction", where, False)
+        depth = maps.depth
         valid = sample.depth_valid
         if not np.all(np.isfinite(depth[valid])):
             row.update(status="nonfinite", n_valid=int(valid.sum()), message="non-finite depth on valid pixels")
@@ -130,9 +148,7 @@ def score_sample(
             if benchmark.task == "normal":
                 raise InputError("the prediction has no normal map", where)
         else:
-            normal = _fit_shape(
-                maps.normal, sample.shape, settings.resize_predictions, "normal prediction", where, True
-            )
+            normal = maps.normal
             if benchmark.task == "normal":
                 valid = sample.normal_valid
                 pred = pixels(normal, valid)
@@ -162,6 +178,14 @@ def pixels(array: np.ndarray, mask: np.ndarray, step: int = 1) -> np.ndarray:
 _SIGN_PATTERNS = [np.array([sx, sy, sz]) for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)]
 
 
+def _flip_if_read_as(declared: str, actual: str) -> tuple[int, ...] | None:
+    """The per-axis sign that turns normals read as ``declared`` into what ``actual`` files mean (None: not a flip)."""
+    if encodes_unit_range(declared) != encodes_unit_range(actual):
+        return None
+    stored = convert_normals(np.ones(3), "opencv", declared)
+    return tuple(int(s) for s in np.sign(convert_normals(stored, actual, "opencv")))
+
+
 def frame_check(pairs: list[tuple[np.ndarray, np.ndarray]], declared: str) -> None:
     """Stop when a sign flip of the predictions fits the ground truth much better than the declared convention.
 
@@ -177,16 +201,17 @@ def frame_check(pairs: list[tuple[np.ndarray, np.ndarray]], declared: str) -> No
     InputError
         The best of the 8 sign patterns is not the identity and beats it by more than 10°.
     """
-    from recon.conventions import _SIGNS_TO_OPENCV
-
     pred = np.concatenate([p for p, _ in pairs])
     gt = np.concatenate([g for _, g in pairs])
     means = [float(np.mean(normal_error_map(pred * signs, gt))) for signs in _SIGN_PATTERNS]
     best = int(np.argmin(means))
     if best == 0 or means[0] - means[best] <= FRAME_CHECK_MARGIN:
         return
-    true_signs = tuple(np.array(_SIGNS_TO_OPENCV[declared]) * _SIGN_PATTERNS[best])
-    likely = [name for name, signs in _SIGNS_TO_OPENCV.items() if tuple(signs) == true_signs and name != "omnidata"]
+    likely = [
+        name
+        for name in CONVENTIONS
+        if name != declared and _flip_if_read_as(declared, name) == tuple(_SIGN_PATTERNS[best])
+    ]
     hint = f"the predictions look like the {' / '.join(likely)} convention" if likely else "the axes look flipped"
     raise InputError(
         f"normal frame self-check failed: read as {declared}, the mean error is {means[0]:.1f}°, but flipping "

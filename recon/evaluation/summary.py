@@ -56,7 +56,7 @@ def summarise(
         pooled_stats = pooled.stats() if pooled is not None and pooled.count else dict.fromkeys(NORMAL_METRICS)
         primary = settings.aggregation or benchmark.aggregation
         summary["aggregation"] = primary
-        summary["metrics"] = pooled_stats if primary == "pooled" else per_image
+        summary["metrics"] = dict(pooled_stats if primary == "pooled" else per_image)
         summary["per_image"] = per_image
         summary["pooled"] = pooled_stats
         summary["n_undefined_normals"] = int(sum(int(r.get("normal_n_undefined") or 0) for r in scored))
