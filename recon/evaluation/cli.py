@@ -239,6 +239,7 @@ def run_benchmark(args) -> int:
     if _same(args.data, args.out):
         raise InputError("--out must not be the dataset root", args.out)
     reader, split, depth_range = _reader_and_split(args, benchmark)
+    _check_run_outputs(args)
     if args.gpus:
         return run_on_devices(args)
     shard = _shard(args.shard) if args.shard else None
@@ -275,6 +276,23 @@ def run_benchmark(args) -> int:
     if len(runs) > 1 and not args.quiet:
         print(seed_table([out for out, _, _ in runs]), end="")
     return 0
+
+
+def _check_run_outputs(args) -> None:
+    """No file a run writes may be one it reads: the split file, an archive or .mat root, the prediction manifest."""
+    from recon.evaluation.predictions import MANIFEST
+    from recon.evaluation.runner import RUN_FILES
+    from recon.outputs import check_outputs
+
+    inputs = [p for p in (args.split_file, args.data) if p is not None and not p.is_dir()]
+    if args.predictions is not None:
+        inputs.append(args.predictions / MANIFEST)
+    outputs = [
+        p
+        for folder in (args.out, *args.out.glob("seed-*"), *args.out.glob("shard-*"))
+        for p in (folder / name for name in RUN_FILES)
+    ]
+    check_outputs(outputs, inputs)
 
 
 def _run_seeds(args, config) -> tuple[int, ...]:

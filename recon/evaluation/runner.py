@@ -51,6 +51,7 @@ from recon.evaluation.scoring import (
 )
 from recon.evaluation.summary import markdown_table, summarise
 from recon.io import save_npy_atomic, write_bytes_atomic
+from recon.outputs import check_outputs
 
 NORMAL_COLUMNS = tuple(f"normal_{name}" for name in NORMAL_METRICS)
 CSV_COLUMNS = (
@@ -68,6 +69,8 @@ CSV_COLUMNS = (
     "seconds",
     "message",
 )
+#: The files a run writes into its folder (besides saved predictions); merging writes all but the histogram.
+RUN_FILES = ("run.json", "per_image.csv", "normal_hist.npz", "summary.json", "summary.md")
 #: How often (images) the pooled normal statistics are saved; a resumed run re-scores the images not in them.
 POOLED_SAVE_EVERY = 20
 #: Threads that decode and score prediction files at once.
@@ -464,6 +467,11 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
     from recon.evaluation.benchmarks import get_benchmark
 
     folders = [Path(f) for f in folders]
+    out = Path(out)
+    check_outputs(
+        [out / name for name in RUN_FILES if name != "normal_hist.npz"],
+        [folder / name for folder in folders for name in RUN_FILES],
+    )
     runs = []
     for folder in folders:
         try:
@@ -492,7 +500,6 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
     summary = summarise(
         benchmark, rows, pooled if benchmark.task == "normal" else None, EvalSettings(**run["settings"]), split
     )
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _write_results(out, rows, summary)
     merged_run = {**run, "shard": None, "merged_from": [str(f) for _, f in shards], "n_samples": len(rows)}

@@ -465,3 +465,40 @@ def test_geometric_consistency_of_consistent_and_inconsistent_predictions(tmp_pa
     assert gcs["consistent"] < 0.01
     expected = np.degrees(np.arccos(np.dot(normal[0, 0], tilted[0, 0])))  # 10° about x, for a normal off the y-z plane
     assert gcs["tilted"] == pytest.approx(expected, abs=0.01)
+
+
+def test_no_output_can_overwrite_an_input(tmp_path, capsys):
+    fixture = fixtures.write_scannet(tmp_path)
+    _, _, _, samples = fixtures.open_fixture("scannet-depth", fixture)
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    out = tmp_path / "out"
+    out.mkdir()
+    split_copy = out / "summary.json"  # a split file where the run would write its summary
+    split_copy.write_bytes(fixture.split.read_bytes())
+    argv = [
+        "run",
+        "--benchmark",
+        "scannet-depth",
+        "--data",
+        str(fixture.root),
+        "--split-file",
+        str(split_copy),
+        "--custom-split",
+        "--predictions",
+        str(pred),
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 2
+    assert "refusing to overwrite the input" in capsys.readouterr().err
+    assert split_copy.read_bytes() == fixture.split.read_bytes() and sorted(p.name for p in out.iterdir()) == [
+        "summary.json"
+    ]
+    # merging shards into one of them would overwrite that shard's rows
+    common = [*run_args("scannet-depth", fixture), "--predictions", str(pred), "--quiet", "--out", str(tmp_path / "r")]
+    for k in (0, 1):
+        assert main([*common, "--shard", f"{k}/2"]) == 0
+    shard0 = tmp_path / "r" / "shard-0-of-2"
+    before = (shard0 / "per_image.csv").read_bytes()
+    assert main(["merge", str(shard0), str(tmp_path / "r" / "shard-1-of-2"), "--out", str(shard0)]) == 2
+    assert (shard0 / "per_image.csv").read_bytes() == before
