@@ -425,6 +425,10 @@ def score_mesh(args) -> int:
 
     if not len(args.pred_mesh) == len(args.gt_mesh) == len(args.scene):
         raise InputError("give --pred-mesh, --gt-mesh and --scene once per scene, in the same order")
+    if args.out is not None:
+        from recon.outputs import check_outputs
+
+        check_outputs([args.out / "summary.json", args.out / "summary.md"], [*args.pred_mesh, *args.gt_mesh])
     rows = {}
     for pred, gt, scene in zip(args.pred_mesh, args.gt_mesh, args.scene):
         scores = score_scene(_read_mesh(pred), _read_mesh(gt), read_scene(scene), refuse_mesh=not args.no_refuse)
