@@ -163,7 +163,7 @@ def _source(args, info_overrides: dict):
     if args.predictions is not None:
         base = read_prediction_info(args.predictions) if args.predictions.is_dir() else PredictionInfo()
         info = replace(base, **info_overrides)
-        return Source(folder=PredictionFolder(args.predictions, info))
+        return Source(folder=PredictionFolder(args.predictions, info, max_pixels=args.max_pixels))
     if args.predictor is not None:
         module_name, _, function_name = args.predictor.partition(":")
         try:
@@ -191,7 +191,7 @@ def _reader_and_split(args, benchmark):
         lines = read_mat_split(args.split_file)
         digest = hashlib.sha256(args.split_file.read_bytes()).hexdigest()
         return NyuMat(args.data), Split(tuple(lines), digest, str(args.split_file), published=len(lines) == 654), None
-    root = DataRoot(args.data)
+    root = DataRoot(args.data, max_pixels=args.max_pixels)
     reader = benchmark.make_reader(root)
     split = load_split(benchmark, root, args.split_file, custom=args.custom_split)
     depth_range = getattr(reader, "depth_range", None)

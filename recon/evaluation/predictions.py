@@ -38,7 +38,7 @@ import numpy as np
 
 from recon.conventions import check_convention, convert_normals
 from recon.errors import InputError
-from recon.io import read_npy
+from recon.io import DEFAULT_MAX_PIXELS, read_npy
 
 MANIFEST = "predictions.json"
 DEPTH_KINDS = ("depth", "disparity", "metric")
@@ -121,10 +121,19 @@ class PredictionFolder:
     folder : path-like
     info : PredictionInfo, optional
         Overrides the folder's ``predictions.json``.
+    max_pixels : int
+        Largest H × W of a prediction file, checked from its header (``--max-pixels``).
     """
 
-    def __init__(self, folder: "str | os.PathLike[str]", info: PredictionInfo | None = None) -> None:
+    def __init__(
+        self,
+        folder: "str | os.PathLike[str]",
+        info: PredictionInfo | None = None,
+        *,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
+    ) -> None:
         self.folder = Path(folder)
+        self.max_pixels = max_pixels
         if not self.folder.is_dir():
             raise InputError("the predictions folder does not exist", self.folder)
         self.info = info or read_prediction_info(self.folder)
@@ -158,20 +167,20 @@ class PredictionFolder:
             return self.folder / rel.parent / depth_name, self.folder / f"{sample_id}.npy"
         return self.folder / "depth_npy" / f"{rel.name}_pred.npy", self.folder / "normal_npy" / f"{rel.name}_pred.npy"
 
-    def predict(self, sample_id: str, shape: tuple[int, int]) -> Maps | None:
-        """The sample's maps, or None when no file exists for it; ``shape`` only sizes the pixel limit."""
+    def predict(self, sample_id: str) -> Maps | None:
+        """The sample's maps, or None when no file exists for it."""
         depth_path, normal_path = self.paths(sample_id)
         if not depth_path.is_file() and not normal_path.is_file():
             return None
-        max_pixels = max(shape[0] * shape[1] * 16, 1 << 20)
         depth = normal = None
         if depth_path.is_file():
-            depth = read_npy(depth_path, name="depth prediction", max_pixels=max_pixels)
+            depth = read_npy(depth_path, name="depth prediction", max_pixels=self.max_pixels)
             depth = depth[0] if depth.ndim == 3 and depth.shape[0] == 1 else depth
             if depth.ndim != 2:
                 raise InputError(f"a depth prediction is (H, W), got {depth.shape}", depth_path)
         if normal_path.is_file():
-            stored = read_npy(normal_path, name="normal prediction", max_pixels=1 << 40)
+            # a (3, H, W) Marigold file checks 3 × H against the limit: its header still bounds what is read
+            stored = read_npy(normal_path, name="normal prediction", max_pixels=self.max_pixels)
             if self.info.layout == "marigold" and stored.ndim == 3 and stored.shape[0] == 3:
                 stored = stored.transpose(1, 2, 0)
             if stored.ndim != 3 or stored.shape[2] != 3:

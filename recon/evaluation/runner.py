@@ -349,18 +349,17 @@ def _open_run(run_path: Path, record: dict, shard, split: Split, n_samples: int,
 def _prediction_lookup(source: Source, saved_folder: Path) -> Callable:
     """``maps_of(sample_id, load) -> (Maps or None, where)``: from the source's folder, the run's saved
     predictions, or predicted now (``load()`` decodes the sample) and saved for the next run."""
-    saved = PredictionFolder(saved_folder, source.info) if saved_folder.is_dir() else None
+    saved = None
     if source.predict is not None:
         info = PredictionInfo(**{**source.info.to_json(), "layout": "toolkit"})
         saved_folder.mkdir(exist_ok=True)
         _write_json(saved_folder / MANIFEST, info.to_json())
         saved = PredictionFolder(saved_folder, info)
-    no_limit = (1 << 14, 1 << 14)
 
     def maps_of(sample_id: str, load: Callable[[], Sample]) -> tuple[Maps | None, str]:
         if source.folder is not None:
-            return source.folder.predict(sample_id, no_limit), str(source.folder.paths(sample_id)[0])
-        found = saved.predict(sample_id, no_limit) if saved is not None else None
+            return source.folder.predict(sample_id), str(source.folder.paths(sample_id)[0])
+        found = saved.predict(sample_id)
         if found is not None:
             return found, str(saved.paths(sample_id)[0])
         maps = source.predict(load())

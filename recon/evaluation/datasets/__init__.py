@@ -70,9 +70,7 @@ class RootReader:
 
     def read_rgb(self, relative: str) -> "np.ndarray":
         """(H, W, 3) uint8 of an image in the root."""
-        from recon.evaluation.datasets.archive import decode_rgb
-
-        return decode_rgb(self.root.read(relative), self.root.where(relative))
+        return self.root.read_rgb(relative)
 
 
 def strip_suffix(relative: str) -> str:

@@ -27,10 +27,13 @@ class DataRoot:
     ----------
     path : path-like
         The folder or ``.tar`` (``.tar.gz`` works, slower: it is not seekable).
+    max_pixels : int
+        Largest image its decoders accept, checked from the header (``--max-pixels``).
     """
 
-    def __init__(self, path: "str | os.PathLike[str]") -> None:
+    def __init__(self, path: "str | os.PathLike[str]", *, max_pixels: int = DEFAULT_MAX_PIXELS) -> None:
         self.path = Path(path)
+        self.max_pixels = max_pixels
         self._tar: tarfile.TarFile | None = None
         self._members: dict[str, tarfile.TarInfo] = {}
         if self.path.is_dir():
@@ -82,6 +85,18 @@ class DataRoot:
             raise InputError("missing from the dataset", path)
         return path.read_bytes()
 
+    def read_image(self, relative: str):
+        """A member decoded by Pillow (:func:`decode_image`, this root's pixel limit)."""
+        return decode_image(self.read(relative), self.where(relative), max_pixels=self.max_pixels)
+
+    def read_rgb(self, relative: str) -> np.ndarray:
+        """(H, W, 3) uint8 of an 8-bit image member (:func:`decode_rgb`)."""
+        return decode_rgb(self.read(relative), self.where(relative), max_pixels=self.max_pixels)
+
+    def read_uint16(self, relative: str) -> np.ndarray:
+        """(H, W) float64 of a 16-bit PNG member's integers (:func:`decode_uint16`)."""
+        return decode_uint16(self.read(relative), self.where(relative), max_pixels=self.max_pixels)
+
     def files(self) -> list[str]:
         """Every file's relative path (POSIX), sorted."""
         if self._tar is not None:
@@ -113,17 +128,17 @@ def decode_image(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXEL
     return image
 
 
-def decode_rgb(data: bytes, where: str) -> np.ndarray:
+def decode_rgb(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """(H, W, 3) uint8 from an 8-bit image file; no EXIF orientation (benchmarks store frames as captured)."""
-    image = decode_image(data, where)
+    image = decode_image(data, where, max_pixels=max_pixels)
     if image.mode not in ("RGB", "RGBA", "L", "P"):
         raise InputError(f"expected an 8-bit colour image, got mode {image.mode}", where)
     return np.asarray(image.convert("RGB"))
 
 
-def decode_uint16(data: bytes, where: str) -> np.ndarray:
+def decode_uint16(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """(H, W) of a 16-bit greyscale PNG, as float64 of the stored integers."""
-    image = decode_image(data, where)
+    image = decode_image(data, where, max_pixels=max_pixels)
     if image.mode not in ("I;16", "I;16B", "I", "I;16L"):
         raise InputError(f"expected a 16-bit greyscale PNG, got mode {image.mode}", where)
     return np.asarray(image, dtype=np.float64)

@@ -26,7 +26,7 @@ from recon.cli_common import IMAGE_SUFFIXES
 from recon.conventions import check_convention, convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_image, decode_npy
+from recon.evaluation.datasets.archive import DataRoot, decode_npy
 from recon.evaluation.samples import Sample
 
 SETTINGS_FILE = "eval.json"
@@ -89,7 +89,7 @@ class Folder(RootReader):
         mask = np.ones(shape, dtype=bool)
         if self.root.exists(f"{stem}_mask.png"):
             where = self.root.where(f"{stem}_mask.png")
-            mask = np.asarray(decode_image(self.root.read(f"{stem}_mask.png"), where).convert("L")) > 0
+            mask = np.asarray(self.root.read_image(f"{stem}_mask.png").convert("L")) > 0
             if mask.shape != shape:
                 raise InputError(f"the mask is {mask.shape}, the image {shape}", where)
         fields = {}

@@ -16,7 +16,7 @@ import numpy as np
 from recon.camera import Intrinsics
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_uint16
+from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.samples import Sample, eigen_crop
 
 KB_HEIGHT, KB_WIDTH = 352, 1216
@@ -63,7 +63,7 @@ class Kitti(RootReader):
     def load(self, line: str) -> Sample:
         rgb_path, gt_path, *rest = self.columns_of(line)
         rgb = self.read_rgb(rgb_path)
-        depth = decode_uint16(self.root.read(gt_path), self.root.where(gt_path)) / 256.0
+        depth = self.root.read_uint16(gt_path) / 256.0
         if rgb.shape[:2] != depth.shape:
             raise InputError(f"RGB is {rgb.shape[:2]} but depth is {depth.shape}", self.root.where(gt_path))
         if depth.shape[0] < KB_HEIGHT or depth.shape[1] < KB_WIDTH:

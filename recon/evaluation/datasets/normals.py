@@ -22,7 +22,7 @@ from recon.camera import Intrinsics
 from recon.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_exr_rgb, decode_image, decode_npy
+from recon.evaluation.datasets.archive import DataRoot, decode_exr_rgb, decode_npy
 from recon.evaluation.samples import Sample
 
 DSINE_CONVENTION = "dsine"
@@ -72,7 +72,7 @@ class DsineNormals(RootReader):
             valid = np.linalg.norm(stored, axis=-1) > 0.5
             normal, where = convert_normals(stored, DSINE_CONVENTION, "opencv"), self.root.where(exr)
         else:
-            image = decode_image(self.root.read(png), self.root.where(png))
+            image = self.root.read_image(png)
             if image.mode != "RGB":
                 raise InputError(f"expected an 8-bit RGB normal PNG, got mode {image.mode}", self.root.where(png))
             raw = np.asarray(image)

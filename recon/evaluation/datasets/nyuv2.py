@@ -15,7 +15,6 @@ import numpy as np
 from recon.camera import Intrinsics
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import decode_uint16
 from recon.evaluation.samples import Sample, eigen_crop
 
 EIGEN_ROWS = (45, 471)
@@ -43,7 +42,7 @@ class NyuFolder(RootReader):
     def load(self, line: str) -> Sample:
         rgb_path, depth_path = self.columns_of(line)[:2]
         rgb = self.read_rgb(rgb_path)
-        depth = decode_uint16(self.root.read(depth_path), self.root.where(depth_path)) / 1000.0
+        depth = self.root.read_uint16(depth_path) / 1000.0
         return nyu_sample(strip_suffix(rgb_path), rgb, depth, self.root.where(depth_path))
 
 

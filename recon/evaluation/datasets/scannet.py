@@ -7,7 +7,6 @@ Valid: 1e-3 < g < 10 m. The tar's colour frames are already 640×480; raw
 from __future__ import annotations
 
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import decode_uint16
 from recon.evaluation.samples import Sample
 
 MIN_DEPTH, MAX_DEPTH = 1e-3, 10.0
@@ -21,6 +20,6 @@ class ScanNet(RootReader):
     def load(self, line: str) -> Sample:
         rgb_path, depth_path = self.columns_of(line)[:2]
         rgb = self.read_rgb(rgb_path)
-        depth = decode_uint16(self.root.read(depth_path), self.root.where(depth_path)) / 1000.0
+        depth = self.root.read_uint16(depth_path) / 1000.0
         valid = (depth > MIN_DEPTH) & (depth < MAX_DEPTH)
         return Sample(strip_suffix(rgb_path), rgb, "indoor", depth_gt=depth, depth_valid=valid)

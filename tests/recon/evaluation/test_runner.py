@@ -502,3 +502,19 @@ def test_no_output_can_overwrite_an_input(tmp_path, capsys):
     before = (shard0 / "per_image.csv").read_bytes()
     assert main(["merge", str(shard0), str(tmp_path / "r" / "shard-1-of-2"), "--out", str(shard0)]) == 2
     assert (shard0 / "per_image.csv").read_bytes() == before
+
+
+def test_max_pixels_bounds_the_dataset_and_the_predictions(tmp_path, capsys):
+    fixture = fixtures.write_scannet(tmp_path)  # 48x64 = 3072 pixels
+    _, _, _, samples = fixtures.open_fixture("scannet-depth", fixture)
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    np.save(pred / f"{samples[0].id}_depth.npy", np.ones((96, 128)))  # a prediction larger than its frame
+    common = [*run_args("scannet-depth", fixture), "--max-pixels", "3072"]
+    assert main([*common, "--predictions", str(pred), "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "over the limit" in err and "000000_depth.npy" in err
+    # a live predictor decodes the frame first: a limit under the frame's size stops there
+    argv = [*common[:-1], "1000", "--predictor", "numpy:ones_like", "--out", str(tmp_path / "b")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "over the limit" in err and "color/000000.jpg" in err
