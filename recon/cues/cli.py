@@ -248,15 +248,13 @@ class Predictor:
 
 def frame_cues(args, name: str, path: Path, shape, files: dict, predict) -> tuple[np.ndarray, np.ndarray]:
     """(depth, normals_cv) of one frame: from the cue folders, the cache, or the predictor."""
-    from recon.conventions import convert_normals
-    from recon.io import read_npy
+    from recon.io import read_normals, read_npy
 
     depth = normal = None
     if "depth" in files:
         depth = read_npy(files["depth"], "H W", name="depth cue", max_pixels=args.max_pixels)
     if "normal" in files:
-        stored = read_npy(files["normal"], "H W 3", name="normal cue", max_pixels=args.max_pixels)
-        normal = convert_normals(stored.astype(np.float32), args.normal_convention, "opencv")
+        normal = read_normals(files["normal"], args.normal_convention, max_pixels=args.max_pixels)
     for label, cue in (("depth", depth), ("normal", normal)):
         if cue is not None and cue.shape[:2] != tuple(shape):
             raise InputError(
