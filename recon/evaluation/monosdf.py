@@ -117,9 +117,9 @@ def refuse(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step 2 of the protocol: render depth from ``poses`` (N, 4, 4 camera-to-world, OpenCV) and fuse it.
 
-    MonoSDF fuses into Open3D's ``ScalableTSDFVolume``; in the Open3D 0.20 wheels
-    that volume (and the tensor ``VoxelBlockGrid``) extract nothing from depth
-    that ``UniformTSDFVolume`` fuses correctly, so the mesh's bounding box is
+    MonoSDF fuses into Open3D's ``ScalableTSDFVolume``; with open3d 0.20.0 (measured
+    here) that volume and the tensor ``VoxelBlockGrid`` extract no surface even from
+    a flat plane that ``UniformTSDFVolume`` fuses correctly, so the mesh's bounding box is
     covered by uniform tiles of ``tile_voxels``³ voxels, one voxel apart, each
     fused from every rendered depth map. The depth maps are kept in memory
     (N × H × W × 4 bytes: about 1 GB for 200 ScanNet poses).

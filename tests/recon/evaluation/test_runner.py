@@ -190,18 +190,10 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, case, message):
 
 def test_the_cli_scores_a_folder_and_summarize_reads_it(tmp_path, capsys):
     fixture = fixtures.write_scannet(tmp_path)
-    benchmark = get_benchmark("scannet-depth")
-    root = DataRoot(fixture.root)
-    samples = [benchmark.make_reader(root).load(line) for line in fixture.split.read_text().split("\n") if line]
+    samples = fixtures.open_fixture("scannet-depth", fixture)[3]
     pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
     out = tmp_path / "out"
-    argv = [
-        *run_args("scannet-depth", fixture),
-        "--predictions",
-        str(pred),
-        "--out",
-        str(out),
-    ]
+    argv = [*run_args("scannet-depth", fixture), "--predictions", str(pred), "--out", str(out)]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "| abs_rel | 0.000 | 6.1 | 6.4 |" in printed and "custom split" in printed
@@ -365,18 +357,10 @@ def test_split_lines_cannot_leave_the_dataset_root(tmp_path, capsys, line):
 @pytest.mark.parametrize("damage", ["csv", "run", "hist"])
 def test_a_damaged_run_folder_is_refused_in_one_line(tmp_path, capsys, damage):
     fixture = fixtures.write_dsine(tmp_path)
-    benchmark = get_benchmark("nyuv2-normal")
-    sample = benchmark.make_reader(DataRoot(fixture.root)).load(fixture.split.read_text().split()[0])
-    pred = fixtures.write_planted_predictions([sample], tmp_path / "pred")
+    samples = fixtures.open_fixture("nyuv2-normal", fixture)[3]
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
     out = tmp_path / "out"
-    argv = [
-        *run_args("nyuv2-normal", fixture),
-        "--predictions",
-        str(pred),
-        "--out",
-        str(out),
-        "--quiet",
-    ]
+    argv = [*run_args("nyuv2-normal", fixture), "--predictions", str(pred), "--out", str(out), "--quiet"]
     assert main(argv) == 0
     target = {"csv": "per_image.csv", "run": "run.json", "hist": "normal_hist.npz"}[damage]
     (out / target).write_bytes(b"[1, 2]" if damage == "run" else b"\x00garbage\xff")
