@@ -9,6 +9,7 @@ import pytest
 import trimesh
 
 from recon.evaluation.monosdf import read_scene, refuse, render_depth, score_scene, vertex_metrics
+from tests.recon.test_cues import look_at  # OpenCV camera-to-world (world y down)
 
 
 def sphere(radius):
@@ -25,21 +26,10 @@ def test_concentric_spheres():
     assert far.precision == 0.0 and far.recall == 0.0 and far.fscore == 0.0
 
 
-def look_at(eye, target=(0.0, 0.0, 0.0), down=(0.0, -1.0, 0.0)):
-    """Camera-to-world of an OpenCV camera at ``eye`` looking at ``target``."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(down, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([x, y, z], axis=1)
-    pose[:3, 3] = eye
-    return pose
-
-
 K = np.array([[80.0, 0, 59.5], [0, 80.0, 44.5], [0, 0, 1]])
-POSES = np.array([look_at(e) for e in ([2.5, 0, 0], [-2.5, 0, 0], [0, 0, 2.5], [0, 0, -2.5])])
+POSES = np.array(
+    [look_at(np.array(e, float), [0, 0, 0]) for e in ([2.5, 0, 0], [-2.5, 0, 0], [0, 0, 2.5], [0, 0, -2.5])]
+)
 
 
 def test_rendered_depth_is_z_depth():
