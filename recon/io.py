@@ -176,7 +176,7 @@ def _existing_file(path: "str | os.PathLike[str]", name: str) -> Path:
 
 
 @contextlib.contextmanager
-def _pillow_pixel_limit_lifted() -> Iterator[None]:
+def pillow_pixel_limit_lifted() -> Iterator[None]:
     """Let Pillow open any size: :func:`check_pixel_count` applies the toolkit's own limit, with its message."""
     from PIL import Image
 
@@ -208,7 +208,7 @@ def open_image(
 
     path = _existing_file(path, name)
     try:
-        with _pillow_pixel_limit_lifted():
+        with pillow_pixel_limit_lifted():
             image = Image.open(path)
             check_pixel_count(*image.size, max_pixels, path)
             image.load()
@@ -246,7 +246,7 @@ def image_size(
 
     path = _existing_file(path, "image")
     try:
-        with _pillow_pixel_limit_lifted(), Image.open(path) as image:
+        with pillow_pixel_limit_lifted(), Image.open(path) as image:
             width, height = image.size
             orientation = _exif_orientation(image)
     except Exception as error:  # as in open_image
@@ -263,7 +263,7 @@ def exif_intrinsics(path: "str | os.PathLike[str]") -> "Intrinsics | None":
 
     path = _existing_file(path, "image")
     try:
-        with _pillow_pixel_limit_lifted(), Image.open(path) as image:
+        with pillow_pixel_limit_lifted(), Image.open(path) as image:
             return Intrinsics.from_exif(image)
     except Exception as error:  # as in open_image
         raise InputError(f"not a readable image ({_reason(error, path)})", path) from None
@@ -546,7 +546,7 @@ def _read_png_array(
 
     path = _existing_file(path, name)
     try:
-        with _pillow_pixel_limit_lifted(), Image.open(path) as header:
+        with pillow_pixel_limit_lifted(), Image.open(path) as header:
             size, kind = header.size, header.format
             check_pixel_count(*size, max_pixels, path)
             if kind == "PNG":

@@ -17,7 +17,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from recon.errors import InputError
-from recon.io import DEFAULT_MAX_PIXELS, check_pixel_count
+from recon.io import DEFAULT_MAX_PIXELS, check_pixel_count, pillow_pixel_limit_lifted
 
 
 class DataRoot:
@@ -117,7 +117,8 @@ def decode_image(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXEL
     from PIL import Image
 
     try:
-        image = Image.open(io.BytesIO(data))
+        with pillow_pixel_limit_lifted():  # the toolkit's limit and message, not Pillow's bomb check
+            image = Image.open(io.BytesIO(data))
         check_pixel_count(*image.size, max_pixels, where)
         image.load()
     except InputError:

@@ -502,3 +502,22 @@ def test_max_pixels_bounds_the_dataset_and_the_predictions(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "over the limit" in err and "color/000000.jpg" in err
+
+
+def test_a_huge_png_header_is_refused_by_the_toolkits_limit_before_decoding(tmp_path, capsys):
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    fixture = fixtures.write_scannet(tmp_path)
+    samples = fixtures.open_fixture("scannet-depth", fixture)[3]
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    header = struct.pack(">IIBBBBB", 100_000, 100_000, 16, 0, 0, 0, 0)  # claims 10 gigapixels
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IEND", b"")
+    (fixture.root / "scene0001_00/depth/000000.png").write_bytes(png)
+    argv = [*run_args("scannet-depth", fixture), "--predictions", str(pred), "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "100000x100000 is 10000.0 megapixels, over the limit" in err and err.count("\n") == 1
