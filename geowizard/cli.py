@@ -15,9 +15,14 @@ Unlike the reference, every image is seeded with ``--seed`` (its result does
 not depend on which images came before it), EXIF orientation is applied,
 files that are not images are skipped, two inputs with the same stem are
 refused before anything runs, no output may overwrite an input, the files
-the command wrote before (listed in ``OUT/.geowizard_predict.json``) are
-never taken as inputs, and a bad image is reported at the end instead of
-stopping the run.
+the command wrote before are never taken as inputs, and a bad image is
+reported at the end instead of stopping the run.
+
+Many images: a rerun with the same settings skips the images whose files
+all exist (other settings are refused unless ``--overwrite``), so an
+interrupted run resumes; ``OUT/.batch/`` holds the run's manifest, item log
+and lock. ``--ray`` runs the images on Ray, one model per worker, with the
+same outputs; ``--address auto`` on a cluster's head node.
 
 Exit status: 0 done, 1 failed, 2 bad input or options (a bad image included), 130 interrupted.
 """
@@ -51,6 +56,7 @@ log = logging.getLogger("geowizard")
 def build_parser() -> argparse.ArgumentParser:
     from geowizard.config import DOMAINS, PredictorConfig
     from recon import __version__
+    from recon.batch.options import add_batch_arguments
 
     parser = ArgumentParser(prog=PROG, description="GeoWizard joint depth and normal prediction.")
     parser.add_argument("--version", action="version", version=f"%(prog)s (geowizard-recon) {__version__}")
@@ -68,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_normal_convention_argument(predict, "<stem>_normal.npy/.png")
     add_common_arguments(predict)
     PredictorConfig.add_arguments(predict)
+    add_batch_arguments(predict)
     commands.add_parser(
         "evaluate",
         add_help=False,
@@ -112,9 +119,11 @@ def collect_images(inputs: list[Path], out: Path) -> tuple[list[Path], list[str]
     Files an earlier run of this command wrote into ``out`` are not inputs.
     Two images with the same stem would write the same files: refused.
     """
+    from recon.batch import finished_keys, state_folder
     from recon.outputs import read_manifest
 
-    ours = read_manifest(out, MANIFEST)
+    ours = read_manifest(out, MANIFEST)  # written by releases before the batch runner
+    ours |= {p.resolve() for key in finished_keys(state_folder(out)) for p in output_files(out, key)}
     images, problems = [], []
     for item in inputs:
         if item.is_dir():
@@ -189,47 +198,37 @@ def _spectral(depth: np.ndarray) -> np.ndarray:
 
 
 def predict(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+    from geowizard.batch import PredictTask
     from geowizard.config import PredictorConfig
-    from recon.io import image_size, open_image
-    from recon.outputs import check_outputs, make_folder, read_manifest, write_manifest
+    from recon.batch import BatchOptions, Item, run_batch
+    from recon.outputs import check_outputs
 
-    config = PredictorConfig.from_args(args)
+    batch = BatchOptions.from_args(args)
     images, missing = collect_images(args.inputs, args.output)
-    problems = list(missing)
-    readable = []
-    for path in images:  # headers only: a bad file is found before the model loads
-        try:
-            image_size(path, max_pixels=args.max_pixels)
-            readable.append(path)
-        except InputError as error:
-            problems.append(str(error))
-    if not readable:
-        for problem in problems:
+    if not images:
+        for problem in missing:
             print(f"{PROG}: error: {problem}", file=sys.stderr)
         raise InputError("no images to process")
-    check_outputs([f for path in readable for f in output_files(args.output, path.stem)], images)
-    config.locate()  # a missing checkpoint is reported before the model code loads
-    predict = config.load_predictor(progress=not args.quiet)
-    make_folder(args.output)
-    written = read_manifest(args.output, MANIFEST)
-    for path in tqdm(readable, desc="images", disable=args.quiet):
-        try:
-            prediction = predict(open_image(path, max_pixels=args.max_pixels), args.domain)
-        except InputError as error:
-            problems.append(str(error))
-            continue
-        written.update(
-            p.resolve() for p in write_prediction(args.output, path.stem, prediction, args.normal_convention)
-        )
-        write_manifest(args.output, MANIFEST, written)
+    check_outputs([f for path in images for f in output_files(args.output, path.stem)], images)
+    task = PredictTask.create(  # a missing checkpoint is reported before the model code loads
+        args.output,
+        PredictorConfig.from_args(args),
+        domain=args.domain,
+        normal_convention=args.normal_convention,
+        max_pixels=args.max_pixels,
+    )
+    summary = run_batch(task, [Item(p.stem, p) for p in images], args.output, options=batch, quiet=args.quiet)
+    return report(summary, missing)
+
+
+def report(summary, missing: list[str]) -> int:
+    """Print each failed input in one line, the count, and return the exit status (2 when an input was bad)."""
+    problems = list(missing) + [error if path in error else f"{error}, {path}" for path, error, _ in summary.failed]
     for problem in problems:
         print(f"{PROG}: error: {problem}", file=sys.stderr)
     if problems:
-        print(f"{PROG}: {len(problems)} of {len(images) + len(missing)} inputs failed", file=sys.stderr)
-        return 2
-    return 0
+        print(f"{PROG}: {len(problems)} of {summary.inputs + len(missing)} inputs failed", file=sys.stderr)
+    return 2 if missing else summary.exit_status
 
 
 def main(argv: "list[str] | None" = None) -> int:

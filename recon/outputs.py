@@ -4,9 +4,10 @@ Every file the toolkit writes goes through :func:`atomic_output`: the data
 goes to a temporary file beside the target, named
 ``.<target name>.<pid>-<random>.tmp<suffix>``, which is renamed onto the
 target only once complete. A failure, an exception or Ctrl-C removes it and
-leaves the target as it was. A process killed outright cannot clean up; the
-next write to the same target removes the temporaries of processes that no
-longer run.
+leaves the target as it was. A process killed outright cannot clean up; a later
+process's first write into the folder removes the temporaries that dead
+processes left for its targets, and a batch run, which owns its output
+folder, sweeps its outputs' temporaries (:func:`sweep_temporaries`).
 
 Inside :func:`output_set`, completed temporaries are kept until the block
 ends and then renamed together, so a command's files (a mesh with its
@@ -23,6 +24,7 @@ import contextlib
 import contextvars
 import glob
 import os
+import re
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -49,7 +51,7 @@ def atomic_output(path: "str | os.PathLike[str]") -> Iterator[Path]:
         raise FileNotFoundError(f"output folder {str(path.parent)!r} does not exist")
     if path.is_dir():
         raise IsADirectoryError(f"{path} is a folder, not a file to write")
-    remove_stale_temporaries(path)
+    _remove_stale_temporaries_once(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}-", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
@@ -117,13 +119,69 @@ def remove_stale_temporaries(path: "str | os.PathLike[str]") -> list[Path]:
     """Remove the temporaries of ``path`` left by processes that no longer run; returns them."""
     path = Path(path)
     pattern = f".{glob.escape(path.name)}.*-*.tmp{glob.escape(path.suffix)}"
+    return _remove_dead(path.name, list(path.parent.glob(pattern)))
+
+
+def _remove_dead(name: str, candidates: list[Path]) -> list[Path]:
     removed = []
-    for candidate in path.parent.glob(pattern):
-        pid_text = candidate.name[len(path.name) + 2 :].split("-", 1)[0]
+    for candidate in candidates:
+        pid_text = candidate.name[len(name) + 2 :].split("-", 1)[0]
         if pid_text.isdigit() and not _process_alive(int(pid_text)):
             with contextlib.suppress(OSError):
                 candidate.unlink()
                 removed.append(candidate)
+    return removed
+
+
+# Per folder, the temporaries found by this process's first write there, by target name. Globbing
+# at every write costs a listing of the folder each time (25 ms at 50,000 files, quadratic over a
+# batch); one listing per folder finds what dead processes left before this one started.
+_TEMPORARIES_SEEN: dict[str, dict[str, list[Path]]] = {}
+
+
+def _remove_stale_temporaries_once(path: Path) -> None:
+    folder = os.path.abspath(path.parent)
+    seen = _TEMPORARIES_SEEN.get(folder)
+    if seen is None:
+        seen = _TEMPORARIES_SEEN[folder] = {}
+        for entry in os.scandir(folder):
+            target = _temporary_target(entry.name)
+            if target is not None:
+                seen.setdefault(target, []).append(Path(entry.path))
+    candidates = seen.pop(path.name, None)
+    if candidates:
+        _remove_dead(path.name, candidates)
+
+
+def _temporary_target(name: str) -> str | None:
+    """The target name of a temporary ``.<target>.<pid>-<random>.tmp<target suffix>``, else None."""
+    match = _TEMPORARY.match(name)
+    if match is None or Path(match["target"]).suffix != match["suffix"]:
+        return None
+    return match["target"]
+
+
+_TEMPORARY = re.compile(r"^\.(?P<target>.+)\.\d+-[A-Za-z0-9_]+\.tmp(?P<suffix>.*)$")
+
+
+def sweep_temporaries(outputs: Iterable["str | os.PathLike[str]"]) -> list[Path]:
+    """Remove every temporary of ``outputs``, whoever left it: for a process that owns the folder (a batch's lock).
+
+    One listing per folder, so it is cheap for many outputs; returns what it removed.
+    """
+    by_folder: dict[Path, set[str]] = {}
+    for output in outputs:
+        output = Path(output)
+        by_folder.setdefault(output.parent, set()).add(output.name)
+    removed = []
+    for folder, names in by_folder.items():
+        if not folder.is_dir():
+            continue
+        for entry in os.scandir(folder):
+            if _temporary_target(entry.name) in names:
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+                    removed.append(Path(entry.path))
     return removed
 
 

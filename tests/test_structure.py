@@ -45,7 +45,7 @@ EDGE = [
 ]
 # The modules of recon that may load the predictor (the command-line tools and the library's edge).
 RECON_TO_GEOWIZARD = {"recon.cli", "recon.cues.cli", "recon.predictor", "recon.evaluation.cli"}
-# What of recon the predictor package may use: conventions, readers, errors and the CLI helpers.
+# What of recon the predictor package may use: conventions, readers, errors, the CLI helpers and the batch runner.
 GEOWIZARD_TO_RECON = {
     "recon",
     "recon.conventions",
@@ -55,6 +55,7 @@ GEOWIZARD_TO_RECON = {
     "recon.cli_common",
     "recon.checks",
     "recon.config",
+    "recon.batch",
 }
 
 

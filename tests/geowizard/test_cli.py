@@ -103,6 +103,8 @@ def test_predicting_a_folder_into_itself_ignores_its_own_outputs(tiny_v1_path, t
     outputs = sorted(p.name for p in tmp_path.iterdir() if p.is_file())
     assert len(seen) == 2 and "a_depth.png" in outputs and "b_normal.png" in outputs
     assert main(_args([tmp_path], tmp_path, tiny_v1_path)) == 0
+    assert len(seen) == 2  # complete: nothing predicted again, and none of the PNGs the first run wrote
+    assert main([*_args([tmp_path], tmp_path, tiny_v1_path), "--overwrite"]) == 0
     assert len(seen) == 4  # the two photos again, none of the PNGs the first run wrote
 
 

@@ -1,0 +1,84 @@
+"""``PredictTask``: ``geowizard predict``'s per-image work as a :mod:`recon.batch` task (local loop or Ray)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from geowizard.config import PredictorConfig
+
+
+@dataclass(frozen=True)
+class PredictTask:
+    """Predict one image and write its nine files (:func:`geowizard.cli.write_prediction`), named by its stem.
+
+    Attributes
+    ----------
+    out : Path
+        The output folder (shared by every worker).
+    config : PredictorConfig
+        As the user gave it: its settings guard the folder.
+    checkpoint_root : Path
+        The checkpoint's local folder, resolved by the driver, which every worker loads (no download).
+    checkpoint_identity : str
+        A digest of the checkpoint's files.
+    domain : str
+    normal_convention : str
+        Of ``<stem>_normal.npy/.png``.
+    max_pixels : int
+    """
+
+    out: Path
+    config: PredictorConfig
+    checkpoint_root: Path
+    checkpoint_identity: str
+    domain: str
+    normal_convention: str
+    max_pixels: int
+    base_root: Path | None = None
+
+    tool = "geowizard predict"
+    guarded = True
+
+    @classmethod
+    def create(cls, out: Path, config: PredictorConfig, *, domain: str, normal_convention: str, max_pixels: int):
+        """Resolve the checkpoint on the driver (a one-line error when it is missing) and build the task."""
+        folders, identity = config.locate()
+        root = folders[0].parent
+        base = folders[-1].parent if config.model_version == "v2" else None
+        return cls(Path(out), config, root, identity, domain, normal_convention, max_pixels, base)
+
+    def options(self) -> dict:
+        settings = self.config.settings()
+        settings.pop("device")  # recorded in the manifest's engine, not a different prediction
+        return {
+            **settings,
+            "checkpoint_identity": self.checkpoint_identity,
+            "domain": self.domain,
+            "normal_convention": self.normal_convention,
+        }
+
+    def outputs(self, key: str) -> list[Path]:
+        from geowizard.cli import output_files
+
+        return output_files(self.out, key)
+
+    def check(self, item) -> None:
+        from recon.io import image_size
+
+        image_size(item.path, max_pixels=self.max_pixels)  # the header: a bad file is found before the model loads
+
+    def open(self):
+        from geowizard.cli import write_prediction
+        from recon.io import open_image
+
+        local = replace(self.config, checkpoint=str(self.checkpoint_root), revision=None)
+        if self.base_root is not None:
+            local = replace(local, base_checkpoint=str(self.base_root))
+        predict = local.load_predictor(progress=False)
+
+        def run(item) -> None:
+            prediction = predict(open_image(item.path, max_pixels=self.max_pixels), self.domain)
+            write_prediction(self.out, item.key, prediction, self.normal_convention)
+
+        return run

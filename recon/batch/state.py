@@ -1,0 +1,207 @@
+"""A batch's state in ``OUT/.batch/``: the lock, the options guard, the manifest, the item log, the attempt ledger.
+
+Only the driver writes the lock, the manifest and the item log; workers
+write only their own attempt files, so no two processes append to one file.
+
+``OUT/.batch/``
+    ``lock``           host, pid and start of the run that owns the folder;
+    ``manifest.json``  tool, versions, engine, options and their digest, counts, timings, failed inputs;
+    ``items.jsonl``    one line per finished item (key, input, status, error, seconds, attempt, node, pid);
+    ``attempts/<run>/<key>/<host>.<pid>.<ns>``  one file per attempt at an item, empty until it ends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import socket
+import time
+from pathlib import Path
+from urllib.parse import quote
+
+from recon.errors import InputError
+from recon.outputs import atomic_output, make_folder
+
+STATE_FOLDER = ".batch"
+
+
+def state_folder(out: "str | os.PathLike[str]") -> Path:
+    return Path(out) / STATE_FOLDER
+
+
+# --------------------------------------------------------------------------- one run per folder
+
+
+class RunLock:
+    """``OUT/.batch/lock``, created exclusively; a lock of a dead process on this host is taken over.
+
+    Raises :class:`InputError` when another live run (or a run on another host) holds the folder.
+    """
+
+    def __init__(self, state: Path) -> None:
+        self.path = state / "lock"
+        self.nested = False
+
+    def __enter__(self) -> "RunLock":
+        make_folder(self.path.parent)
+        record = json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()})
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = self._holder()
+                if holder is not None and (holder.get("host"), holder.get("pid")) == (socket.gethostname(), os.getpid()):
+                    self.nested = True  # this process already owns the folder (a command around its batch)
+                    return self
+                if holder is not None and not self._is_stale(holder):
+                    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(holder.get("started", 0)))
+                    raise InputError(
+                        f"another run (pid {holder.get('pid')} on {holder.get('host')}, since {since}) owns this "
+                        f"output folder; if it is gone, remove {self.path}",
+                        self.path.parent.parent,
+                    ) from None
+                with contextlib.suppress(FileNotFoundError):
+                    self.path.unlink()
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(record)
+            return self
+        raise InputError("could not take the lock of the output folder", self.path.parent.parent)
+
+    def __exit__(self, *exc) -> None:
+        if self.nested:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+    def _holder(self) -> dict | None:
+        try:
+            holder = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return None  # half-written or damaged: its writer died while creating it
+        return holder if isinstance(holder, dict) else None
+
+    @staticmethod
+    def _is_stale(holder: dict) -> bool:
+        if holder.get("host") != socket.gethostname() or not isinstance(holder.get("pid"), int):
+            return False  # another host's process cannot be asked about: never taken over
+        try:
+            os.kill(holder["pid"], 0)
+        except ProcessLookupError:
+            return True
+        except (PermissionError, OverflowError):
+            return False
+        return False
+
+
+# --------------------------------------------------------------------------- options guard and manifest
+
+
+def options_digest(options: dict) -> str:
+    """SHA-256 of the canonical JSON of the options that change outputs."""
+    return hashlib.sha256(json.dumps(options, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def read_manifest(state: Path) -> dict | None:
+    try:
+        manifest = json.loads((state / "manifest.json").read_text())
+    except (OSError, ValueError, RecursionError):
+        return None
+    return manifest if isinstance(manifest, dict) else None
+
+
+def check_options(state: Path, tool: str, options: dict, overwrite: bool) -> bool:
+    """Whether complete items may be skipped: only when the folder's last run had exactly these options.
+
+    A folder made with other options is refused (naming them) unless ``overwrite``; a folder
+    without a readable manifest has outputs of unknown settings, so nothing in it is skipped.
+    """
+    previous = read_manifest(state)
+    if previous is None or overwrite:
+        return False
+    if previous.get("digest") == options_digest(options) and previous.get("tool") == tool:
+        return True
+    before = previous.get("options") if isinstance(previous.get("options"), dict) else {}
+    changed = sorted(k for k in set(before) | set(options) if before.get(k) != options.get(k))
+    described = ", ".join(f"{k} {before.get(k)!r} -> {options.get(k)!r}" for k in changed[:6]) or "the tool"
+    raise InputError(
+        f"this folder holds outputs of {previous.get('tool', 'another tool')} made with other settings "
+        f"({described}); pass --overwrite to recompute them, or choose another output folder",
+        state.parent,
+    )
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    with atomic_output(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
+
+
+class ItemLog:
+    """``items.jsonl``: the driver appends and flushes one JSON line per finished item."""
+
+    def __init__(self, state: Path) -> None:
+        make_folder(state)
+        self.file = open(state / "items.jsonl", "a", encoding="utf-8")
+
+    def append(self, row: dict) -> None:
+        self.file.write(json.dumps(row, default=str) + "\n")
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+# --------------------------------------------------------------------------- the attempt ledger (workers)
+
+
+class AttemptLedger:
+    """One file per attempt at an item, per run: an empty file left behind is a worker that died on the item.
+
+    Ray restarts a dead worker and retries its item without bound, so an
+    input that kills its worker every time would hang the job; counting the
+    deaths here bounds it. The ledger is per run, so an item in flight when
+    an earlier driver died does not count against it.
+    """
+
+    def __init__(self, state: Path, run_id: str) -> None:
+        self.root = state / "attempts" / run_id
+
+    def folder(self, key: str) -> Path:
+        return self.root / quote(key, safe="")
+
+    def deaths(self, key: str) -> int:
+        """Earlier attempts at ``key`` that never finished."""
+        folder = self.folder(key)
+        if not folder.is_dir():
+            return 0
+        return sum(1 for entry in os.scandir(folder) if entry.is_file() and entry.stat().st_size == 0)
+
+    def start(self, key: str) -> Path:
+        folder = self.folder(key)
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{socket.gethostname()}.{os.getpid()}.{time.time_ns()}"
+        path.touch()
+        return path
+
+    @staticmethod
+    def finish(attempt: Path, status: str) -> None:
+        attempt.write_text(status)
+
+
+def finished_keys(state: Path) -> set[str]:
+    """The keys ``items.jsonl`` records as done (by any run): their outputs are the command's, never its inputs."""
+    path = state / "items.jsonl"
+    keys: set[str] = set()
+    if not path.is_file():
+        return keys
+    with open(path, encoding="utf-8", errors="replace") as lines:
+        for line in lines:
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue  # a line cut short by a killed driver
+            if isinstance(row, dict) and row.get("status") == "done" and isinstance(row.get("key"), str):
+                keys.add(row["key"])
+    return keys

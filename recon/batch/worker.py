@@ -1,0 +1,125 @@
+"""The per-item function both engines call: the attempt ledger, the task's work, and its outcome as a row.
+
+The local engine calls :meth:`ItemWorker.run` in the driver's process; Ray
+Data constructs one :class:`ItemWorker` per actor (the model loads once
+there) and calls it on batches of rows. Same code, same outputs.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from recon.batch.items import Item
+from recon.batch.state import AttemptLedger
+
+#: The fields of a finished item's row, as the driver logs them.
+ROW_FIELDS = ("key", "input", "status", "kind", "error", "seconds", "attempt", "node", "pid", "finished")
+OUT_OF_MEMORY_HINT = "out of GPU memory: lower --processing-res or use --dtype float16"
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """What a worker needs to know of the run: where its state is, its id, the attempt bound, its CPUs."""
+
+    state: Path
+    run_id: str
+    max_attempts: int
+    cpus: int | None = None
+
+
+class ItemWorker:
+    """Opens the task once (loads its model), then runs items and reports each as a row.
+
+    Parameters
+    ----------
+    task : BatchTask
+        Small and picklable (paths and options): Ray ships it to every actor.
+    run : RunInfo
+    """
+
+    def __init__(self, task, run: RunInfo) -> None:
+        limit_threads(run.cpus)
+        self.ledger = AttemptLedger(run.state, run.run_id)
+        self.max_attempts = run.max_attempts
+        self.process = task.open()
+        limit_threads(run.cpus)  # the libraries the task imported while opening
+
+    def __call__(self, batch: dict) -> dict:
+        """Ray Data's entry: a batch of rows as columns in, the rows' outcomes as columns out."""
+        rows = [self.run(Item(str(key), Path(str(path)))) for key, path in zip(batch["key"], batch["path"])]
+        return {field: [row[field] for row in rows] for field in ROW_FIELDS}
+
+    def run(self, item: Item) -> dict:
+        deaths = self.ledger.deaths(item.key)
+        if deaths >= self.max_attempts:
+            return _row(item, "failed", "error", f"worker died {deaths} times on this item", 0.0, deaths + 1)
+        attempt = self.ledger.start(item.key)
+        start = time.perf_counter()
+        status, kind, error = "failed", "error", ""
+        try:
+            self.process(item)
+            status, kind = "done", ""
+        except ValueError as error_:  # InputError, and the library's checks of this input
+            kind, error = "input", _one_line(error_)
+        except OSError as error_:  # the machine refused: disk full, permissions
+            error = _one_line(error_)
+        except Exception as error_:
+            if type(error_).__name__ != "OutOfMemoryError":
+                raise  # a bug: stop the run and show it
+            _empty_cuda_cache()
+            error = OUT_OF_MEMORY_HINT
+        finally:
+            self.ledger.finish(attempt, status)
+        return _row(item, status, kind, error, time.perf_counter() - start, deaths + 1)
+
+
+def failed_row(item: Item, kind: str, error: str) -> dict:
+    """The row of an item refused before any attempt (by the driver's check)."""
+    return _row(item, "failed", kind, error, 0.0, 0)
+
+
+def _row(item: Item, status: str, kind: str, error: str, seconds: float, attempt: int) -> dict:
+    return {
+        "key": item.key,
+        "input": str(item.path),
+        "status": status,
+        "kind": kind,
+        "error": error,
+        "seconds": round(seconds, 4),
+        "attempt": attempt,
+        "node": socket.gethostname(),
+        "pid": os.getpid(),
+        "finished": time.time(),
+    }
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split()) or type(error).__name__
+
+
+def limit_threads(cpus: int | None) -> None:
+    """Use ``cpus`` threads in torch and numba (None: their defaults).
+
+    Equal thread counts are what make a worker's outputs bit-identical to the
+    local loop's; and on a shared host the default of every core collapses
+    throughput. Libraries not imported yet read the environment when they are.
+    """
+    if cpus is None:
+        return
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ[name] = str(cpus)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(cpus)
+    if "numba" in sys.modules:
+        numba = sys.modules["numba"]
+        numba.set_num_threads(min(cpus, numba.config.NUMBA_NUM_THREADS))
+
+
+def _empty_cuda_cache() -> None:
+    if "torch" in sys.modules and sys.modules["torch"].cuda.is_available():
+        sys.modules["torch"].cuda.empty_cache()
