@@ -14,4 +14,14 @@ from recon.batch.options import BatchOptions, add_batch_arguments
 from recon.batch.runner import BatchSummary, BatchTask, run_batch
 from recon.batch.state import finished_keys, state_folder
 
-__all__ = ["BatchOptions", "BatchSummary", "BatchTask", "Item", "add_batch_arguments", "check_unique_keys", "finished_keys", "run_batch", "state_folder"]
+__all__ = [
+    "BatchOptions",
+    "BatchSummary",
+    "BatchTask",
+    "Item",
+    "add_batch_arguments",
+    "check_unique_keys",
+    "finished_keys",
+    "run_batch",
+    "state_folder",
+]

@@ -75,12 +75,13 @@ def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("many inputs (resume, Ray)")
     group.add_argument("--ray", action="store_true", help='run on Ray (pip install "geowizard-recon[ray]")')
     group.add_argument("--address", metavar="ADDR", help="Ray cluster to join ('auto' on its head); implies --ray")
-    group.add_argument("--workers", type=positive_int, metavar="N", help="most model replicas (default: fill the cluster)")
+    group.add_argument("--workers", type=positive_int, metavar="N", help="most model replicas (default: fill Ray)")
+    group.add_argument("--gpus-per-worker", type=nonnegative_float, metavar="F", help="GPUs per replica, 0.5 allowed")
     group.add_argument(
-        "--gpus-per-worker", type=nonnegative_float, metavar="F", help="GPUs per replica, 0.5 allowed (default: 1 if any)"
-    )
-    group.add_argument(
-        "--cpus-per-worker", type=positive_int, metavar="N", help="CPUs and threads per replica (default: 2 with a GPU, else 1)"
+        "--cpus-per-worker",
+        type=positive_int,
+        metavar="N",
+        help="CPUs and threads per replica (default: Ray 2 with a GPU, else 1; local: all)",
     )
     group.add_argument(
         "--max-attempts",

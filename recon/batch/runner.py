@@ -77,7 +77,7 @@ def run_batch(
     items: Sequence[Item],
     out: "str | os.PathLike[str]",
     *,
-    options: BatchOptions = BatchOptions(),
+    options: BatchOptions | None = None,
     quiet: bool = False,
     on_row: Callable[[dict], None] | None = None,
 ) -> BatchSummary:
@@ -90,8 +90,8 @@ def run_batch(
         Keys must be unique (two inputs with one key are refused).
     out : path-like
         The output folder; the run's state is ``out/.batch/`` and one run owns it at a time.
-    options : BatchOptions
-        The engine ('local' never imports Ray), workers, attempt bound, ``overwrite``.
+    options : BatchOptions, optional
+        The engine ('local' never imports Ray), workers, attempt bound, ``overwrite`` (default: local).
     quiet : bool
         No progress on stderr.
     on_row : callable, optional
@@ -109,6 +109,7 @@ def run_batch(
     from recon.batch.state import state_folder
     from recon.outputs import sweep_temporaries
 
+    options = options or BatchOptions()
     check_unique_keys(items)
     if options.engine == "ray":
         from recon.batch.ray_engine import import_ray

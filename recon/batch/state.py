@@ -52,7 +52,8 @@ class RunLock:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 holder = self._holder()
-                if holder is not None and (holder.get("host"), holder.get("pid")) == (socket.gethostname(), os.getpid()):
+                ours = (socket.gethostname(), os.getpid())
+                if holder is not None and (holder.get("host"), holder.get("pid")) == ours:
                     self.nested = True  # this process already owns the folder (a command around its batch)
                     return self
                 if holder is not None and not self._is_stale(holder):
@@ -143,7 +144,7 @@ class ItemLog:
 
     def __init__(self, state: Path) -> None:
         make_folder(state)
-        self.file = open(state / "items.jsonl", "a", encoding="utf-8")
+        self.file = open(state / "items.jsonl", "a", encoding="utf-8")  # noqa: SIM115 (open for the run)
 
     def append(self, row: dict) -> None:
         self.file.write(json.dumps(row, default=str) + "\n")

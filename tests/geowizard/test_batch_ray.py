@@ -111,7 +111,9 @@ def test_ray_matches_the_local_loop_bit_for_bit(ray_run, reference):
     assert record["engine"]["ray"] == ray.__version__
 
 
-def test_a_killed_worker_is_retried_with_nothing_lost_or_duplicated(local_ray, frames, tiny_v1_path, reference, tmp_path):
+def test_a_killed_worker_is_retried_with_nothing_lost_or_duplicated(
+    local_ray, frames, tiny_v1_path, reference, tmp_path
+):
     out = tmp_path / "out"
     code, killer = run_with_killer(out, frames, tiny_v1_path, lambda key, seen, _: len(seen) == 4 and key == seen[3])
     assert code == 0 and len(killer.killed) == 1
@@ -122,7 +124,9 @@ def test_a_killed_worker_is_retried_with_nothing_lost_or_duplicated(local_ray, f
     assert output_hashes(out) == reference and not hidden_temporaries(out)
 
 
-def test_a_poison_item_fails_after_max_attempts_and_the_others_are_done(local_ray, frames, tiny_v1_path, tmp_path, capsys):
+def test_a_poison_item_fails_after_max_attempts_and_the_others_are_done(
+    local_ray, frames, tiny_v1_path, tmp_path, capsys
+):
     out = tmp_path / "out"
     code, killer = run_with_killer(out, frames, tiny_v1_path, lambda key, *_: key == "frame_07", "--max-attempts", "2")
     assert code == 1 and killer.killed == ["frame_07", "frame_07"]
