@@ -19,8 +19,9 @@ Exit status: 0 done, 1 failed, 2 bad input or options, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -44,6 +45,7 @@ CACHE_FOLDER = ".cue_cache"
 def build_parser() -> argparse.ArgumentParser:
     from geowizard.config import DOMAINS, PredictorConfig
     from recon import __version__
+    from recon.batch.options import add_batch_arguments
     from recon.cues import WRITERS
 
     parser = ArgumentParser(
@@ -92,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_common_arguments(parser)
     PredictorConfig.add_arguments(parser)
+    add_batch_arguments(parser)
     return parser
 
 
@@ -221,9 +224,10 @@ class Predictor:
         self.quiet = args.quiet
         self.predict = None
         try:
-            _, identity = self.config.locate()
+            folders, identity = self.config.locate()
         except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
             raise InputError(str(error)) from None
+        self.checkpoint_root = folders[0].parent
         settings = {
             **self.config.settings(),
             "checkpoint_identity": identity,
@@ -244,6 +248,76 @@ class Predictor:
         prediction = self.predict(open_image(path, max_pixels=self.max_pixels), domain=self.domain)
         self.cache.save(path, prediction.depth, prediction.normal)
         return prediction.depth, prediction.normal
+
+
+@dataclass(frozen=True)
+class CacheFillTask:
+    """The prediction stage as a :mod:`recon.batch` task: each image's cache entry, locally or on Ray.
+
+    The cache is named by a digest of the image and every setting, so it
+    cannot mix settings and needs no options guard.
+    """
+
+    images: Path
+    cache_folder: Path
+    settings: dict
+    config: object  # PredictorConfig, with the checkpoint resolved to a local folder
+    domain: str
+    max_pixels: int
+
+    tool = "recon-cues predict"
+    guarded = False
+
+    def cache(self):
+        from recon.cues.cache import PredictionCache
+
+        return PredictionCache(self.cache_folder, self.settings)
+
+    def options(self) -> dict:
+        return self.settings
+
+    def outputs(self, key: str) -> list[Path]:
+        return [self.cache().path(self.images / key)]
+
+    def check(self, item) -> None:
+        from recon.io import image_size
+
+        image_size(item.path, max_pixels=self.max_pixels)
+
+    def open(self):
+        from recon.io import open_image
+
+        predict, cache = self.config.load_predictor(progress=False), self.cache()
+
+        def run(item) -> None:
+            prediction = predict(open_image(item.path, max_pixels=self.max_pixels), domain=self.domain)
+            cache.save(item.path, prediction.depth, prediction.normal)
+
+        return run
+
+
+def fill_cache(args, images: dict[str, Path], predict: Predictor) -> None:
+    """Predict every image not in the cache yet (``--ray``: on Ray); failed images are listed, then refused."""
+    from recon.batch import BatchOptions, Item, run_batch
+
+    local = replace(predict.config, checkpoint=str(predict.checkpoint_root), revision=None)
+    task = CacheFillTask(
+        args.images, predict.cache.folder, json.loads(predict.cache.settings_json), local, args.domain, args.max_pixels
+    )
+    items = [Item(name, path) for name, path in images.items()]
+    summary = run_batch(task, items, args.out, options=BatchOptions.from_args(args), quiet=args.quiet)
+    if summary.failed:
+        for path, error, _ in summary.failed:
+            print(f"{PROG}: error: {error if path in error else f'{error}, {path}'}", file=sys.stderr)
+        raise FramesFailed(summary)
+
+
+class FramesFailed(Exception):
+    """Some frames could not be predicted (each reported already); nothing is exported."""
+
+    def __init__(self, summary) -> None:
+        super().__init__(f"{len(summary.failed)} of {summary.inputs} frames failed; nothing was exported")
+        self.exit_status = summary.exit_status
 
 
 def frame_cues(args, name: str, path: Path, shape, files: dict, predict) -> tuple[np.ndarray, np.ndarray]:
@@ -268,61 +342,90 @@ def frame_cues(args, name: str, path: Path, shape, files: dict, predict) -> tupl
     return np.asarray(depth, np.float32), np.asarray(normal, np.float32)
 
 
+def read_frame_arrays(args, name: str, path: Path, files: dict, predict, *, check: bool):
+    """(image, depth, normals_cv, mask or None) of one frame; ``check``: test the normal cue's convention."""
+    from recon.io import read_image
+    from recon.plausibility import diagnose_normals, normalize_normals
+
+    image, alpha = read_image(path, max_pixels=args.max_pixels)
+    depth, normal = frame_cues(args, name, path, image.shape[:2], files, predict)
+    normal, has_normal, _ = normalize_normals(normal)
+    if check and args.normal_dir is not None:
+        problem = diagnose_normals(normal, args.normal_convention, alpha, depth=depth)
+        if problem is not None:
+            raise InputError(f"frame {name}: {convention_error(problem)}", files["normal"])
+    mask = has_normal if alpha is None else alpha & has_normal
+    return image, depth, normal, None if mask.all() else mask
+
+
+def frame_camera(args, name: str, path: Path, image, depth, normal, mask, source):
+    """(intrinsics, c2w, observed world points or None) of a frame: its view, or a focal fitted to its cues."""
+    from recon.scale_shift import fit_depth_geometry
+
+    if source is not None:
+        view = source.views[name]
+        if view.intrinsics.size != (image.shape[1], image.shape[0]):
+            raise InputError(
+                f"frame {name}: the camera is {view.intrinsics.width}x{view.intrinsics.height}, the "
+                f"image is {image.shape[1]}x{image.shape[0]}",
+                path,
+            )
+        return view.intrinsics, view.c2w, view.points
+    try:
+        fit = fit_depth_geometry(depth, normal, None, np.ones(depth.shape, bool) if mask is None else mask)
+    except ValueError as error:
+        raise InputError(f"frame {name}: the focal length cannot be estimated ({error})", path) from None
+    return fit.intrinsics, np.eye(4), None
+
+
 def build_frames(args, images: dict[str, Path], source, cues: dict):
+    """The scene's frames as a :class:`~recon.cues.frames.FrameStore` (on disk), and the kind of their depth.
+
+    One pass reads every frame once, to fit its camera (without cameras)
+    and its alignment to the COLMAP points; the store reads a frame again
+    whenever a writer asks for it, so memory does not grow with the frames.
+    """
     from tqdm import tqdm
 
     from recon.cues.align import align_depth_to_points
-    from recon.cues.frames import CueFrame
-    from recon.io import read_image
-    from recon.plausibility import diagnose_normals, normalize_normals
-    from recon.scale_shift import fit_depth_geometry
+    from recon.cues.frames import CueFrame, FrameStore, FrameView
 
     needs_prediction = args.depth_dir is None or args.normal_dir is None
     predict = Predictor(args) if needs_prediction else None
+    if predict is not None:
+        fill_cache(args, images, predict)
     depth_kind = args.depth_kind if args.depth_dir else "affine"
-    frames, alignments = [], []
+    views, alignments = [], []
     for name, path in tqdm(images.items(), desc=PROG, disable=args.quiet):
-        image, alpha = read_image(path, max_pixels=args.max_pixels)
-        depth, normal = frame_cues(args, name, path, image.shape[:2], cues[name], predict)
-        normal, has_normal, _ = normalize_normals(normal)
-        if args.normal_dir is not None:
-            problem = diagnose_normals(normal, args.normal_convention, alpha, depth=depth)
-            if problem is not None:
-                raise InputError(f"frame {name}: {convention_error(problem)}", cues[name]["normal"])
-        mask = has_normal if alpha is None else alpha & has_normal
-        if source is not None:
-            view = source.views[name]
-            if view.intrinsics.size != (image.shape[1], image.shape[0]):
-                raise InputError(
-                    f"frame {name}: the camera is {view.intrinsics.width}x{view.intrinsics.height}, the "
-                    f"image is {image.shape[1]}x{image.shape[0]}",
-                    path,
-                )
-            intrinsics, c2w, observed = view.intrinsics, view.c2w, view.points
-        else:
-            try:
-                intrinsics = fit_depth_geometry(depth, normal, None, mask).intrinsics
-            except ValueError as error:
-                raise InputError(f"frame {name}: the focal length cannot be estimated ({error})", path) from None
-            c2w, observed = np.eye(4), None
-        frame = CueFrame(name, image, depth, normal, intrinsics, c2w, None if mask.all() else mask)
+        image, depth, normal, mask = read_frame_arrays(args, name, path, cues[name], predict, check=True)
+        intrinsics, c2w, observed = frame_camera(args, name, path, image, depth, normal, mask, source)
+        frame = CueFrame(name, image, depth, normal, intrinsics, c2w, mask)
+        views.append(FrameView.of(frame))
         if observed is not None and not args.no_align:
             alignments.append(align_depth_to_points(frame, observed, depth_kind))
-        frames.append(frame)
-    if not alignments:
-        return frames, depth_kind
-    if any(fit is None for fit in alignments):
+    fits = {}
+    if alignments and any(fit is None for fit in alignments):
         # Aligning only some frames would mix units across the export.
         print(f"{PROG}: warning: some frames see too few COLMAP points to align; depth left unaligned", file=sys.stderr)
-        return frames, depth_kind
-    aligned = [replace(f, depth=(a * f.depth + b).astype(np.float32)) for f, (a, b) in zip(frames, alignments)]
-    return aligned, "metric"
+    elif alignments:
+        fits, depth_kind = {view.name: fit for view, fit in zip(views, alignments)}, "metric"
+
+    def load(view: FrameView) -> CueFrame:
+        path = images[view.name]
+        image, depth, normal, mask = read_frame_arrays(args, view.name, path, cues[view.name], predict, check=False)
+        if view.name in fits:
+            scale, shift = fits[view.name]
+            depth = (scale * depth + shift).astype(np.float32)
+        return CueFrame(view.name, image, depth, normal, view.intrinsics, view.c2w, mask)
+
+    return FrameStore(views, load), depth_kind
 
 
 # --------------------------------------------------------------------------- running
 
 
 def run(args) -> int:
+    from recon.batch.state import RunLock, state_folder
     from recon.cues import CueScene, export_cues
 
     images = list_images(args.images, earlier_outputs(args))
@@ -330,11 +433,16 @@ def run(args) -> int:
     cues = cue_files(args, images)
     options = writer_options(args)
     check_plan(args, images, cues)
-    frames, depth_kind = build_frames(args, images, source, cues)
-    points = source.points if source is not None else None
-    colors = source.point_colors if source is not None else None
-    scene = CueScene.create(frames, depth_kind, points, colors)
-    written, next_step = export_cues(scene, args.out, args.format, **options)
+    with RunLock(state_folder(args.out)):  # one run owns OUT: its cache, its export
+        try:
+            frames, depth_kind = build_frames(args, images, source, cues)
+        except FramesFailed as failed:
+            print(f"{PROG}: {failed}", file=sys.stderr)
+            return failed.exit_status
+        points = source.points if source is not None else None
+        colors = source.point_colors if source is not None else None
+        scene = CueScene.create(frames, depth_kind, points, colors)
+        written, next_step = export_cues(scene, args.out, args.format, **options)
     if not args.quiet:
         print(
             f"wrote {len(written)} files for {len(frames)} frames to {args.out} "

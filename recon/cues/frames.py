@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -78,21 +78,86 @@ class CueFrame:
 
 
 @dataclass(frozen=True)
+class FrameView:
+    """What the writers need of a frame without its pixels: its name, camera and whether it has a mask."""
+
+    name: str
+    intrinsics: Intrinsics
+    c2w: np.ndarray
+    has_mask: bool
+
+    @classmethod
+    def of(cls, frame: CueFrame) -> "FrameView":
+        return cls(frame.name, frame.intrinsics, frame.c2w, frame.mask is not None)
+
+
+class FrameStore(Sequence):
+    """Frames kept on disk: ``store[i]`` loads frame ``i`` when asked, so a scene of any length fits in memory.
+
+    Writers iterate a scene's frames once per pass, one frame at a time;
+    what they need across frames (names, cameras, sizes) is in :attr:`views`.
+
+    Parameters
+    ----------
+    views : sequence of FrameView
+        One per frame, in the store's order.
+    load : callable
+        ``load(view) -> CueFrame``, the frame of a view (its name, camera and mask agreeing with the view).
+    """
+
+    def __init__(self, views: Sequence[FrameView], load: Callable[[FrameView], CueFrame]) -> None:
+        self.views = tuple(views)
+        self.load = load
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def __getitem__(self, index: int) -> CueFrame:
+        if not isinstance(index, int):
+            raise TypeError("a FrameStore is indexed by frame number")
+        return self.load(self.views[index])
+
+    def reordered(self, order: Sequence[int]) -> "FrameStore":
+        return FrameStore([self.views[i] for i in order], self.load)
+
+    def __repr__(self) -> str:
+        return f"FrameStore({len(self)} frames)"
+
+
+def frame_views(frames: Sequence[CueFrame]) -> tuple[FrameView, ...]:
+    """The views of ``frames``: a :class:`FrameStore`'s own, else read off the frames."""
+    return frames.views if isinstance(frames, FrameStore) else tuple(FrameView.of(f) for f in frames)
+
+
+class _MappedFrames(Sequence):
+    """``fn(frame)`` for each frame of ``frames``, computed when asked (a resized store stays on disk)."""
+
+    def __init__(self, frames: Sequence[CueFrame], fn: Callable[[CueFrame], CueFrame]) -> None:
+        self.frames, self.fn = frames, fn
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> CueFrame:
+        return self.fn(self.frames[index])
+
+
+@dataclass(frozen=True)
 class CueScene:
     """Frames in natural order of their names, the kind of their depth, and optional world points.
 
     Attributes
     ----------
-    frames : tuple of CueFrame
+    frames : tuple of CueFrame, or FrameStore
         Sorted naturally by name (``view_2`` before ``view_10``); writers
-        number them in this order.
+        number them in this order. A :class:`FrameStore` keeps them on disk.
     depth_kind : {'affine', 'metric'}
     points : (N, 3) float64 or None
         World points (e.g. COLMAP's), in the frames' world.
     point_colors : (N, 3) uint8 or None
     """
 
-    frames: tuple[CueFrame, ...]
+    frames: Sequence[CueFrame]
     depth_kind: DepthKind
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
@@ -101,14 +166,21 @@ class CueScene:
     def create(cls, frames: Sequence[CueFrame], depth_kind: DepthKind, points=None, point_colors=None) -> "CueScene":
         if depth_kind not in ("affine", "metric"):
             raise ValueError(f"depth_kind must be 'affine' or 'metric', got {depth_kind!r}")
-        if not frames:
+        if not len(frames):
             raise ValueError("no frames to export")
-        names = [f.name for f in frames]
+        names = [view.name for view in frame_views(frames)]
         if len(set(names)) != len(names):
             raise ValueError("frame names must be unique")
         if points is not None and point_colors is not None and len(points) != len(point_colors):
             raise ValueError(f"{len(points)} points but {len(point_colors)} colours")
-        return cls(tuple(sorted(frames, key=lambda f: natural_key(f.name))), depth_kind, points, point_colors)
+        order = sorted(range(len(names)), key=lambda i: natural_key(names[i]))
+        ordered = frames.reordered(order) if isinstance(frames, FrameStore) else tuple(frames[i] for i in order)
+        return cls(ordered, depth_kind, points, point_colors)
+
+    @property
+    def views(self) -> tuple[FrameView, ...]:
+        """Each frame's name, camera and mask flag, without loading a frame of a :class:`FrameStore`."""
+        return frame_views(self.frames)
 
     def __repr__(self) -> str:
         points = "" if self.points is None else f", {len(self.points)} points"
@@ -131,7 +203,7 @@ def write_frame_names(folder: "str | os.PathLike[str]", scene: CueScene, stems: 
     from recon.cues._io import write_json
 
     entries = [
-        {"index": i, "frame": stem, "source": frame.name} for i, (stem, frame) in enumerate(zip(stems, scene.frames))
+        {"index": i, "frame": stem, "source": view.name} for i, (stem, view) in enumerate(zip(stems, scene.views))
     ]
     return write_json(Path(folder) / FRAME_NAMES_FILE, {"frames": entries})
 
@@ -212,14 +284,20 @@ def scene_normalisation(scene: CueScene, *, margin: float = 1.1) -> tuple[np.nda
     Geometry comes from the metric depth maps, else from ``scene.points``,
     else only the cameras are used. The radius is grown by ``margin``.
     """
-    parts = [np.array([f.c2w[:3, 3] for f in scene.frames])]
-    if scene.depth_kind == "metric":
-        parts += [world_points(f) for f in scene.frames]
-    elif scene.points is not None and len(scene.points):
-        parts.append(np.asarray(scene.points, float))
-    everything = np.concatenate(parts)
-    centre = (everything.min(0) + everything.max(0)) / 2
-    radius = float(np.linalg.norm(everything - centre, axis=1).max()) * margin
+    def parts():  # one frame's points at a time: a FrameStore is read twice, never held
+        yield np.array([view.c2w[:3, 3] for view in scene.views])
+        if scene.depth_kind == "metric":
+            yield from (world_points(f) for f in scene.frames)
+        elif scene.points is not None and len(scene.points):
+            yield np.asarray(scene.points, float)
+
+    low = high = None
+    for points in parts():
+        if len(points):
+            low = points.min(0) if low is None else np.minimum(low, points.min(0))
+            high = points.max(0) if high is None else np.maximum(high, points.max(0))
+    centre = (low + high) / 2
+    radius = max(float(np.linalg.norm(points - centre, axis=1).max()) for points in parts() if len(points)) * margin
     return centre, max(radius, 1e-6)
 
 
@@ -251,7 +329,7 @@ class NormalisedFrames:
     poses (the radius for metric depth; 1 for affine depth, which has no unit).
     """
 
-    frames: list
+    frames: Sequence[CueFrame]
     width: int
     height: int
     centre: np.ndarray
@@ -261,8 +339,10 @@ class NormalisedFrames:
 
 def normalised_frames(scene: CueScene, size: tuple[int, int] | None, consumer: str) -> NormalisedFrames:
     """Centre-crop/resize every frame to ``size`` (None: native) and normalise the scene into the unit sphere."""
-    frames = [center_crop_resize(f, *size) if size else f for f in scene.frames]
-    shapes = {f.intrinsics.size for f in frames}
+    if size:
+        frames, shapes = _MappedFrames(scene.frames, lambda f: center_crop_resize(f, *size)), {tuple(size)}
+    else:
+        frames, shapes = scene.frames, {view.intrinsics.size for view in scene.views}
     if len(shapes) != 1:
         raise ValueError(f"{consumer} needs one image size for all frames, got {sorted(shapes)}; pass a size")
     width, height = shapes.pop()

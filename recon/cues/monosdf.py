@@ -59,7 +59,7 @@ def write_monosdf(
         cameras[f"world_mat_{i}"] = K4 @ frame.w2c
         cameras[f"scale_mat_{i}"] = scale_mat
     written.append(write_npz(folder / "cameras.npz", cameras))
-    use_mask = any(f.mask is not None for f in frames)
+    use_mask = any(view.has_mask for view in scene.views)
     config = monosdf_config(Path(out).name, scan_id, width, height, use_mask)
     written.append(write_text(folder / "monosdf_dataset.conf", config))
     written.append(write_frame_names(folder, scene, [frame_stem(i) for i in range(len(frames))]))

@@ -44,7 +44,7 @@ def write_sdfstudio(
     frames, width, height = prepared.frames, prepared.width, prepared.height
     centre, radius, depth_unit = prepared.centre, prepared.radius, prepared.depth_unit
     written, entries = [], []
-    has_mask = all(f.mask is not None for f in frames)
+    has_mask = all(view.has_mask for view in scene.views)
     for i, frame in enumerate(frames):
         stem = frame_stem(i)
         written += write_monosdf_style_cues(folder, stem, frame, depth_unit)

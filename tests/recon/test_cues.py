@@ -578,3 +578,42 @@ def test_nerfstudio_points_lie_on_the_surfaces_and_are_loaded_by_splatting(renam
     assert np.median(gaps) < 2e-3 and np.mean(gaps < 0.02) > 0.98  # a pixel's footprint at 4 m is about 6 cm
     _dn_written, dn_next = export_cues(cue_scene, tmp_path / "d", "dn-splatter")
     assert "--load-3D-points False" not in dn_next
+
+
+# --------------------------------------------------------------------------- frames kept on disk
+
+
+@pytest.mark.parametrize("fmt", ["monosdf", "sdfstudio", "nerfstudio", "dn-splatter"])
+def test_a_scene_kept_on_disk_writes_the_same_bytes_and_holds_one_frame_at_a_time(renamed_scene, tmp_path, fmt):
+    import hashlib
+    import weakref
+    from dataclasses import replace
+
+    from recon.cues.frames import FrameStore, FrameView
+
+    in_memory, _ = renamed_scene
+    frames = [f if i % 2 else replace(f, mask=f.depth < np.median(f.depth)) for i, f in enumerate(in_memory.frames)]
+    by_name = {f.name: f for f in frames}
+    loaded, alive = [], []
+
+    def load(view):  # a fresh copy per load, as a reader from disk gives; records how many are still referenced
+        loaded.append(view.name)
+        alive[:] = [ref for ref in alive if ref() is not None]
+        frame = by_name[view.name]
+        copy = replace(frame, image=frame.image.copy(), depth=frame.depth.copy(), normals=frame.normals.copy())
+        alive.append(weakref.ref(copy.depth))
+        return copy
+
+    store = FrameStore([FrameView.of(f) for f in reversed(frames)], load)  # any order: the scene sorts
+    on_disk = CueScene.create(store, "metric", in_memory.points, in_memory.point_colors)
+    reference = CueScene.create(frames, "metric", in_memory.points, in_memory.point_colors)
+    assert [v.name for v in on_disk.views] == [f.name for f in reference.frames] and not loaded
+
+    def export(scene, where):
+        out = tmp_path / where / "out"
+        export_cues(scene, out, fmt, **({"size": (40, 32)} if fmt == "monosdf" else {}))
+        files = [p for p in out.rglob("*") if p.is_file()]
+        return {p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+    assert export(on_disk, "disk") == export(reference, "memory")
+    assert set(loaded) == set(by_name) and len(alive) <= 2  # loaded pass by pass, never all held at once
