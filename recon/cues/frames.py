@@ -284,6 +284,7 @@ def scene_normalisation(scene: CueScene, *, margin: float = 1.1) -> tuple[np.nda
     Geometry comes from the metric depth maps, else from ``scene.points``,
     else only the cameras are used. The radius is grown by ``margin``.
     """
+
     def parts():  # one frame's points at a time: a FrameStore is read twice, never held
         yield np.array([view.c2w[:3, 3] for view in scene.views])
         if scene.depth_kind == "metric":
