@@ -7,12 +7,15 @@ Examples::
     recon-mesh crab/mask.png crab.ply --depth crab/depth_pred.npy \\
         --normal crab/normal_pred.npy --normal-convention geowizard --domain object
     recon-mesh photos/ meshes/ --format glb             # every image of a folder, one model load
+    recon-mesh --batch photos/ meshes/ --ray            # the same on Ray, one model per worker
     recon-mesh --example demo.ply                       # the built-in synthetic example
 
 Options may come before or after the paths. Every output (mesh, texture,
 material, preview, saved cues) is checked against the inputs before any
 work starts: nothing is overwritten that the command reads. A photo's
 outputs appear together when it succeeds and not at all when it fails.
+A folder resumes: a rerun with the same settings skips the photos whose
+outputs all exist (other settings are refused unless --overwrite).
 
 Exit status: 0 done, 1 the reconstruction failed, 2 bad input or options, 130 interrupted.
 """
@@ -69,6 +72,7 @@ log = logging.getLogger("recon")
 def build_parser() -> argparse.ArgumentParser:
     from geowizard.config import DOMAINS, PredictorConfig
     from recon import __version__
+    from recon.batch.options import add_batch_arguments
     from recon.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT, ReconstructionConfig
 
     defaults = ReconstructionConfig()
@@ -176,6 +180,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_common_arguments(parser)
     PredictorConfig.add_arguments(parser)
+    add_batch_arguments(parser)
+    parser.add_argument(
+        "--batch",
+        action="store_true",
+        help="IMAGES_DIR OUT_DIR: every photo of the folder (what a folder does anyway; resumable, --ray)",
+    )
     return parser
 
 
@@ -213,6 +223,8 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
     from recon.outputs import check_outputs
 
     if args.example:
+        if args.batch or args.ray or args.address:
+            raise InputError("--batch, --ray and --address take a folder of images, not --example")
         if len(args.paths) != 1:
             raise InputError(f"expected OUT after --example, got {len(args.paths)} paths")
         if args.depth or args.normal or args.depth_dir or args.normal_dir:
@@ -225,6 +237,8 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
         )
     elif Path(args.paths[0]).is_dir():
         jobs = folder_jobs(args, Path(args.paths[0]), Path(args.paths[1]))
+    elif args.batch or args.ray or args.address:
+        raise InputError("--batch, --ray and --address take a folder of images (IMAGES_DIR OUT_DIR)", args.paths[0])
     else:
         if args.depth_dir or args.normal_dir:
             raise InputError("--depth-dir and --normal-dir are for a folder of images; give --depth/--normal")
@@ -247,6 +261,7 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
 
 def folder_jobs(args: argparse.Namespace, images: Path, out: Path) -> list[Job]:
     """One job per image of ``images`` (not recursive); the files an earlier run wrote are not inputs."""
+    from recon.batch import finished_keys, state_folder
     from recon.outputs import read_manifest
 
     if args.depth or args.normal:
@@ -258,7 +273,8 @@ def folder_jobs(args: argparse.Namespace, images: Path, out: Path) -> list[Job]:
             raise InputError(f"{name} needs a folder for a folder of images, and this is a file", option)
     ours = set()
     for folder in {out, args.preview, args.save_cues} - {None}:
-        ours |= read_manifest(folder, MANIFEST)
+        ours |= read_manifest(folder, MANIFEST)  # written by releases before the batch runner
+    ours |= {p.resolve() for key in finished_keys(state_folder(out)) for p in folder_job(args, key).outputs(args)}
     photos = sorted(
         p
         for p in images.iterdir()
@@ -275,18 +291,22 @@ def folder_jobs(args: argparse.Namespace, images: Path, out: Path) -> list[Job]:
                 photo,
             )
         by_stem[photo.stem] = photo
-        jobs.append(
-            Job(
-                photo,
-                out / f"{photo.stem}.{args.format}",
-                None if args.preview is None else args.preview / f"{photo.stem}.png",
-                None if args.save_cues is None else args.save_cues / photo.stem,
-                None if args.depth_dir is None else args.depth_dir / f"{photo.stem}.npy",
-                None if args.normal_dir is None else args.normal_dir / f"{photo.stem}.npy",
-                args.mask,
-            )
-        )
+        jobs.append(folder_job(args, photo.stem, photo))
     return jobs
+
+
+def folder_job(args: argparse.Namespace, stem: str, photo: Path | None = None) -> Job:
+    """The job of the photo ``stem`` of a folder: its outputs and cue files follow from the stem."""
+    out = Path(args.paths[1])
+    return Job(
+        photo,
+        out / f"{stem}.{args.format}",
+        None if args.preview is None else args.preview / f"{stem}.png",
+        None if args.save_cues is None else args.save_cues / stem,
+        None if args.depth_dir is None else args.depth_dir / f"{stem}.npy",
+        None if args.normal_dir is None else args.normal_dir / f"{stem}.npy",
+        args.mask,
+    )
 
 
 def _check_job_options(job: Job, args: argparse.Namespace) -> None:
@@ -484,44 +504,78 @@ def run_one(job: Job, args: argparse.Namespace, config) -> int:
     return 0
 
 
-def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
-    """Every photo of a folder with one predictor; a bad photo is reported at the end, the rest is done."""
-    from recon.outputs import write_manifest
+#: Options that say where outputs go or how the run is executed, not what the outputs hold.
+NOT_SETTINGS = frozenset(
+    {"paths", "preview", "save_cues", "quiet", "debug", "max_pixels", "device", "batch"}
+    | {"ray", "address", "workers", "gpus_per_worker", "cpus_per_worker", "max_attempts", "overwrite"}
+)
 
-    predictor = None
+
+@dataclass(frozen=True)
+class MeshTask:
+    """``recon-mesh`` on one photo of a folder, as a :mod:`recon.batch` task (local loop or Ray).
+
+    ``args`` holds plain values (paths, numbers, names), so Ray can send the task to its workers.
+    """
+
+    args: argparse.Namespace
+    checkpoint_identity: str | None  # None: every cue comes from the cue folders
+
+    tool = "recon-mesh"
+    guarded = True
+
+    def options(self) -> dict:
+        settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(self.args).items()}
+        settings = {k: v for k, v in sorted(settings.items()) if k not in NOT_SETTINGS}
+        return {**settings, "checkpoint_identity": self.checkpoint_identity}
+
+    def outputs(self, key: str) -> list[Path]:
+        return folder_job(self.args, key).outputs(self.args)
+
+    def check(self, item) -> None:
+        from recon.io import image_size
+
+        image_size(item.path, max_pixels=self.args.max_pixels)
+
+    def open(self):
+        args, config = self.args, reconstruction_config(self.args)
+        predictor = None if self.checkpoint_identity is None else make_predictor(args, required=True)[0]
+
+        def run(item) -> None:
+            job = folder_job(args, item.key, item.path)
+            cues, size = _read_inputs(job, args)
+            _check_anchor(config, size)
+            write_outputs(_reconstruct(job.image, cues, size, args, config, predictor), job, args)
+
+        return run
+
+
+def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
+    """Every photo of a folder, one model load per worker; a bad photo is reported at the end, the rest is done.
+
+    A rerun with the same settings skips the photos whose outputs all exist (:mod:`recon.batch`).
+    """
+    from geowizard.config import PredictorConfig
+    from recon.batch import BatchOptions, Item, run_batch
+
+    identity = None
     if args.depth_dir is None or args.normal_dir is None:
-        predictor, _ = make_predictor(args, required=True)
-    progress = Progress(PROG, [job.image.name for job in jobs], quiet=args.quiet)
-    problems, written_by_folder = [], {}
-    try:
-        for job in jobs:
-            progress.stage(job.image.name)
-            try:
-                cues, size = _read_inputs(job, args)
-                _check_anchor(config, size)
-                result = _reconstruct(job.image, cues, size, args, config, predictor)
-                files = write_outputs(result, job, args)
-            except ValueError as error:  # InputError, and the library's checks of this photo's cues
-                problems.append(str(error))
-                continue
-            for path in files:  # each folder's manifest lists what this command wrote into it
-                root = next(
-                    f
-                    for f in (job.out.parent, args.preview, args.save_cues)
-                    if f is not None and f.resolve() in path.resolve().parents
-                )
-                written_by_folder.setdefault(root, set()).add(path)
-                write_manifest(root, MANIFEST, written_by_folder[root])
-    finally:
-        progress.close()
-    for problem in problems:
-        print(f"{PROG}: error: {problem}", file=sys.stderr)
-    if problems:
-        print(f"{PROG}: {len(problems)} of {len(jobs)} images failed", file=sys.stderr)
-        return 2
-    if not args.quiet:
-        print(f"wrote {len(jobs)} meshes to {jobs[0].out.parent}")
-    return 0
+        try:
+            folders, identity = PredictorConfig.from_args(args).locate()
+        except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
+            raise InputError(str(error)) from None
+        # Workers load the folder the driver found (on a cluster: a shared path), never a download.
+        args = argparse.Namespace(**{**vars(args), "checkpoint": str(folders[0].parent), "revision": None})
+    out = jobs[0].out.parent
+    items = [Item(job.image.stem, job.image) for job in jobs]
+    summary = run_batch(MeshTask(args, identity), items, out, options=BatchOptions.from_args(args), quiet=args.quiet)
+    for path, error, _ in summary.failed:
+        print(f"{PROG}: error: {error if path in error else f'{error}, {path}'}", file=sys.stderr)
+    if summary.failed:
+        print(f"{PROG}: {len(summary.failed)} of {len(jobs)} images failed", file=sys.stderr)
+    elif not args.quiet:
+        print(f"wrote {summary.done} meshes to {out} ({summary.skipped_complete} were complete already)")
+    return summary.exit_status
 
 
 def _read_inputs(job: Job, args: argparse.Namespace) -> tuple[Cues, tuple[int, int]]:

@@ -24,3 +24,15 @@ def tiny_predictor_options(checkpoint, *, steps: int = 1, ensemble: int = 1, res
         *("--checkpoint", str(checkpoint), "--steps", str(steps), "--ensemble", str(ensemble)),
         *("--processing-res", str(resolution), "--device", "cpu"),
     ]
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """Ray on this machine's two CPUs, started once for every Ray test; traffic stays on the machine."""
+    import os
+
+    ray = pytest.importorskip("ray", reason="the Ray engine tests need Ray (pip install 'geowizard-recon[ray]')")
+    os.environ.pop("RAY_ADDRESS", None)  # RAY_ADDRESS would send the tests to someone's cluster
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()

@@ -194,7 +194,7 @@ def test_a_folder_of_photos_with_one_model_load(tmp_path, monkeypatch):
         "b.png",
         "c.png",
     ]
-    # Previews written into the photo folder itself are not photos on the next run (the manifest says whose
+    # Previews written into the photo folder itself are not photos on the next run (the batch log says whose
     # they are); without it, p1.png would be a second photo with p1.jpg's stem.
     for name in ("a.png", "c.png"):
         (photos / name).unlink()
@@ -202,5 +202,6 @@ def test_a_folder_of_photos_with_one_model_load(tmp_path, monkeypatch):
     argv[0] = str(photos)
     argv[argv.index("--preview") + 1] = str(photos)
     assert main(argv) == 0 and (photos / "p1.png").is_file()
+    assert len(loads) == 2
     assert main(argv) == 0
-    assert len(loads) == 3
+    assert len(loads) == 2  # complete: resumed with nothing to do, and p1.png is not a photo

@@ -15,7 +15,7 @@ from typing import Protocol
 from recon.batch.items import Item, check_unique_keys, is_complete
 from recon.batch.options import BatchOptions
 from recon.batch.state import ItemLog, RunLock, check_options, options_digest, write_json_atomic
-from recon.batch.worker import ItemWorker, RunInfo, failed_row
+from recon.batch.worker import ItemWorker, RunInfo, failed_row, limited_threads
 
 #: Seconds between two rewrites of the manifest during a run.
 MANIFEST_EVERY_S = 30.0
@@ -169,9 +169,10 @@ def _rows(task: BatchTask, todo: list[Item], run: RunInfo, options: BatchOptions
 
         yield from ray_rows(task, todo, run, options)
         return
-    worker = ItemWorker(task, run)
-    for item in todo:
-        yield worker.run(item)
+    with limited_threads(options.cpus_per_worker):
+        worker = ItemWorker(task, run)
+        for item in todo:
+            yield worker.run(item)
 
 
 class _Manifest:

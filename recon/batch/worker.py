@@ -7,10 +7,12 @@ there) and calls it on batches of rows. Same code, same outputs.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +21,8 @@ from recon.batch.state import AttemptLedger
 
 #: The fields of a finished item's row, as the driver logs them.
 ROW_FIELDS = ("key", "input", "status", "kind", "error", "seconds", "attempt", "node", "pid", "finished")
+#: What torch (OpenMP, MKL) and numba read for their thread counts when they are imported.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 OUT_OF_MEMORY_HINT = "out of GPU memory: lower --processing-res or use --dtype float16"
 
 
@@ -111,13 +115,34 @@ def limit_threads(cpus: int | None) -> None:
     """
     if cpus is None:
         return
-    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    for name in THREAD_VARIABLES:
         os.environ[name] = str(cpus)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(cpus)
     if "numba" in sys.modules:
         numba = sys.modules["numba"]
         numba.set_num_threads(min(cpus, numba.config.NUMBA_NUM_THREADS))
+
+
+@contextlib.contextmanager
+def limited_threads(cpus: int | None) -> Iterator[None]:
+    """:func:`limit_threads` for a block, then the thread counts and environment of before (in-process runs)."""
+    if cpus is None:
+        yield
+        return
+    environment = {name: os.environ.get(name) for name in THREAD_VARIABLES}
+    counts = {name: sys.modules[name].get_num_threads() for name in ("torch", "numba") if name in sys.modules}
+    try:
+        limit_threads(cpus)
+        yield
+    finally:
+        for name, value in environment.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        for name, count in counts.items():
+            sys.modules[name].set_num_threads(count)
 
 
 def _empty_cuda_cache() -> None:

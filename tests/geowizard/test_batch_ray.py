@@ -38,14 +38,6 @@ RAY_OPTIONS = ("--ray", "--workers", "2", "--cpus-per-worker", "1")
 
 
 @pytest.fixture(scope="module")
-def local_ray():
-    os.environ.pop("RAY_ADDRESS", None)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    ray.shutdown()
-
-
-@pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     return write_frames(tmp_path_factory.mktemp("batch") / "frames")
 
