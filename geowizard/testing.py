@@ -147,9 +147,6 @@ def save_tiny_checkpoint(path: "str | os.PathLike[str]", version: str = "v1", *,
     root.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     if version == "v1":
-        tiny_unet(10).save_pretrained(root / "unet")
-        tiny_vae().save_pretrained(root / "vae")
-        _write_scheduler(root / "scheduler")
         vision = CLIPVisionConfig(
             hidden_size=32,
             intermediate_size=37,
@@ -159,15 +156,32 @@ def save_tiny_checkpoint(path: "str | os.PathLike[str]", version: str = "v1", *,
             image_size=32,
             patch_size=8,
         )
-        CLIPVisionModelWithProjection(vision).save_pretrained(root / "image_encoder")
-        _clip_processor(32).save_pretrained(root / "feature_extractor")
-        _write_model_index(root)
+        _save_v1(root, tiny_unet(10), tiny_vae(), CLIPVisionModelWithProjection(vision), _clip_processor(32))
     elif version == "v2":
         tiny_unet(4).save_pretrained(root / "unet_v2")
         _save_tiny_sd2(root / TINY_SD2_FOLDER)
     else:
         raise ValueError(f"version must be 'v1' or 'v2', got {version!r}")
     return root
+
+
+def save_released_size_checkpoint(path: "str | os.PathLike[str]") -> Path:
+    """:func:`released_size_pipeline` written in the released v1 layout (about 5 GB): for timing workers that
+    load a checkpoint of the real size (``benchmarks/batch_throughput.py --full-size``). Random weights."""
+    root = Path(path)
+    root.mkdir(parents=True, exist_ok=True)
+    pipe = released_size_pipeline()
+    _save_v1(root, pipe.unet, pipe.vae, pipe.image_encoder, pipe.feature_extractor)
+    return root
+
+
+def _save_v1(root: Path, unet, vae, image_encoder, feature_extractor) -> None:
+    unet.save_pretrained(root / "unet")
+    vae.save_pretrained(root / "vae")
+    _write_scheduler(root / "scheduler")
+    image_encoder.save_pretrained(root / "image_encoder")
+    feature_extractor.save_pretrained(root / "feature_extractor")
+    _write_model_index(root)
 
 
 def _write_scheduler(folder: Path) -> None:

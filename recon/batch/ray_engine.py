@@ -8,12 +8,13 @@ retries its item without bound; the worker's attempt ledger bounds it.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections.abc import Iterator
 
 from recon.batch.options import BatchOptions
-from recon.batch.worker import ItemWorker, RunInfo
+from recon.batch.worker import SETUP_FAILURES, RayItemWorker, RunInfo
 from recon.errors import InputError
 
 INSTALL_HINT = '--ray needs Ray: pip install "geowizard-recon[ray]"'
@@ -21,7 +22,11 @@ INSTALL_HINT = '--ray needs Ray: pip install "geowizard-recon[ray]"'
 MAX_BLOCKS = 20_000
 
 
-def import_ray():
+def import_ray(verbose: bool = False):
+    """``ray``, with Ray Data; without ``verbose``, Ray's INFO lines and C++ notices stay off stderr."""
+    if not verbose:  # read when ray.data and the driver's core worker start
+        os.environ.setdefault("RAY_DATA_LOG_LEVEL", "ERROR")
+        os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "fatal")
     try:
         import ray
         import ray.data
@@ -32,14 +37,14 @@ def import_ray():
 
 def ray_rows(task, todo: list, run: RunInfo, options: BatchOptions) -> Iterator[dict]:
     """Run ``todo`` on Ray (joining ``options.address``, or starting a local instance) and yield each row."""
-    ray = import_ray()
+    ray = import_ray(options.verbose)
     started_here = not ray.is_initialized()
     if started_here:
-        # The address is ours to choose: RAY_ADDRESS alone never switches a run to a cluster.
         ray.init(
             address=options.address,
             include_dashboard=False,
             log_to_driver=options.verbose,
+            logging_level=logging.INFO if options.verbose else logging.WARNING,
             runtime_env={"env_vars": {"HF_HUB_OFFLINE": "1"}},  # the driver resolved the checkpoint already
         )
     try:
@@ -50,7 +55,7 @@ def ray_rows(task, todo: list, run: RunInfo, options: BatchOptions) -> Iterator[
         run = RunInfo(run.state, run.run_id, run.max_attempts, cpus)
         dataset = ray.data.from_items([item.row() for item in todo], override_num_blocks=min(len(todo), MAX_BLOCKS))
         dataset = dataset.map_batches(
-            ItemWorker,
+            RayItemWorker,
             fn_constructor_args=(task, run),
             batch_size=1,
             num_cpus=cpus,
@@ -58,7 +63,10 @@ def ray_rows(task, todo: list, run: RunInfo, options: BatchOptions) -> Iterator[
             compute=ray.data.ActorPoolStrategy(min_size=1, max_size=workers, initial_size=workers),
         )
         for row in dataset.iter_rows():
-            yield {key: value.item() if hasattr(value, "item") else value for key, value in row.items()}
+            row = {key: value.item() if hasattr(value, "item") else value for key, value in row.items()}
+            if row["kind"] in SETUP_FAILURES:  # e.g. a damaged checkpoint: one line, as the local engine says it
+                raise (InputError if row["kind"] == "setup-input" else OSError)(row["error"])
+            yield row
     finally:
         if started_here:
             ray.shutdown()

@@ -114,7 +114,7 @@ def run_batch(
     if options.engine == "ray":
         from recon.batch.ray_engine import import_ray
 
-        import_ray()  # without Ray: the install hint, before the folder is touched
+        import_ray(options.verbose)  # without Ray: the install hint, before the folder is touched
     state = state_folder(out)
     started = time.time()
     with RunLock(state):

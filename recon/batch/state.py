@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import socket
 import time
@@ -25,6 +26,7 @@ from recon.errors import InputError
 from recon.outputs import atomic_output, make_folder
 
 STATE_FOLDER = ".batch"
+log = logging.getLogger("recon")
 
 
 def state_folder(out: "str | os.PathLike[str]") -> Path:
@@ -32,6 +34,10 @@ def state_folder(out: "str | os.PathLike[str]") -> Path:
 
 
 # --------------------------------------------------------------------------- one run per folder
+
+
+#: An unreadable lock younger than this is being written by its owner; older, its writer died.
+FRESH_LOCK_S = 10.0
 
 
 class RunLock:
@@ -52,6 +58,8 @@ class RunLock:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 holder = self._holder()
+                if holder is None and self._age() < FRESH_LOCK_S:
+                    holder = {"host": "?", "pid": "?", "started": time.time()}  # being written by its owner now
                 ours = (socket.gethostname(), os.getpid())
                 if holder is not None and (holder.get("host"), holder.get("pid")) == ours:
                     self.nested = True  # this process already owns the folder (a command around its batch)
@@ -79,10 +87,17 @@ class RunLock:
 
     def _holder(self) -> dict | None:
         try:
-            holder = json.loads(self.path.read_text())
-        except (OSError, ValueError):
+            with open(self.path, "rb") as f:
+                holder = json.loads(f.read(4096))
+        except (OSError, ValueError, RecursionError):
             return None  # half-written or damaged: its writer died while creating it
         return holder if isinstance(holder, dict) else None
+
+    def _age(self) -> float:
+        try:
+            return time.time() - self.path.stat().st_mtime
+        except FileNotFoundError:
+            return float("inf")
 
     @staticmethod
     def _is_stale(holder: dict) -> bool:
@@ -105,12 +120,31 @@ def options_digest(options: dict) -> str:
     return hashlib.sha256(json.dumps(options, sort_keys=True, default=str).encode()).hexdigest()
 
 
+#: State files larger than this are not the toolkit's (a manifest of 100,000 failures is about 30 MB).
+MAX_STATE_BYTES = 256 << 20
+#: Longer lines of ``items.jsonl`` are not rows the driver wrote.
+MAX_LINE_BYTES = 1 << 16
+
+
 def read_manifest(state: Path) -> dict | None:
-    try:
-        manifest = json.loads((state / "manifest.json").read_text())
-    except (OSError, ValueError, RecursionError):
+    """The folder's manifest, or None when there is none; a damaged one is reported and ignored."""
+    path = state / "manifest.json"
+    if not path.exists():
         return None
-    return manifest if isinstance(manifest, dict) else None
+    try:
+        if path.stat().st_size > MAX_STATE_BYTES:
+            raise ValueError(f"{path.stat().st_size} bytes")
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(manifest, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError, RecursionError) as error:
+        log.warning("ignoring the unreadable %s (%s): every item is computed again", path, _short(error))
+        return None
+    return manifest
+
+
+def _short(error: BaseException) -> str:
+    return " ".join(str(error).split())[:120]
 
 
 def check_options(state: Path, tool: str, options: dict, overwrite: bool) -> bool:
@@ -198,10 +232,14 @@ def finished_keys(state: Path) -> set[str]:
     if not path.is_file():
         return keys
     with open(path, encoding="utf-8", errors="replace") as lines:
-        for line in lines:
+        while line := lines.readline(MAX_LINE_BYTES):
+            if not line.endswith("\n") and len(line) == MAX_LINE_BYTES:
+                while (rest := lines.readline(MAX_LINE_BYTES)) and not rest.endswith("\n"):
+                    pass  # not a row the driver wrote: skipped, without holding it
+                continue
             try:
                 row = json.loads(line)
-            except ValueError:
+            except (ValueError, RecursionError):
                 continue  # a line cut short by a killed driver
             if isinstance(row, dict) and row.get("status") == "done" and isinstance(row.get("key"), str):
                 keys.add(row["key"])

@@ -21,6 +21,8 @@ from recon.batch.state import AttemptLedger
 
 #: The fields of a finished item's row, as the driver logs them.
 ROW_FIELDS = ("key", "input", "status", "kind", "error", "seconds", "attempt", "node", "pid", "finished")
+#: Row kinds of a worker that could not open its task: the run stops.
+SETUP_FAILURES = ("setup-input", "setup-error")
 #: What torch (OpenMP, MKL) and numba read for their thread counts when they are imported.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 OUT_OF_MEMORY_HINT = "out of GPU memory: lower --processing-res or use --dtype float16"
@@ -55,8 +57,7 @@ class ItemWorker:
 
     def __call__(self, batch: dict) -> dict:
         """Ray Data's entry: a batch of rows as columns in, the rows' outcomes as columns out."""
-        rows = [self.run(Item(str(key), Path(str(path)))) for key, path in zip(batch["key"], batch["path"])]
-        return {field: [row[field] for row in rows] for field in ROW_FIELDS}
+        return _columns([self.run(item) for item in _items(batch)])
 
     def run(self, item: Item) -> dict:
         deaths = self.ledger.deaths(item.key)
@@ -80,6 +81,36 @@ class ItemWorker:
         finally:
             self.ledger.finish(attempt, status)
         return _row(item, status, kind, error, time.perf_counter() - start, deaths + 1)
+
+
+class RayItemWorker(ItemWorker):
+    """:class:`ItemWorker` for Ray actors: a task that cannot open (a damaged checkpoint) is reported in a row.
+
+    Ray Data would end the job with the actor's traceback; a row of kind
+    'setup-input' or 'setup-error' lets the driver stop with the one-line
+    message the local engine gives.
+    """
+
+    def __init__(self, task, run: RunInfo) -> None:
+        self.setup_error = None
+        try:
+            super().__init__(task, run)
+        except (ValueError, OSError) as error:
+            self.setup_error = error
+
+    def __call__(self, batch: dict) -> dict:
+        if self.setup_error is None:
+            return super().__call__(batch)
+        kind = "setup-input" if isinstance(self.setup_error, ValueError) else "setup-error"
+        return _columns([failed_row(item, kind, _one_line(self.setup_error)) for item in _items(batch)])
+
+
+def _items(batch: dict) -> list[Item]:
+    return [Item(str(key), Path(str(path))) for key, path in zip(batch["key"], batch["path"])]
+
+
+def _columns(rows: list[dict]) -> dict:
+    return {field: [row[field] for row in rows] for field in ROW_FIELDS}
 
 
 def failed_row(item: Item, kind: str, error: str) -> dict:

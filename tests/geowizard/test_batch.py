@@ -139,3 +139,21 @@ def test_a_live_lock_is_refused_and_a_stale_one_taken_over(frames, tiny_v1_path,
     assert manifest(out)["counts"]["done"] == N_FRAMES and not lock.exists()
     lock.write_text(json.dumps({"host": "another-host", "pid": os.getpid(), "started": 0}))
     assert main(predict_args(frames, out, tiny_v1_path)) == 2  # another host's process cannot be asked
+
+
+def test_damaged_state_files_are_never_trusted(reference, frames, tiny_v1_path, capsys):
+    out, hashes = reference
+    state = out / ".batch"
+    with open(state / "items.jsonl", "a") as log:  # garbage, a line far too long, a row cut short
+        log.write('not json\n{"key": "frame_00.png", "status": "done"' + "x" * 200_000 + '\n{"key": "cut", "sta')
+    (state / "lock").write_bytes(b"\xff\x00 not a lock")
+    os.utime(state / "lock", (0, 0))  # written long ago by a process that died while writing it
+    (state / "manifest.json").write_text("{ damaged")
+    capsys.readouterr()
+    argv = predict_args(frames, out, tiny_v1_path, "--cpus-per-worker", "1")
+    argv.remove("--quiet")
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "ignoring the unreadable" in err and "every item is computed again" in err
+    assert manifest(out)["counts"] == {"inputs": N_FRAMES, "skipped_complete": 0, "done": N_FRAMES, "failed": 0}
+    assert output_hashes(out) == hashes  # the same bytes again, and no state file taken for an input

@@ -178,3 +178,15 @@ def _status(process: psutil.Process) -> str:
         return process.status()
     except psutil.NoSuchProcess:
         return psutil.STATUS_ZOMBIE
+
+
+def test_a_checkpoint_the_workers_cannot_load_is_one_line(local_ray, frames, tiny_v1_path, tmp_path, capsys):
+    import shutil
+
+    broken = shutil.copytree(tiny_v1_path, tmp_path / "ckpt")
+    weights = next((broken / "unet").glob("*.safetensors"))
+    weights.write_bytes(weights.read_bytes()[:100])
+    capsys.readouterr()
+    assert main(predict_args(frames, tmp_path / "out", broken, *RAY_OPTIONS)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot load the checkpoint's unet" in err[0] and err[0].endswith("unet")
