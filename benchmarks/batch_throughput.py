@@ -140,8 +140,10 @@ def main() -> None:
                 results[name].append(run_once(tmp / "images", out, checkpoint, engine, args))
                 shutil.rmtree(out)
     model = "released-size random checkpoint" if args.full_size else "tiny random checkpoint"
-    print(f"geowizard predict, {args.items} images {size[0]}x{size[1]}, {model}, steps {args.steps}, ")
-    print(f"ensemble {args.ensemble}, device {args.device} ({card_name()}); medians of {args.repeats} runs")
+    print(
+        f"geowizard predict, {args.items} images {size[0]}x{size[1]}, {model}, steps {args.steps}, "
+        f"ensemble {args.ensemble}, device {args.device} ({card_name()}); medians of {args.repeats} runs"
+    )
     print(
         "| engine | end to end (s) | start-up to first item (s) | steady items/s | s per item in worker |"
         + (" GPU MiB per worker |" if args.full_size else "")
