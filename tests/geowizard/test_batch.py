@@ -105,7 +105,7 @@ def test_a_bad_input_is_in_the_failed_list_and_the_rest_is_done(frames, tiny_v1_
     assert all(p.is_file() for i in range(N_FRAMES) for p in output_files(out, f"frame_{i:02d}"))
 
 
-def test_the_local_engine_never_imports_ray(frames, tiny_v1_path, tmp_path):
+def test_the_local_engine_never_imports_ray_and_a_complete_run_no_model_code(frames, tiny_v1_path, tmp_path):
     code = (
         "import sys; from geowizard.cli import main; "
         f"code = main({predict_args(frames, tmp_path / 'out', tiny_v1_path)!r}); "
@@ -113,6 +113,9 @@ def test_the_local_engine_never_imports_ray(frames, tiny_v1_path, tmp_path):
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.split() == ["0", "False"]
+    rerun = code.replace("'ray' in sys.modules", "[m for m in ('ray', 'torch', 'diffusers') if m in sys.modules]")
+    done = subprocess.run([sys.executable, "-c", rerun], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["0", "[]"]  # a complete folder: no model code, no Ray
 
 
 def test_ray_without_ray_installed_is_a_one_line_install_hint(frames, tiny_v1_path, tmp_path, monkeypatch, capsys):
