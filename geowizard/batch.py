@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from geowizard.config import PredictorConfig
@@ -18,8 +18,8 @@ class PredictTask:
         The output folder (shared by every worker).
     config : PredictorConfig
         As the user gave it: its settings guard the folder.
-    checkpoint_root : Path
-        The checkpoint's local folder, resolved by the driver, which every worker loads (no download).
+    loaded : PredictorConfig
+        ``config`` with the checkpoint folders the driver resolved, which every worker loads (no download).
     checkpoint_identity : str
         A digest of the checkpoint's files.
     domain : str
@@ -30,12 +30,11 @@ class PredictTask:
 
     out: Path
     config: PredictorConfig
-    checkpoint_root: Path
+    loaded: PredictorConfig
     checkpoint_identity: str
     domain: str
     normal_convention: str
     max_pixels: int
-    base_root: Path | None = None
 
     tool = "geowizard predict"
     guarded = True
@@ -43,10 +42,8 @@ class PredictTask:
     @classmethod
     def create(cls, out: Path, config: PredictorConfig, *, domain: str, normal_convention: str, max_pixels: int):
         """Resolve the checkpoint on the driver (a one-line error when it is missing) and build the task."""
-        folders, identity = config.locate()
-        root = folders[0].parent
-        base = folders[-1].parent if config.model_version == "v2" else None
-        return cls(Path(out), config, root, identity, domain, normal_convention, max_pixels, base)
+        loaded, identity = config.resolved()
+        return cls(Path(out), config, loaded, identity, domain, normal_convention, max_pixels)
 
     def options(self) -> dict:
         settings = self.config.settings()
@@ -72,10 +69,7 @@ class PredictTask:
         from geowizard.cli import write_prediction
         from recon.io import open_image
 
-        local = replace(self.config, checkpoint=str(self.checkpoint_root), revision=None)
-        if self.base_root is not None:
-            local = replace(local, base_checkpoint=str(self.base_root))
-        predict = local.load_predictor(progress=False)
+        predict = self.loaded.load_predictor(progress=False)
 
         def run(item) -> None:
             prediction = predict(open_image(item.path, max_pixels=self.max_pixels), self.domain)

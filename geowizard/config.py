@@ -12,7 +12,7 @@ help cannot drift from it; the reference script's spellings
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -105,6 +105,15 @@ class PredictorConfig:
         else:
             folders = [root / name for name in V2_FOLDERS] + [base / name for name in SD2_FOLDERS]
         return folders, checkpoint_identity(*folders)
+
+    def resolved(self) -> tuple["PredictorConfig", str]:
+        """This config with its checkpoint (and v2 base) replaced by the local folders :meth:`locate` finds, and
+        their identity: what batch workers load, so that none of them downloads (on a cluster, a shared path)."""
+        folders, identity = self.locate()
+        local = replace(self, checkpoint=str(folders[0].parent), revision=None)
+        if self.model_version == "v2":
+            local = replace(local, base_checkpoint=str(folders[-1].parent))
+        return local, identity
 
     def load_pipeline(self, *, progress: bool = True):
         """The :class:`geowizard.GeoWizardPipeline` this config describes, on its device and dtype.

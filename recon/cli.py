@@ -561,11 +561,12 @@ def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
     identity = None
     if args.depth_dir is None or args.normal_dir is None:
         try:
-            folders, identity = PredictorConfig.from_args(args).locate()
+            loaded, identity = PredictorConfig.from_args(args).resolved()
         except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
             raise InputError(str(error)) from None
-        # Workers load the folder the driver found (on a cluster: a shared path), never a download.
-        args = argparse.Namespace(**{**vars(args), "checkpoint": str(folders[0].parent), "revision": None})
+        # Workers load the folders the driver found (on a cluster: a shared path), never a download.
+        located = {"checkpoint": loaded.checkpoint, "revision": None, "base_checkpoint": loaded.base_checkpoint}
+        args = argparse.Namespace(**{**vars(args), **located})
     out = jobs[0].out.parent
     items = [Item(job.image.stem, job.image) for job in jobs]
     summary = run_batch(MeshTask(args, identity), items, out, options=BatchOptions.from_args(args), quiet=args.quiet)

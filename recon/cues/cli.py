@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -224,10 +224,9 @@ class Predictor:
         self.quiet = args.quiet
         self.predict = None
         try:
-            folders, identity = self.config.locate()
+            self.loaded, identity = self.config.resolved()
         except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
             raise InputError(str(error)) from None
-        self.checkpoint_root = folders[0].parent
         settings = {
             **self.config.settings(),
             "checkpoint_identity": identity,
@@ -300,10 +299,8 @@ def fill_cache(args, images: dict[str, Path], predict: Predictor) -> None:
     """Predict every image not in the cache yet (``--ray``: on Ray); failed images are listed, then refused."""
     from recon.batch import BatchOptions, Item, run_batch
 
-    local = replace(predict.config, checkpoint=str(predict.checkpoint_root), revision=None)
-    task = CacheFillTask(
-        args.images, predict.cache.folder, json.loads(predict.cache.settings_json), local, args.domain, args.max_pixels
-    )
+    settings = json.loads(predict.cache.settings_json)
+    task = CacheFillTask(args.images, predict.cache.folder, settings, predict.loaded, args.domain, args.max_pixels)
     items = [Item(name, path) for name, path in images.items()]
     summary = run_batch(task, items, args.out, options=BatchOptions.from_args(args), quiet=args.quiet)
     if summary.failed:
