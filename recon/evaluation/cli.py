@@ -18,11 +18,12 @@ resumes when OUT holds an interrupted run with the same settings.
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import json
 import sys
 import warnings
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,7 @@ PROTOCOLS = {
 def build_parser() -> ArgumentParser:
     from geowizard.config import PredictorConfig
     from recon import __version__
+    from recon.batch.options import add_batch_arguments
     from recon.conventions import CONVENTIONS
     from recon.evaluation.alignment import ALIGNMENTS
     from recon.evaluation.benchmarks import BENCHMARKS
@@ -102,6 +104,7 @@ def build_parser() -> ArgumentParser:
     )
     run.add_argument("--bini-mode", choices=("fast", "reference"), default="fast", help="diligent-bini: BiNI mode")
     PredictorConfig.add_arguments(run)
+    add_batch_arguments(run)
     add_common_arguments(run)
 
     mesh = commands.add_parser(
@@ -241,24 +244,31 @@ def run_benchmark(args) -> int:
     reader, split, depth_range = _reader_and_split(args, benchmark)
     _check_run_outputs(args)
     if args.gpus:
+        if args.ray or args.address:
+            raise InputError("--gpus and --ray both spread the run over devices: give one of them")
         return run_on_devices(args)
     shard = _shard(args.shard) if args.shard else None
     runs = []
+    status = 0
     if args.geowizard:
         from geowizard.config import PredictorConfig
-        from recon.evaluation.live import geowizard_sources, paper_config
+        from recon.evaluation.live import paper_config
 
         config = PredictorConfig.from_args(args)
         if args.preset == "geowizard-paper":
             config = paper_config(config)
         seeds = _run_seeds(args, config)
-        for seed, source in zip(seeds, geowizard_sources(config, seeds)):
-            runs.append((_seed_folder(args, seeds, seed), source, {"seed": seed, "preset": args.preset}))
+        for seed in seeds:
+            out = _seed_folder(args, seeds, seed)
+            source, predicted = predict_live(
+                args, reader, split, shard, replace(config, seed=seed), _shard_folder(out, shard)
+            )
+            status = max(status, predicted.exit_status)
+            runs.append((out, source, {"seed": seed, "preset": args.preset}))
     else:
         runs.append((args.out, _source(args, overrides), None))
     for out, source, run_info in runs:
-        if shard is not None:
-            out = out / f"shard-{shard[0]}-of-{shard[1]}"
+        out = _shard_folder(out, shard)
         summary = evaluate(
             benchmark,
             reader,
@@ -275,7 +285,94 @@ def run_benchmark(args) -> int:
             print(markdown_table(summary), end="")
     if len(runs) > 1 and not args.quiet:
         print(seed_table([out for out, _, _ in runs]), end="")
-    return 0
+    return status
+
+
+def _shard_folder(out: Path, shard: tuple[int, int] | None) -> Path:
+    return out if shard is None else out / f"shard-{shard[0]}-of-{shard[1]}"
+
+
+@dataclass(frozen=True)
+class LivePredictTask:
+    """GeoWizard on one sample of a benchmark, saved where the scoring reads it: a :mod:`recon.batch` task.
+
+    ``recon-eval run --geowizard`` predicts every sample through the batch
+    runner first (``--ray``: on Ray, one model per worker), then scores the
+    saved maps, so the driver itself never needs a GPU.
+    """
+
+    args: argparse.Namespace  # how a worker opens the benchmark again
+    loaded: object  # PredictorConfig, seeded, with the local checkpoint folders
+    checkpoint_identity: str
+    folder: Path  # the run's predictions/
+    shard: tuple[int, int] | None
+
+    tool = "recon-eval predict"
+    guarded = True
+
+    def saved(self):
+        from recon.evaluation.live import prediction_info
+        from recon.evaluation.predictions import PredictionFolder
+
+        info = replace(prediction_info(self.loaded), layout="toolkit")
+        return PredictionFolder(self.folder, info, max_pixels=self.args.max_pixels)
+
+    def options(self) -> dict:
+        settings = {k: v for k, v in self.loaded.settings().items() if k not in ("device", "checkpoint", "revision")}
+        data = str(Path(self.args.data).resolve())
+        return {
+            **settings,
+            "checkpoint_identity": self.checkpoint_identity,
+            "benchmark": self.args.benchmark,
+            "data": data,
+        }
+
+    def outputs(self, key: str) -> list[Path]:
+        return list(self.saved().paths(key))
+
+    def check(self, item) -> None:
+        """Nothing to read on the driver: the worker decodes the sample itself."""
+
+    def open(self):
+        from recon.evaluation.benchmarks import get_benchmark
+        from recon.evaluation.live import geowizard_predictor
+        from recon.evaluation.runner import run_samples, save_maps
+
+        reader, split, _ = _reader_and_split(self.args, get_benchmark(self.args.benchmark))
+        line_of = dict(zip(*run_samples(reader, split, shard=self.shard)))
+        predict, saved = geowizard_predictor(self.loaded), self.saved()
+
+        def run(item) -> None:
+            save_maps(saved, item.key, predict(reader.load(line_of[item.key])))
+
+        return run
+
+
+def predict_live(args, reader, split, shard, config, out: Path):
+    """Predict the run's samples into ``out/predictions`` (resumable; ``--ray`` on Ray), then a folder source of them.
+
+    Returns the source the scoring reads (a failed sample becomes a ``missing`` row) and the batch summary.
+    """
+    from recon.batch import BatchOptions, Item, run_batch
+    from recon.evaluation.predictions import MANIFEST
+    from recon.evaluation.runner import Source, run_samples
+    from recon.io import write_bytes_atomic
+    from recon.outputs import make_folder
+
+    try:
+        loaded, identity = config.resolved()
+    except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
+        raise InputError(str(error)) from None
+    task = LivePredictTask(args, loaded, identity, out / "predictions", shard)
+    ids, _ = run_samples(reader, split, shard=shard)
+    items = [Item(sample_id, args.data) for sample_id in ids]
+    summary = run_batch(task, items, task.folder, options=BatchOptions.from_args(args), quiet=args.quiet)
+    for _, error, _ in summary.failed:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+    saved = task.saved()
+    manifest = json.dumps(saved.info.to_json(), indent=1) + "\n"
+    write_bytes_atomic(make_folder(task.folder) / MANIFEST, manifest.encode())
+    return Source(folder=saved), summary
 
 
 def _check_run_outputs(args) -> None:

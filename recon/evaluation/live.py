@@ -11,10 +11,12 @@ a resumed or re-scored run whose predictions are saved loads no model.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import replace
 
 from recon.evaluation.predictions import Maps, PredictionInfo
 from recon.evaluation.runner import Source
+from recon.evaluation.samples import Sample
 
 #: The paper's settings (authors, GeoWizard issues #14, #17, #36): 50 steps, ensemble 10, 768 px, seeds 0–4.
 PAPER_PRESET = {"num_inference_steps": 50, "ensemble_size": 10, "processing_resolution": 768}
@@ -34,20 +36,34 @@ def geowizard_sources(config, seeds: tuple[int, ...]) -> list[Source]:
     config : geowizard.config.PredictorConfig
     seeds : tuple of int
     """
-    pipeline = functools.cache(lambda: config.load_pipeline(progress=False))
     sources = []
     for seed in seeds:
         seeded = replace(config, seed=seed)
-
-        def run(sample, seeded=seeded) -> Maps:
-            prediction = pipeline()(sample.rgb, **seeded.call_options(sample.domain))
-            return Maps(prediction.depth, prediction.normal)
-
-        info = PredictionInfo(
-            depth_kind="depth",
-            normal_convention="opencv",
-            predictor=f"GeoWizard {config.model_version}",
-            settings={**seeded.settings(), "per_image_seeding": True},
-        )
-        sources.append(Source(predict=run, info=info))
+        sources.append(Source(predict=geowizard_predictor(seeded), info=prediction_info(seeded)))
     return sources
+
+
+def geowizard_predictor(config) -> Callable[[Sample], Maps]:
+    """``predict(sample) -> Maps``: GeoWizard on a decoded sample with its domain and ``config``'s seed."""
+
+    def predict(sample: Sample) -> Maps:
+        prediction = _pipeline(replace(config, seed=0))(sample.rgb, **config.call_options(sample.domain))
+        return Maps(prediction.depth, prediction.normal)
+
+    return predict
+
+
+def prediction_info(config) -> PredictionInfo:
+    """What GeoWizard's maps are (metric-free depth, OpenCV normals) and the settings that made them."""
+    return PredictionInfo(
+        depth_kind="depth",
+        normal_convention="opencv",
+        predictor=f"GeoWizard {config.model_version}",
+        settings={**config.settings(), "per_image_seeding": True},
+    )
+
+
+@functools.cache
+def _pipeline(config):
+    """One pipeline per process and checkpoint, shared by every seed (the seed is not part of the key)."""
+    return config.load_pipeline(progress=False)

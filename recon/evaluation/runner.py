@@ -196,7 +196,7 @@ def evaluate(
         (a pure function of the split, so shards can run anywhere and
         :func:`merge_runs` combines them).
     """
-    ids, lines = _run_samples(reader, split, source, shard)  # checked before anything is written
+    ids, lines = run_samples(reader, split, source, shard)  # checked before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     record = {
@@ -295,13 +295,16 @@ def evaluate(
     return summary
 
 
-def _run_samples(reader: Reader, split: Split, source: Source, shard) -> tuple[list[str], list[str]]:
-    """(sample ids, split lines) of this run: duplicates refused, the shard's share when sharded."""
+def run_samples(
+    reader: Reader, split: Split, source: Source | None = None, shard: tuple[int, int] | None = None
+) -> tuple[list[str], list[str]]:
+    """(sample ids, split lines) of a run: duplicates refused, the ids checked against a prediction
+    folder ``source``, the shard's share when sharded."""
     ids = [reader.sample_id(line) for line in split.lines]
     if len(set(ids)) != len(ids):
         duplicate = next(i for i in ids if ids.count(i) > 1)
         raise InputError(f"the split lists sample {duplicate!r} more than once", split.source)
-    if source.folder is not None:
+    if source is not None and source.folder is not None:
         source.folder.check_ids(ids)
     lines = list(split.lines)
     if shard is None:
@@ -363,7 +366,7 @@ def _prediction_lookup(source: Source, saved_folder: Path) -> Callable:
         if found is not None:
             return found, str(saved.paths(sample_id)[0])
         maps = source.predict(load())
-        _save_maps(saved, sample_id, maps)
+        save_maps(saved, sample_id, maps)
         return maps, f"prediction of {sample_id}"
 
     return maps_of
@@ -380,7 +383,8 @@ def _ordered(pool: ThreadPoolExecutor, fn: Callable, items: list, *, window: int
         yield pending.popleft().result()
 
 
-def _save_maps(saved: PredictionFolder, sample_id: str, maps: Maps) -> None:
+def save_maps(saved: PredictionFolder, sample_id: str, maps: Maps) -> None:
+    """Write a sample's maps into the toolkit-layout folder ``saved`` (atomically), as a re-scoring reads them."""
     depth_path, normal_path = saved.paths(sample_id)
     depth_path.parent.mkdir(parents=True, exist_ok=True)
     if maps.depth is not None:

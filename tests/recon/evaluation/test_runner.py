@@ -521,3 +521,21 @@ def test_a_huge_png_header_is_refused_by_the_toolkits_limit_before_decoding(tmp_
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "100000x100000 is 10000.0 megapixels, over the limit" in err and err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_live_geowizard_on_ray_scores_the_same_as_the_local_loop(local_ray, tmp_path):
+    from geowizard.testing import save_tiny_checkpoint
+
+    checkpoint = save_tiny_checkpoint(tmp_path / "tiny")
+    fixture = fixtures.write_scannet(tmp_path)
+    argv = [*run_args("scannet-depth", fixture), "--geowizard", *tiny_predictor_options(checkpoint)]
+    argv += ["--cpus-per-worker", "1", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "local")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "ray"), "--ray", "--workers", "2"]) == 0
+    assert _scores(tmp_path / "ray") == _scores(tmp_path / "local")
+    name = "scene0001_00/color/000000_depth.npy"
+    local, on_ray = (np.load(tmp_path / where / "predictions" / name) for where in ("local", "ray"))
+    np.testing.assert_array_equal(on_ray, local)
+    manifest = json.loads((tmp_path / "ray" / "predictions" / ".batch" / "manifest.json").read_text())
+    assert manifest["engine"]["name"] == "ray" and manifest["counts"]["done"] == manifest["counts"]["inputs"]
