@@ -200,7 +200,7 @@ def _spectral(depth: np.ndarray) -> np.ndarray:
 def predict(args: argparse.Namespace) -> int:
     from geowizard.batch import PredictTask
     from geowizard.config import PredictorConfig
-    from recon.batch import BatchOptions, Item, run_batch
+    from recon.batch import BatchItem, BatchOptions, run_batch
     from recon.outputs import check_outputs
 
     batch = BatchOptions.from_args(args)
@@ -217,7 +217,7 @@ def predict(args: argparse.Namespace) -> int:
         normal_convention=args.normal_convention,
         max_pixels=args.max_pixels,
     )
-    summary = run_batch(task, [Item(p.stem, p) for p in images], args.output, options=batch, quiet=args.quiet)
+    summary = run_batch(task, [BatchItem(p.stem, p) for p in images], args.output, options=batch, quiet=args.quiet)
     return report(summary, missing)
 
 

@@ -65,6 +65,11 @@ _EXPORTS = {
     "write_normals": "recon.io",
     "read_bini_folder": "recon.io",
     "InputError": "recon.errors",
+    # many inputs: resumable, on this machine or on Ray
+    "run_batch": "recon.batch",
+    "BatchItem": "recon.batch",
+    "BatchOptions": "recon.batch",
+    "BatchSummary": "recon.batch",
 }
 
 __all__ = sorted([*_EXPORTS, "__version__"])

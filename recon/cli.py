@@ -556,7 +556,7 @@ def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
     A rerun with the same settings skips the photos whose outputs all exist (:mod:`recon.batch`).
     """
     from geowizard.config import PredictorConfig
-    from recon.batch import BatchOptions, Item, run_batch
+    from recon.batch import BatchItem, BatchOptions, run_batch
 
     identity = None
     if args.depth_dir is None or args.normal_dir is None:
@@ -568,7 +568,7 @@ def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
         located = {"checkpoint": loaded.checkpoint, "revision": None, "base_checkpoint": loaded.base_checkpoint}
         args = argparse.Namespace(**{**vars(args), **located})
     out = jobs[0].out.parent
-    items = [Item(job.image.stem, job.image) for job in jobs]
+    items = [BatchItem(job.image.stem, job.image) for job in jobs]
     summary = run_batch(MeshTask(args, identity), items, out, options=BatchOptions.from_args(args), quiet=args.quiet)
     for path, error, _ in summary.failed:
         print(f"{PROG}: error: {error if path in error else f'{error}, {path}'}", file=sys.stderr)

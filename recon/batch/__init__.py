@@ -9,16 +9,16 @@ the run's state in the output folder's ``.batch/``. The design and its
 measurements are in ``../shared/specs/scale-out.md``.
 """
 
-from recon.batch.items import Item, check_unique_keys
+from recon.batch.items import BatchItem, check_unique_keys
 from recon.batch.options import BatchOptions, add_batch_arguments
 from recon.batch.runner import BatchSummary, BatchTask, run_batch
 from recon.batch.state import finished_keys, state_folder
 
 __all__ = [
+    "BatchItem",
     "BatchOptions",
     "BatchSummary",
     "BatchTask",
-    "Item",
     "add_batch_arguments",
     "check_unique_keys",
     "finished_keys",

@@ -10,7 +10,7 @@ from recon.errors import InputError
 
 
 @dataclass(frozen=True)
-class Item:
+class BatchItem:
     """One input of a batch.
 
     Attributes
@@ -29,7 +29,7 @@ class Item:
         return {"key": self.key, "path": str(self.path)}
 
 
-def check_unique_keys(items: Sequence[Item]) -> None:
+def check_unique_keys(items: Sequence[BatchItem]) -> None:
     """Refuse two inputs with one key: their outputs would be the same files (and workers would race)."""
     first: dict[str, Path] = {}
     clashes: dict[str, list[Path]] = {}

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from recon.batch.items import Item, check_unique_keys, is_complete
+from recon.batch.items import BatchItem, check_unique_keys, is_complete
 from recon.batch.options import BatchOptions
 from recon.batch.state import ItemLog, RunLock, check_options, options_digest, write_json_atomic
 from recon.batch.worker import ItemWorker, RunInfo, failed_row, limited_threads
@@ -40,10 +40,10 @@ class BatchTask(Protocol):
     def outputs(self, key: str) -> list[Path]:
         """Every file the item ``key`` writes; it is complete when they all exist."""
 
-    def check(self, item: Item) -> None:
+    def check(self, item: BatchItem) -> None:
         """Cheap checks on the driver before anything loads (an image's header); raises ValueError."""
 
-    def open(self) -> Callable[[Item], object]:
+    def open(self) -> Callable[[BatchItem], object]:
         """Load what the work needs (the model) and return the per-item function, which writes atomically."""
 
 
@@ -74,7 +74,7 @@ class BatchSummary:
 
 def run_batch(
     task: BatchTask,
-    items: Sequence[Item],
+    items: Sequence[BatchItem],
     out: "str | os.PathLike[str]",
     *,
     options: BatchOptions | None = None,
@@ -86,7 +86,7 @@ def run_batch(
     Parameters
     ----------
     task : BatchTask
-    items : sequence of Item
+    items : sequence of BatchItem
         Keys must be unique (two inputs with one key are refused).
     out : path-like
         The output folder; the run's state is ``out/.batch/`` and one run owns it at a time.
@@ -150,7 +150,7 @@ def run_batch(
     return summary
 
 
-def _check_items(task: BatchTask, items: list[Item]) -> tuple[list[dict], list[Item]]:
+def _check_items(task: BatchTask, items: list[BatchItem]) -> tuple[list[dict], list[BatchItem]]:
     """(rows of the items the task's driver-side check refuses, the items that pass)."""
     rejected, passed = [], []
     for item in items:
@@ -163,7 +163,7 @@ def _check_items(task: BatchTask, items: list[Item]) -> tuple[list[dict], list[I
     return rejected, passed
 
 
-def _rows(task: BatchTask, todo: list[Item], run: RunInfo, options: BatchOptions) -> Iterator[dict]:
+def _rows(task: BatchTask, todo: list[BatchItem], run: RunInfo, options: BatchOptions) -> Iterator[dict]:
     if options.engine == "ray":
         from recon.batch.ray_engine import ray_rows
 

@@ -16,7 +16,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from recon.batch.items import Item
+from recon.batch.items import BatchItem
 from recon.batch.state import AttemptLedger
 
 #: The fields of a finished item's row, as the driver logs them.
@@ -59,7 +59,7 @@ class ItemWorker:
         """Ray Data's entry: a batch of rows as columns in, the rows' outcomes as columns out."""
         return _columns([self.run(item) for item in _items(batch)])
 
-    def run(self, item: Item) -> dict:
+    def run(self, item: BatchItem) -> dict:
         deaths = self.ledger.deaths(item.key)
         if deaths >= self.max_attempts:
             return _row(item, "failed", "error", f"worker died {deaths} times on this item", 0.0, deaths + 1)
@@ -105,20 +105,20 @@ class RayItemWorker(ItemWorker):
         return _columns([failed_row(item, kind, _one_line(self.setup_error)) for item in _items(batch)])
 
 
-def _items(batch: dict) -> list[Item]:
-    return [Item(str(key), Path(str(path))) for key, path in zip(batch["key"], batch["path"])]
+def _items(batch: dict) -> list[BatchItem]:
+    return [BatchItem(str(key), Path(str(path))) for key, path in zip(batch["key"], batch["path"])]
 
 
 def _columns(rows: list[dict]) -> dict:
     return {field: [row[field] for row in rows] for field in ROW_FIELDS}
 
 
-def failed_row(item: Item, kind: str, error: str) -> dict:
+def failed_row(item: BatchItem, kind: str, error: str) -> dict:
     """The row of an item refused before any attempt (by the driver's check)."""
     return _row(item, "failed", kind, error, 0.0, 0)
 
 
-def _row(item: Item, status: str, kind: str, error: str, seconds: float, attempt: int) -> dict:
+def _row(item: BatchItem, status: str, kind: str, error: str, seconds: float, attempt: int) -> dict:
     return {
         "key": item.key,
         "input": str(item.path),

@@ -297,11 +297,11 @@ class CacheFillTask:
 
 def fill_cache(args, images: dict[str, Path], predict: Predictor) -> None:
     """Predict every image not in the cache yet (``--ray``: on Ray); failed images are listed, then refused."""
-    from recon.batch import BatchOptions, Item, run_batch
+    from recon.batch import BatchItem, BatchOptions, run_batch
 
     settings = json.loads(predict.cache.settings_json)
     task = CacheFillTask(args.images, predict.cache.folder, settings, predict.loaded, args.domain, args.max_pixels)
-    items = [Item(name, path) for name, path in images.items()]
+    items = [BatchItem(name, path) for name, path in images.items()]
     summary = run_batch(task, items, args.out, options=BatchOptions.from_args(args), quiet=args.quiet)
     if summary.failed:
         for path, error, _ in summary.failed:

@@ -353,7 +353,7 @@ def predict_live(args, reader, split, shard, config, out: Path):
 
     Returns the source the scoring reads (a failed sample becomes a ``missing`` row) and the batch summary.
     """
-    from recon.batch import BatchOptions, Item, run_batch
+    from recon.batch import BatchItem, BatchOptions, run_batch
     from recon.evaluation.predictions import MANIFEST
     from recon.evaluation.runner import Source, run_samples
     from recon.io import write_bytes_atomic
@@ -365,7 +365,7 @@ def predict_live(args, reader, split, shard, config, out: Path):
         raise InputError(str(error)) from None
     task = LivePredictTask(args, loaded, identity, out / "predictions", shard)
     ids, _ = run_samples(reader, split, shard=shard)
-    items = [Item(sample_id, args.data) for sample_id in ids]
+    items = [BatchItem(sample_id, args.data) for sample_id in ids]
     summary = run_batch(task, items, task.folder, options=BatchOptions.from_args(args), quiet=args.quiet)
     for _, error, _ in summary.failed:
         print(f"{PROG}: error: {error}", file=sys.stderr)
