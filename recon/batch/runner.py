@@ -57,6 +57,7 @@ class BatchSummary:
     done: int = 0
     failed: list[tuple[str, str, str]] = field(default_factory=list)
     seconds: float = 0.0
+    first_result_s: float | None = None  # the fixed cost: imports, engine start, model loads, the first item
 
     @property
     def exit_status(self) -> int:
@@ -135,6 +136,8 @@ def run_batch(
             rows = _progress(_rows(task, todo, run, options), len(todo), task.tool, quiet) if todo else ()
             for row in itertools.chain(rejected, rows):
                 log.append(row)
+                if summary.first_result_s is None:
+                    summary.first_result_s = time.time() - started
                 if row["status"] == "done":
                     summary.done += 1
                 else:
@@ -206,6 +209,7 @@ class _Manifest:
                 "digest": options_digest(options),
                 "started": self.started,
                 "seconds": round(time.time() - self.started, 3),
+                "first_result_s": summary.first_result_s,
                 "counts": {
                     "inputs": summary.inputs,
                     "skipped_complete": summary.skipped_complete,
