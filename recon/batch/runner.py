@@ -136,7 +136,7 @@ def run_batch(
             rows = _progress(_rows(task, todo, run, options), len(todo), task.tool, quiet) if todo else ()
             for row in itertools.chain(rejected, rows):
                 log.append(row)
-                if summary.first_result_s is None:
+                if summary.first_result_s is None and row["attempt"] > 0:  # not a driver-side refusal
                     summary.first_result_s = time.time() - started
                 if row["status"] == "done":
                     summary.done += 1
