@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import os
 import tarfile
+import threading
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -36,6 +37,8 @@ class DataRoot:
         self.max_pixels = max_pixels
         self._tar: tarfile.TarFile | None = None
         self._members: dict[str, tarfile.TarInfo] = {}
+        # One open archive is one file position: the runner's reader threads take turns (decoding stays parallel).
+        self._tar_lock = threading.Lock()
         if self.path.is_dir():
             return
         if not self.path.exists():
@@ -79,7 +82,8 @@ class DataRoot:
             member = self._members.get(_normalise(relative))
             if member is None:
                 raise InputError("missing from the archive", self.where(relative))
-            return self._tar.extractfile(member).read()
+            with self._tar_lock:
+                return self._tar.extractfile(member).read()
         path = self.path / relative
         if not path.is_file():
             raise InputError("missing from the dataset", path)

@@ -204,3 +204,22 @@ def test_png_normal_lookup_equals_decoding_then_converting():
     raw = np.random.default_rng(4).integers(0, 256, (7, 9, 3), dtype=np.uint8)
     expected = convert_normals(raw.astype(np.float64) / 255.0 * 2.0 - 1.0, "dsine", "opencv")
     np.testing.assert_array_equal(png_normals(raw), expected)
+
+
+def test_a_tar_root_read_from_many_threads_gives_each_member_its_own_bytes(tmp_path):
+    import io
+    import tarfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(0)
+    members = {f"m{i:03d}.bin": rng.bytes(int(rng.integers(20_000, 200_000))) for i in range(48)}
+    with tarfile.open(tmp_path / "data.tar", "w") as tar:
+        for name, data in members.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    root = DataRoot(tmp_path / "data.tar")
+    names = list(members) * 8
+    with ThreadPoolExecutor(8) as pool:  # one archive, one file position: reads must not interleave
+        read = list(pool.map(root.read, names))
+    assert all(data == members[name] for name, data in zip(names, read))
