@@ -147,7 +147,9 @@ def limit_threads(cpus: int | None) -> None:
     if cpus is None:
         return
     for name in THREAD_VARIABLES:
-        os.environ[name] = str(cpus)
+        # numba refuses a NUMBA_NUM_THREADS other than its running pool's; once imported it is told directly.
+        if name != "NUMBA_NUM_THREADS" or "numba" not in sys.modules:
+            os.environ[name] = str(cpus)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(cpus)
     if "numba" in sys.modules:
@@ -157,7 +159,10 @@ def limit_threads(cpus: int | None) -> None:
 
 @contextlib.contextmanager
 def limited_threads(cpus: int | None) -> Iterator[None]:
-    """:func:`limit_threads` for a block, then the thread counts and environment of before (in-process runs)."""
+    """:func:`limit_threads` for a block, then the thread counts and environment of before (in-process runs).
+
+    A numba first imported inside the block keeps the block's pool size for the process (numba cannot resize it).
+    """
     if cpus is None:
         yield
         return
@@ -167,6 +172,8 @@ def limited_threads(cpus: int | None) -> Iterator[None]:
         limit_threads(cpus)
         yield
     finally:
+        if "numba" in sys.modules and "numba" not in counts:
+            del environment["NUMBA_NUM_THREADS"]  # numba started during the block: its pool keeps that size
         for name, value in environment.items():
             if value is None:
                 os.environ.pop(name, None)

@@ -160,3 +160,21 @@ def test_damaged_state_files_are_never_trusted(reference, frames, tiny_v1_path, 
     assert "ignoring the unreadable" in err and "every item is computed again" in err
     assert manifest(out)["counts"] == {"inputs": N_FRAMES, "skipped_complete": 0, "done": N_FRAMES, "failed": 0}
     assert output_hashes(out) == hashes  # the same bytes again, and no state file taken for an input
+
+
+def test_thread_limits_are_restored_and_numba_never_sees_its_pool_resized():
+    code = """
+import os, numba, torch
+from recon.batch.worker import limited_threads
+numba.njit(parallel=True)(lambda x: x.sum())(__import__("numpy").ones(10))  # numba's pool is running
+before = (torch.get_num_threads(), numba.get_num_threads(), os.environ.get("NUMBA_NUM_THREADS"))
+with limited_threads(1):
+    inside = (torch.get_num_threads(), numba.get_num_threads())
+    numba.core.config.reload_config()  # what a compilation does: it must not find a resized pool
+after = (torch.get_num_threads(), numba.get_num_threads(), os.environ.get("NUMBA_NUM_THREADS"))
+print(inside == (1, 1), before == after)
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS")}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["True", "True"]
