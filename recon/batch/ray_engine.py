@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
 from collections.abc import Iterator
 
 from recon.batch.options import BatchOptions
@@ -40,13 +41,17 @@ def ray_rows(task, todo: list, run: RunInfo, options: BatchOptions) -> Iterator[
     ray = import_ray(options.verbose)
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(
-            address=options.address,
-            include_dashboard=False,
-            log_to_driver=options.verbose,
-            logging_level=logging.INFO if options.verbose else logging.WARNING,
-            runtime_env={"env_vars": {"HF_HUB_OFFLINE": "1"}},  # the driver resolved the checkpoint already
-        )
+        check_reachable(options.address)
+        try:
+            ray.init(
+                address=options.address,
+                include_dashboard=False,
+                log_to_driver=options.verbose,
+                logging_level=logging.INFO if options.verbose else logging.WARNING,
+                runtime_env={"env_vars": {"HF_HUB_OFFLINE": "1"}},  # the driver resolved the checkpoint already
+            )
+        except ConnectionError as error:  # --address auto on a node without a running cluster
+            raise InputError(f"cannot join the Ray cluster ({' '.join(str(error).split())})") from None
     try:
         gpus, cpus, workers = _resources(ray.cluster_resources(), options)
         context = ray.data.DataContext.get_current()
@@ -70,6 +75,22 @@ def ray_rows(task, todo: list, run: RunInfo, options: BatchOptions) -> Iterator[
     finally:
         if started_here:
             ray.shutdown()
+
+
+def check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """Refuse a ``HOST:PORT`` address nothing answers at: ``ray.init`` would wait for it for minutes."""
+    if address is None or address in ("auto", "local"):
+        return  # found from this node's running cluster, or started here; ray.init fails fast without one
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return
+    except ValueError:
+        raise InputError(f"--address takes HOST:PORT (or auto), got {address!r}") from None
+    except OSError as error:
+        raise InputError(
+            f"no Ray cluster answers at {address} ({error}); start one with `ray start --head` there"
+        ) from None
 
 
 def _resources(cluster: dict, options: BatchOptions) -> tuple[float, int, int]:

@@ -51,6 +51,9 @@ class RunLock:
         self.nested = False
 
     def __enter__(self) -> "RunLock":
+        for folder in (self.path.parent.parent, self.path.parent):
+            if folder.exists() and not folder.is_dir():
+                raise InputError("expected a folder (the run's output and state) but found a file", folder)
         make_folder(self.path.parent)
         record = json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()})
         for _ in range(2):

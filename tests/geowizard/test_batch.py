@@ -178,3 +178,28 @@ print(inside == (1, 1), before == after)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split() == ["True", "True"]
+
+
+def test_an_output_folder_whose_state_is_a_file_is_refused(frames, tiny_v1_path, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".batch").write_text("mine")
+    assert main(predict_args(frames, out, tiny_v1_path)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "found a file" in err[0] and err[0].endswith(".batch")
+    assert (out / ".batch").read_text() == "mine"
+
+
+@pytest.mark.parametrize(
+    "address, message",
+    [("127.0.0.1:9", "no Ray cluster answers at 127.0.0.1:9"), ("nonsense", "--address takes HOST:PORT")],
+)
+def test_a_cluster_address_nothing_answers_at_is_one_line_at_once(frames, tiny_v1_path, tmp_path, address, message):
+    pytest.importorskip("ray")
+    args = predict_args(frames, tmp_path / "out", tiny_v1_path, "--address", address)
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    done = subprocess.run(
+        [sys.executable, "-m", "geowizard", *args], capture_output=True, text=True, env=env, timeout=300
+    )  # ray.init alone waits minutes for an address that does not answer
+    err = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(err) == 1 and message in err[0]
