@@ -256,19 +256,23 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
         overwrite) an input, is planned twice, is an existing folder, or
         lies in a folder that cannot be created or written.
     """
-    input_keys = {}
+    # Keyed by the keys' hashes, each hit confirmed against the real keys: a plan of a scene's every frame
+    # holds one small integer per file instead of its resolved path.
+    input_keys: dict[int, Path] = {}
     for item in inputs:
-        for key in _file_keys(Path(item)):
-            input_keys.setdefault(key, Path(item))
-    seen: dict = {}
+        item = item if isinstance(item, Path) else Path(item)
+        for key in _file_keys(item):
+            input_keys.setdefault(hash(key), item)
+    seen: dict[int, Path] = {}
     for item in outputs:
         path = Path(item)
         for key in _file_keys(path):
-            if key in input_keys:
-                raise InputError(f"refusing to overwrite the input {input_keys[key]}", path)
-            if key in seen:
-                raise InputError(f"two outputs would be the same file ({seen[key]} and {path})", path)
-            seen[key] = path
+            digest = hash(key)
+            if digest in input_keys and key in _file_keys(input_keys[digest]):
+                raise InputError(f"refusing to overwrite the input {input_keys[digest]}", path)
+            if digest in seen and key in _file_keys(seen[digest]):
+                raise InputError(f"two outputs would be the same file ({seen[digest]} and {path})", path)
+            seen[digest] = path
         if path.is_dir():
             raise InputError("the output is an existing folder, not a file", path)
         _check_writable_folder(path.parent, path)

@@ -17,7 +17,12 @@ def write_npy(path: Path, array: np.ndarray) -> Path:
 
 
 def write_json(path: Path, data: dict) -> Path:
-    write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
+    """``data`` as indented JSON, encoded piece by piece into the file (a scene's frame list is never one string)."""
+    from recon.outputs import atomic_output
+
+    with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2)
+        f.write("\n")
     return path
 
 
