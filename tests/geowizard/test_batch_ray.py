@@ -190,3 +190,44 @@ def test_a_checkpoint_the_workers_cannot_load_is_one_line(local_ray, frames, tin
     assert main(predict_args(frames, tmp_path / "out", broken, *RAY_OPTIONS)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot load the checkpoint's unet" in err[0] and err[0].endswith("unet")
+
+
+NODE_LOSS = """
+import sys, threading, time
+from pathlib import Path
+import ray
+from ray.cluster_utils import Cluster
+from geowizard.cli import main
+
+out, argv = Path(sys.argv[1]), sys.argv[2:]
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})  # workers only on the two nodes
+nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
+cluster.wait_for_nodes()
+ray.init(address=cluster.address, log_to_driver=False)
+removed = []
+
+def remove_a_node_after_four_items():  # the rest of the run goes on with one node's worker
+    log = out / ".batch" / "items.jsonl"
+    while not removed:
+        time.sleep(0.05)
+        if log.is_file() and len(log.read_text().splitlines()) >= 4:
+            cluster.remove_node(nodes[1], allow_graceful=False)
+            removed.append(len(log.read_text().splitlines()))
+
+threading.Thread(target=remove_a_node_after_four_items, daemon=True).start()
+code = main(argv)
+print("RESULT", code, bool(removed) and removed[0] < 12)
+ray.shutdown()
+cluster.shutdown()
+"""
+
+
+def test_a_lost_node_loses_no_item(frames, tiny_v1_path, reference, tmp_path):
+    out = tmp_path / "out"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    argv = predict_args(frames, out, tiny_v1_path, *RAY_OPTIONS)
+    done = subprocess.run([sys.executable, "-c", NODE_LOSS, str(out), *argv], capture_output=True, text=True, env=env)
+    assert "RESULT 0 True" in done.stdout, done.stderr[-3000:]
+    keys = [row["key"] for row in logged_rows(out)]
+    assert sorted(keys) == sorted(set(keys)) and len(keys) == N_FRAMES
+    assert output_hashes(out) == reference and not hidden_temporaries(out)
