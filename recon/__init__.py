@@ -70,6 +70,7 @@ _EXPORTS = {
     "BatchItem": "recon.batch",
     "BatchOptions": "recon.batch",
     "BatchSummary": "recon.batch",
+    "BatchTask": "recon.batch",
 }
 
 __all__ = sorted([*_EXPORTS, "__version__"])

@@ -80,7 +80,6 @@ def run_batch(
     *,
     options: BatchOptions | None = None,
     quiet: bool = False,
-    on_row: Callable[[dict], None] | None = None,
 ) -> BatchSummary:
     """Run ``task`` over ``items`` into ``out``, resuming what an earlier run with the same options left.
 
@@ -95,8 +94,6 @@ def run_batch(
         The engine ('local' never imports Ray), workers, attempt bound, ``overwrite`` (default: local).
     quiet : bool
         No progress on stderr.
-    on_row : callable, optional
-        Called in the driver with each finished item's row (see :data:`recon.batch.worker.ROW_FIELDS`).
 
     Returns
     -------
@@ -119,38 +116,45 @@ def run_batch(
     state = state_folder(out)
     started = time.time()
     with RunLock(state):
-        may_skip = check_options(state, task.tool, task.options(), options.overwrite) if task.guarded else True
-        skip = may_skip and not options.overwrite
-        todo = [item for item in items if not (skip and is_complete(task.outputs(item.key)))]
+        skip = not options.overwrite and (check_options(state, task.tool, task.options()) if task.guarded else True)
+        todo, planned = [], []  # the items left, and every file they write
+        for item in items:
+            outputs = task.outputs(item.key)
+            if not (skip and is_complete(outputs)):
+                todo.append(item)
+                planned += outputs
         summary = BatchSummary(task.tool, len(items), skipped_complete=len(items) - len(todo))
         manifest = _Manifest(state, task, options, summary, started)
         manifest.write()
         if not todo:  # nothing to do: no model, no Ray
             return summary
         rejected, todo = _check_items(task, todo)
-        planned = [path for item in todo for path in task.outputs(item.key)]
         sweep_temporaries(planned)  # left by killed workers; this run owns the folder
         run = RunInfo(state, uuid.uuid4().hex[:12], options.max_attempts, options.cpus_per_worker)
-        log = ItemLog(state)
         try:
             rows = _progress(_rows(task, todo, run, options), len(todo), task.tool, quiet) if todo else ()
-            for row in itertools.chain(rejected, rows):
-                log.append(row)
-                if summary.first_result_s is None and row["attempt"] > 0:  # not a driver-side refusal
-                    summary.first_result_s = time.time() - started
-                if row["status"] == "done":
-                    summary.done += 1
-                else:
-                    summary.failed.append((row["input"], row["error"], row["kind"]))
-                if on_row is not None:
-                    on_row(row)
-                manifest.maybe_write()
+            _record(itertools.chain(rejected, rows), ItemLog(state), summary, manifest)
         finally:
-            log.close()
             sweep_temporaries(planned)
             summary.seconds = time.time() - started
             manifest.write()
     return summary
+
+
+def _record(rows: Iterable[dict], log: ItemLog, summary: BatchSummary, manifest: "_Manifest") -> None:
+    """Log each finished item and count it; the manifest is rewritten as it goes."""
+    try:
+        for row in rows:
+            log.append(row)
+            if summary.first_result_s is None and row["attempt"] > 0:  # not a driver-side refusal
+                summary.first_result_s = time.time() - manifest.started
+            if row["status"] == "done":
+                summary.done += 1
+            else:
+                summary.failed.append((row["input"], row["error"], row["kind"]))
+            manifest.maybe_write()
+    finally:
+        log.close()
 
 
 def _check_items(task: BatchTask, items: list[BatchItem]) -> tuple[list[dict], list[BatchItem]]:

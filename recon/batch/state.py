@@ -150,14 +150,14 @@ def _short(error: BaseException) -> str:
     return " ".join(str(error).split())[:120]
 
 
-def check_options(state: Path, tool: str, options: dict, overwrite: bool) -> bool:
+def check_options(state: Path, tool: str, options: dict) -> bool:
     """Whether complete items may be skipped: only when the folder's last run had exactly these options.
 
-    A folder made with other options is refused (naming them) unless ``overwrite``; a folder
-    without a readable manifest has outputs of unknown settings, so nothing in it is skipped.
+    A folder made with other options is refused, naming them (the caller's ``--overwrite`` skips this
+    check); a folder without a readable manifest has outputs of unknown settings, so nothing is skipped.
     """
     previous = read_manifest(state)
-    if previous is None or overwrite:
+    if previous is None:
         return False
     if previous.get("digest") == options_digest(options) and previous.get("tool") == tool:
         return True
