@@ -7,7 +7,8 @@ write only their own attempt files, so no two processes append to one file.
     ``lock``           host, pid and start of the run that owns the folder;
     ``manifest.json``  tool, versions, engine, options and their digest, counts, timings, failed inputs;
     ``items.jsonl``    one line per finished item (key, input, status, error, seconds, attempt, node, pid);
-    ``attempts/<run>/<key>/<host>.<pid>.<ns>``  one file per attempt at an item, empty until it ends.
+    ``attempts/<run>/<digest of key>/<host>.<pid>.<ns>.attempt``  one file per attempt at an item, empty until
+    it ends (and ``key``, the item's key).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import os
 import socket
 import time
 from pathlib import Path
-from urllib.parse import quote
 
 from recon.errors import InputError
 from recon.outputs import atomic_output, make_folder
@@ -207,19 +207,23 @@ class AttemptLedger:
         self.root = state / "attempts" / run_id
 
     def folder(self, key: str) -> Path:
-        return self.root / quote(key, safe="")
+        """The key's folder, named by a digest: any key (long, any characters) makes a valid file name."""
+        return self.root / hashlib.sha256(key.encode("utf-8", "surrogateescape")).hexdigest()[:32]
 
     def deaths(self, key: str) -> int:
         """Earlier attempts at ``key`` that never finished."""
         folder = self.folder(key)
         if not folder.is_dir():
             return 0
-        return sum(1 for entry in os.scandir(folder) if entry.is_file() and entry.stat().st_size == 0)
+        return sum(1 for e in os.scandir(folder) if e.name.endswith(".attempt") and e.stat().st_size == 0)
 
     def start(self, key: str) -> Path:
+        """A new, empty attempt file ``<host>.<pid>.<ns>.attempt`` (the folder's ``key`` file names the item)."""
         folder = self.folder(key)
         folder.mkdir(parents=True, exist_ok=True)
-        path = folder / f"{socket.gethostname()}.{os.getpid()}.{time.time_ns()}"
+        if not (folder / "key").is_file():
+            (folder / "key").write_text(key, encoding="utf-8", errors="surrogateescape")
+        path = folder / f"{socket.gethostname()}.{os.getpid()}.{time.time_ns()}.attempt"
         path.touch()
         return path
 

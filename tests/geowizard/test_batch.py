@@ -203,3 +203,17 @@ def test_a_cluster_address_nothing_answers_at_is_one_line_at_once(frames, tiny_v
     )  # ray.init alone waits minutes for an address that does not answer
     err = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(err) == 1 and message in err[0]
+
+
+def test_any_file_name_is_a_key(tiny_v1_path, tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    stems = ["é" * 70, "a%2Fb c", "x.y.z"]  # 210 bytes of UTF-8 (630 characters once %-quoted); '%', '/'-looking
+    for stem in stems:
+        Image.new("RGB", (20, 16), (90, 120, 30)).save(folder / f"{stem}.png")
+    out = tmp_path / "out"
+    assert main(predict_args(folder, out, tiny_v1_path)) == 0
+    assert sorted(row["key"] for row in logged_rows(out)) == sorted(stems)
+    assert all(p.is_file() for stem in stems for p in output_files(out, stem))

@@ -70,15 +70,15 @@ class Killer(threading.Thread):
         seen_keys: list[str] = []
         handled: set[Path] = set()
         while not self.stop.is_set():
-            for attempt in sorted((self.out / ".batch" / "attempts").glob("*/*/*")):
-                key = attempt.parent.name
+            for attempt in sorted((self.out / ".batch" / "attempts").glob("*/*/*.attempt")):
+                key = (attempt.parent / "key").read_text()
                 if key not in seen_keys:
                     seen_keys.append(key)
                 if attempt in handled:
                     continue
                 handled.add(attempt)
                 if self.choose(key, seen_keys, attempt) and attempt.stat().st_size == 0:
-                    os.kill(int(attempt.name.split(".")[1]), signal.SIGKILL)
+                    os.kill(int(attempt.name.split(".")[-3]), signal.SIGKILL)  # <host>.<pid>.<ns>.attempt
                     self.killed.append(key)
             time.sleep(0.02)
 
@@ -110,7 +110,8 @@ def test_a_killed_worker_is_retried_with_nothing_lost_or_duplicated(
     code, killer = run_with_killer(out, frames, tiny_v1_path, lambda key, seen, _: len(seen) == 4 and key == seen[3])
     assert code == 0 and len(killer.killed) == 1
     victim = killer.killed[0]
-    assert len(list((out / ".batch" / "attempts").glob(f"*/{victim}/*"))) == 2
+    folders = [f for f in (out / ".batch" / "attempts").glob("*/*") if (f / "key").read_text() == victim]
+    assert len(folders) == 1 and len(list(folders[0].glob("*.attempt"))) == 2
     keys = [row["key"] for row in logged_rows(out)]
     assert sorted(keys) == sorted(set(keys)) and len(keys) == N_FRAMES
     assert output_hashes(out) == reference and not hidden_temporaries(out)
