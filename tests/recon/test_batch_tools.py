@@ -107,3 +107,23 @@ def test_recon_cues_predicts_on_ray_and_exports_the_same_files(local_ray, scene,
     assert recon_cues([*argv, str(on_ray), "--ray", "--workers", "2"]) == 0
     assert hashes(on_ray) == hashes(local)
     assert batch_counts(on_ray) == {"inputs": 3, "skipped_complete": 0, "done": 3, "failed": 0}
+
+
+def test_recon_cues_lists_every_frame_it_cannot_predict_and_exports_nothing(scene, checkpoint, tmp_path, capsys):  # noqa: F811
+    cue_scene, truth = scene
+    save_images_and_cues(cue_scene, truth, tmp_path)
+    (tmp_path / "images" / "view_b.png").write_bytes(b"\x89PNG damaged")
+    out = tmp_path / "out"
+    argv = [
+        str(tmp_path / "images"),
+        str(out),
+        "--format",
+        "nerfstudio",
+        *tiny_predictor_options(checkpoint),
+        "--quiet",
+    ]
+    assert recon_cues(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("recon-cues: error: not a readable image") and err[0].endswith("view_b.png")
+    assert err[1] == "recon-cues: 1 of 3 frames failed; nothing was exported" and len(err) == 2
+    assert not (out / "transforms.json").exists() and len(list((out / ".cue_cache").glob("*.npz"))) == 2
