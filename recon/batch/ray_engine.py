@@ -1,4 +1,4 @@
-"""The Ray engine: the items as a Ray Data dataset, mapped by a pool of :class:`ItemWorker` actors.
+"""The Ray engine: the items as a Ray Data dataset, mapped by a pool of :class:`RayItemWorker` actors.
 
 Imported only under ``--ray``. Rows carry keys and paths, never pixels:
 workers read and write the shared filesystem themselves, with the same
