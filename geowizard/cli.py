@@ -223,7 +223,7 @@ def predict(args: argparse.Namespace) -> int:
 
 def report(summary, missing: list[str]) -> int:
     """Print each failed input in one line, the count, and return the exit status (2 when an input was bad)."""
-    problems = list(missing) + [error if path in error else f"{error}, {path}" for path, error, _ in summary.failed]
+    problems = list(missing) + summary.failure_messages()
     for problem in problems:
         print(f"{PROG}: error: {problem}", file=sys.stderr)
     if problems:

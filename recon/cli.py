@@ -570,8 +570,8 @@ def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
     out = jobs[0].out.parent
     items = [BatchItem(job.image.stem, job.image) for job in jobs]
     summary = run_batch(MeshTask(args, identity), items, out, options=BatchOptions.from_args(args), quiet=args.quiet)
-    for path, error, _ in summary.failed:
-        print(f"{PROG}: error: {error if path in error else f'{error}, {path}'}", file=sys.stderr)
+    for message in summary.failure_messages():
+        print(f"{PROG}: error: {message}", file=sys.stderr)
     if summary.failed:
         print(f"{PROG}: {len(summary.failed)} of {len(jobs)} images failed", file=sys.stderr)
     elif not args.quiet:

@@ -66,6 +66,10 @@ class BatchSummary:
             return 2
         return 1 if self.failed else 0
 
+    def failure_messages(self) -> list[str]:
+        """Each failure as ``<what>, <which file>`` (the input appended where the error does not name it)."""
+        return [error if path in error else f"{error}, {path}" for path, error, _ in self.failed]
+
     def __repr__(self) -> str:
         return (
             f"BatchSummary({self.tool!r}, {self.inputs} inputs: {self.done} done, "

@@ -304,8 +304,8 @@ def fill_cache(args, images: dict[str, Path], predict: Predictor) -> None:
     items = [BatchItem(name, path) for name, path in images.items()]
     summary = run_batch(task, items, args.out, options=BatchOptions.from_args(args), quiet=args.quiet)
     if summary.failed:
-        for path, error, _ in summary.failed:
-            print(f"{PROG}: error: {error if path in error else f'{error}, {path}'}", file=sys.stderr)
+        for message in summary.failure_messages():
+            print(f"{PROG}: error: {message}", file=sys.stderr)
         raise FramesFailed(summary)
 
 
