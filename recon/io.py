@@ -64,6 +64,20 @@ def write_bytes_atomic(path: "str | os.PathLike[str]", data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+def write_json_atomic(path: "str | os.PathLike[str]", data, *, default=None) -> Path:
+    """``data`` as JSON (indent 2, a final newline) at ``path``, atomically; returns the path.
+
+    Encoded piece by piece into the file, so a scene's list of every frame is never held as one string.
+    ``default`` converts what ``json`` cannot (as :func:`json.dump`'s).
+    """
+    import json
+
+    with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2, default=default)
+        f.write("\n")
+    return Path(path)
+
+
 def png_bytes(pixels: np.ndarray) -> bytes:
     """PNG encoding (Pillow) of (H, W) uint8/uint16 or (H, W, 3) uint8 pixels."""
     from PIL import Image

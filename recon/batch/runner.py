@@ -14,7 +14,7 @@ from typing import Protocol
 
 from recon.batch.items import BatchItem, check_unique_keys, is_complete
 from recon.batch.options import BatchOptions
-from recon.batch.state import ItemLog, RunLock, check_options, options_digest, write_json_atomic
+from recon.batch.state import ItemLog, RunLock, check_options, options_digest
 from recon.batch.worker import ItemWorker, RunInfo, failed_row, limited_threads
 
 #: Seconds between two rewrites of the manifest during a run.
@@ -200,6 +200,7 @@ class _Manifest:
 
     def write(self) -> None:
         from recon import __version__
+        from recon.io import write_json_atomic
 
         options = self.task.options()
         summary = self.summary
@@ -226,6 +227,7 @@ class _Manifest:
                 },
                 "failed": [{"input": i, "error": e, "kind": k} for i, e, k in summary.failed],
             },
+            default=str,
         )
         self.written = time.monotonic()
 

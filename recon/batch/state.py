@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from recon.errors import InputError
-from recon.outputs import atomic_output, make_folder
+from recon.outputs import make_folder
 
 STATE_FOLDER = ".batch"
 log = logging.getLogger("recon")
@@ -169,11 +169,6 @@ def check_options(state: Path, tool: str, options: dict) -> bool:
         f"({described}); pass --overwrite to recompute them, or choose another output folder",
         state.parent,
     )
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
 
 
 class ItemLog:

@@ -200,12 +200,12 @@ def natural_key(name: str) -> list:
 
 def write_frame_names(folder: "str | os.PathLike[str]", scene: CueScene, stems: Sequence[str]) -> Path:
     """``frames.json``: each written frame's stem with the name it came from (the user's image)."""
-    from recon.cues._io import write_json
+    from recon.io import write_json_atomic
 
     entries = [
         {"index": i, "frame": stem, "source": view.name} for i, (stem, view) in enumerate(zip(stems, scene.views))
     ]
-    return write_json(Path(folder) / FRAME_NAMES_FILE, {"frames": entries})
+    return write_json_atomic(Path(folder) / FRAME_NAMES_FILE, {"frames": entries})
 
 
 #: The file, in every export, that maps the toolkit's frame names back to the user's names.

@@ -27,9 +27,9 @@ from typing import Literal
 
 import numpy as np
 
-from recon.cues._io import write_json, write_npy
+from recon.cues._io import write_npy
 from recon.cues.frames import FRAME_NAMES_FILE, CueScene, encode_unit, frame_stem, write_frame_names
-from recon.io import write_bytes_atomic, write_png_atomic
+from recon.io import write_bytes_atomic, write_json_atomic, write_png_atomic
 from recon.outputs import make_folder
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])
@@ -153,7 +153,7 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[list[Path], float]
         write_bytes_atomic(folder / POINTS_FILE, _points_ply(scene))
         written.append(folder / POINTS_FILE)
         meta["ply_file_path"] = POINTS_FILE
-    written.append(write_json(folder / "transforms.json", meta))
+    written.append(write_json_atomic(folder / "transforms.json", meta))
     written.append(write_frame_names(folder, scene, [nerfstudio_stem(i) for i in range(len(scene.frames))]))
     return written, 1e-3 if millimetres else 1.0
 

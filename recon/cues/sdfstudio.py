@@ -17,7 +17,6 @@ from typing import Literal
 
 import numpy as np
 
-from recon.cues._io import write_json
 from recon.cues.frames import (
     FRAME_NAMES_FILE,
     MONOSDF_STYLE_TAILS,
@@ -29,7 +28,7 @@ from recon.cues.frames import (
     write_frame_names,
     write_monosdf_style_cues,
 )
-from recon.io import write_png_atomic
+from recon.io import write_json_atomic, write_png_atomic
 from recon.outputs import make_folder
 
 SceneType = Literal["indoor", "object"]
@@ -77,7 +76,7 @@ def write_sdfstudio(
         "scene_box": box,
         "frames": entries,
     }
-    written.append(write_json(folder / "meta_data.json", meta))
+    written.append(write_json_atomic(folder / "meta_data.json", meta))
     written.append(write_frame_names(folder, scene, [frame_stem(i) for i in range(len(frames))]))
     inside = "True" if scene_type == "indoor" else "False"
     next_step = (

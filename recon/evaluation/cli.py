@@ -356,7 +356,7 @@ def predict_live(args, reader, split, shard, config, out: Path):
     from recon.batch import BatchItem, BatchOptions, run_batch
     from recon.evaluation.predictions import MANIFEST
     from recon.evaluation.runner import Source, run_samples
-    from recon.io import write_bytes_atomic
+    from recon.io import write_json_atomic
     from recon.outputs import make_folder
 
     try:
@@ -370,8 +370,7 @@ def predict_live(args, reader, split, shard, config, out: Path):
     for _, error, _ in summary.failed:
         print(f"{PROG}: error: {error}", file=sys.stderr)
     saved = task.saved()
-    manifest = json.dumps(saved.info.to_json(), indent=1) + "\n"
-    write_bytes_atomic(make_folder(task.folder) / MANIFEST, manifest.encode())
+    write_json_atomic(make_folder(task.folder) / MANIFEST, saved.info.to_json())
     return Source(folder=saved), summary
 
 

@@ -50,7 +50,7 @@ from recon.evaluation.scoring import (
     score_sample,
 )
 from recon.evaluation.summary import markdown_table, summarise
-from recon.io import save_npy_atomic, write_bytes_atomic
+from recon.io import save_npy_atomic, write_bytes_atomic, write_json_atomic
 from recon.outputs import check_outputs
 
 NORMAL_COLUMNS = tuple(f"normal_{name}" for name in NORMAL_METRICS)
@@ -131,7 +131,7 @@ def _read_rows(path: Path) -> dict[str, dict]:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    write_bytes_atomic(path, (json.dumps(data, indent=2, default=_json_default) + "\n").encode())
+    write_json_atomic(path, data, default=_json_default)
 
 
 def _json_default(value):
