@@ -448,7 +448,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = make_jobs(args)
     config = reconstruction_config(args)
     folder = not args.example and Path(args.paths[0]).is_dir()  # make_jobs made one job per photo
-    return run_folder(jobs, args, config) if folder else run_one(jobs[0], args, config)
+    return run_folder(jobs, args) if folder else run_one(jobs[0], args, config)
 
 
 def _reconstruct(image, cues: Cues, size: tuple[int, int], args: argparse.Namespace, config, predictor, stage=None):
@@ -550,7 +550,7 @@ class MeshTask:
         return run
 
 
-def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
+def run_folder(jobs: list[Job], args: argparse.Namespace) -> int:
     """Every photo of a folder, one model load per worker; a bad photo is reported at the end, the rest is done.
 
     A rerun with the same settings skips the photos whose outputs all exist (:mod:`recon.batch`).
@@ -560,10 +560,7 @@ def run_folder(jobs: list[Job], args: argparse.Namespace, config) -> int:
 
     identity = None
     if args.depth_dir is None or args.normal_dir is None:
-        try:
-            loaded, identity = PredictorConfig.from_args(args).resolved()
-        except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
-            raise InputError(str(error)) from None
+        loaded, identity = PredictorConfig.from_args(args).resolved()  # a missing one: run_cli's one line, exit 2
         # Workers load the folders the driver found (on a cluster: a shared path), never a download.
         located = {"checkpoint": loaded.checkpoint, "revision": None, "base_checkpoint": loaded.base_checkpoint}
         args = argparse.Namespace(**{**vars(args), **located})

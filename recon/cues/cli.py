@@ -223,10 +223,7 @@ class Predictor:
         self.max_pixels = args.max_pixels
         self.quiet = args.quiet
         self.predict = None
-        try:
-            self.loaded, identity = self.config.resolved()
-        except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
-            raise InputError(str(error)) from None
+        self.loaded, identity = self.config.resolved()  # a missing one: run_cli's one line, exit 2
         settings = {
             **self.config.settings(),
             "checkpoint_identity": identity,
@@ -243,7 +240,7 @@ class Predictor:
         from recon.io import open_image
 
         if self.predict is None:  # the model loads only when an image is not in the cache
-            self.predict = self.config.load_predictor(progress=not self.quiet)
+            self.predict = self.loaded.load_predictor(progress=not self.quiet)
         prediction = self.predict(open_image(path, max_pixels=self.max_pixels), domain=self.domain)
         self.cache.save(path, prediction.depth, prediction.normal)
         return prediction.depth, prediction.normal

@@ -302,7 +302,8 @@ class LivePredictTask:
     """
 
     args: argparse.Namespace  # how a worker opens the benchmark again
-    loaded: object  # PredictorConfig, seeded, with the local checkpoint folders
+    config: object  # PredictorConfig, seeded, as the user gave it: what the saved maps record
+    loaded: object  # the same, with the local checkpoint folders the workers load
     checkpoint_identity: str
     folder: Path  # the run's predictions/
     shard: tuple[int, int] | None
@@ -314,11 +315,11 @@ class LivePredictTask:
         from recon.evaluation.live import prediction_info
         from recon.evaluation.predictions import PredictionFolder
 
-        info = replace(prediction_info(self.loaded), layout="toolkit")
+        info = replace(prediction_info(self.config), layout="toolkit")
         return PredictionFolder(self.folder, info, max_pixels=self.args.max_pixels)
 
     def options(self) -> dict:
-        settings = {k: v for k, v in self.loaded.settings().items() if k not in ("device", "checkpoint", "revision")}
+        settings = {k: v for k, v in self.config.settings().items() if k != "device"}
         data = str(Path(self.args.data).resolve())
         return {
             **settings,
@@ -359,11 +360,8 @@ def predict_live(args, reader, split, shard, config, out: Path):
     from recon.io import write_json_atomic
     from recon.outputs import make_folder
 
-    try:
-        loaded, identity = config.resolved()
-    except FileNotFoundError as error:  # CheckpointNotFoundError: say how to get it
-        raise InputError(str(error)) from None
-    task = LivePredictTask(args, loaded, identity, out / "predictions", shard)
+    loaded, identity = config.resolved()  # a missing checkpoint: run_cli's one line, exit 2
+    task = LivePredictTask(args, config, loaded, identity, out / "predictions", shard)
     ids, _ = run_samples(reader, split, shard=shard)
     items = [BatchItem(sample_id, args.data) for sample_id in ids]
     summary = run_batch(task, items, task.folder, options=BatchOptions.from_args(args), quiet=args.quiet)
