@@ -42,16 +42,22 @@ class PredictionCache:
     def __init__(self, folder: "str | os.PathLike[str]", settings: dict) -> None:
         self.folder = Path(folder)
         self.settings_json = json.dumps(settings, sort_keys=True, default=str)
+        # Each image is hashed once per version of the file: an export reads every frame in several passes.
+        self._keys: dict[tuple, str] = {}
 
     def __repr__(self) -> str:
         return f"PredictionCache({str(self.folder)!r})"
 
     def key(self, image_path: "str | os.PathLike[str]") -> str:
-        digest = hashlib.sha256(self.settings_json.encode())
-        with open(image_path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
-        return digest.hexdigest()
+        stat = os.stat(image_path)
+        version = (os.path.abspath(image_path), stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+        if version not in self._keys:
+            digest = hashlib.sha256(self.settings_json.encode())
+            with open(image_path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    digest.update(block)
+            self._keys[version] = digest.hexdigest()
+        return self._keys[version]
 
     def path(self, image_path: "str | os.PathLike[str]") -> Path:
         return self.folder / f"{self.key(image_path)}.npz"
