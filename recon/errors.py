@@ -24,3 +24,8 @@ class InputError(ValueError):
         self.what = what
         self.path = None if path is None else Path(path)
         super().__init__(what if path is None else f"{what}, {path}")
+
+
+def one_line(error: BaseException) -> str:
+    """An error's message on one line (its type's name when it has none), as the tools print it."""
+    return " ".join(str(error).split()) or type(error).__name__

@@ -16,7 +16,7 @@ from collections.abc import Iterator
 
 from recon.batch.options import BatchOptions
 from recon.batch.worker import SETUP_FAILURES, RayItemWorker, RunInfo
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 
 INSTALL_HINT = '--ray needs Ray: pip install "geowizard-recon[ray]"'
 #: One block per item up to this many: a crash re-runs only the items of its block.
@@ -51,7 +51,7 @@ def ray_rows(task, todo: list, run: RunInfo, options: BatchOptions) -> Iterator[
                 runtime_env={"env_vars": {"HF_HUB_OFFLINE": "1"}},  # the driver resolved the checkpoint already
             )
         except ConnectionError as error:  # --address auto on a node without a running cluster
-            raise InputError(f"cannot join the Ray cluster ({' '.join(str(error).split())})") from None
+            raise InputError(f"cannot join the Ray cluster ({one_line(error)})") from None
     try:
         gpus, cpus, workers = _resources(ray.cluster_resources(), options)
         context = ray.data.DataContext.get_current()

@@ -16,6 +16,7 @@ from recon.batch.items import BatchItem, check_unique_keys, is_complete
 from recon.batch.options import BatchOptions
 from recon.batch.state import ItemLog, RunLock, check_options, options_digest
 from recon.batch.worker import ItemWorker, RunInfo, failed_row, limited_threads
+from recon.errors import one_line
 
 #: Seconds between two rewrites of the manifest during a run.
 MANIFEST_EVERY_S = 30.0
@@ -168,7 +169,7 @@ def _check_items(task: BatchTask, items: list[BatchItem]) -> tuple[list[dict], l
         try:
             task.check(item)
         except ValueError as error:
-            rejected.append(failed_row(item, "input", " ".join(str(error).split())))
+            rejected.append(failed_row(item, "input", one_line(error)))
         else:
             passed.append(item)
     return rejected, passed

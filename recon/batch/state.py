@@ -22,7 +22,7 @@ import socket
 import time
 from pathlib import Path
 
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 from recon.outputs import make_folder
 
 STATE_FOLDER = ".batch"
@@ -147,7 +147,7 @@ def read_manifest(state: Path) -> dict | None:
 
 
 def _short(error: BaseException) -> str:
-    return " ".join(str(error).split())[:120]
+    return one_line(error)[:120]
 
 
 def check_options(state: Path, tool: str, options: dict) -> bool:

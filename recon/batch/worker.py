@@ -18,6 +18,7 @@ from pathlib import Path
 
 from recon.batch.items import BatchItem
 from recon.batch.state import AttemptLedger
+from recon.errors import one_line
 
 #: The fields of a finished item's row, as the driver logs them.
 ROW_FIELDS = ("key", "input", "status", "kind", "error", "seconds", "attempt", "node", "pid", "finished")
@@ -70,9 +71,9 @@ class ItemWorker:
             self.process(item)
             status, kind = "done", ""
         except ValueError as error_:  # InputError, and the library's checks of this input
-            kind, error = "input", _one_line(error_)
+            kind, error = "input", one_line(error_)
         except OSError as error_:  # the machine refused: disk full, permissions
-            error = _one_line(error_)
+            error = one_line(error_)
         except Exception as error_:
             if type(error_).__name__ != "OutOfMemoryError":
                 raise  # a bug: stop the run and show it
@@ -102,7 +103,7 @@ class RayItemWorker(ItemWorker):
         if self.setup_error is None:
             return super().__call__(batch)
         kind = "setup-input" if isinstance(self.setup_error, ValueError) else "setup-error"
-        return _columns([failed_row(item, kind, _one_line(self.setup_error)) for item in _items(batch)])
+        return _columns([failed_row(item, kind, one_line(self.setup_error)) for item in _items(batch)])
 
 
 def _items(batch: dict) -> list[BatchItem]:
@@ -131,10 +132,6 @@ def _row(item: BatchItem, status: str, kind: str, error: str, seconds: float, at
         "pid": os.getpid(),
         "finished": time.time(),
     }
-
-
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split()) or type(error).__name__
 
 
 def limit_threads(cpus: int | None) -> None:
