@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-import glob
 import os
 import re
 import tempfile
@@ -118,15 +117,13 @@ def make_folder(path: "str | os.PathLike[str]") -> Path:
 def remove_stale_temporaries(path: "str | os.PathLike[str]") -> list[Path]:
     """Remove the temporaries of ``path`` left by processes that no longer run; returns them."""
     path = Path(path)
-    pattern = f".{glob.escape(path.name)}.*-*.tmp{glob.escape(path.suffix)}"
-    return _remove_dead(path.name, list(path.parent.glob(pattern)))
+    return _remove_dead([Path(e.path) for e in os.scandir(path.parent) if _temporary_target(e.name) == path.name])
 
 
-def _remove_dead(name: str, candidates: list[Path]) -> list[Path]:
+def _remove_dead(candidates: list[Path]) -> list[Path]:
     removed = []
     for candidate in candidates:
-        pid_text = candidate.name[len(name) + 2 :].split("-", 1)[0]
-        if pid_text.isdigit() and not _process_alive(int(pid_text)):
+        if not _process_alive(int(_TEMPORARY.match(candidate.name)["pid"])):
             with contextlib.suppress(OSError):
                 candidate.unlink()
                 removed.append(candidate)
@@ -150,7 +147,7 @@ def _remove_stale_temporaries_once(path: Path) -> None:
                 seen.setdefault(target, []).append(Path(entry.path))
     candidates = seen.pop(path.name, None)
     if candidates:
-        _remove_dead(path.name, candidates)
+        _remove_dead(candidates)
 
 
 def _temporary_target(name: str) -> str | None:
@@ -161,7 +158,8 @@ def _temporary_target(name: str) -> str | None:
     return match["target"]
 
 
-_TEMPORARY = re.compile(r"^\.(?P<target>.+)\.\d+-[A-Za-z0-9_]+\.tmp(?P<suffix>.*)$")
+#: The names :func:`atomic_output` gives its temporaries (``mkstemp``'s random part is [a-z0-9_]).
+_TEMPORARY = re.compile(r"^\.(?P<target>.+)\.(?P<pid>\d+)-[A-Za-z0-9_]+\.tmp(?P<suffix>.*)$")
 
 
 def sweep_temporaries(outputs: Iterable["str | os.PathLike[str]"]) -> list[Path]:
