@@ -39,6 +39,7 @@ from recon.cli_common import (
     add_normal_convention_argument,
     configure_logging,
     convention_error,
+    face_fraction,
     fov_degrees,
     nonnegative_float,
     positive_float,
@@ -162,6 +163,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["opengl", "opencv"],
         default=defaults.frame,
         help="mesh frame (default: %(default)s, y up and z toward the viewer; .glb is always opengl)",
+    )
+    output.add_argument(
+        "--decimate",
+        type=face_fraction,
+        default=1.0,
+        metavar="FRACTION",
+        help="keep this fraction of the mesh's faces (quadric decimation; default: %(default)g, every face)",
     )
     kind = output.add_mutually_exclusive_group()
     kind.add_argument("--watertight", action="store_true", help="screened Poisson surface (open3d) instead")
@@ -428,7 +436,7 @@ def make_predictor(args: argparse.Namespace, required: bool):
 
 
 def reconstruction_config(args: argparse.Namespace):
-    from recon.config import ReconstructionConfig
+    from recon.config import MeshConfig, ReconstructionConfig
 
     fusion = args.fusion or ("prior" if args.prior_weight is not None else "auto")
     return ReconstructionConfig(
@@ -441,6 +449,7 @@ def reconstruction_config(args: argparse.Namespace):
         k=args.k,
         keep_background=args.keep_background,
         frame=args.frame,
+        mesh=MeshConfig(face_fraction=args.decimate),
     )
 
 
@@ -451,50 +460,71 @@ def run(args: argparse.Namespace) -> int:
     return run_folder(jobs, args) if folder else run_one(jobs[0], args, config)
 
 
-def _reconstruct(image, cues: Cues, size: tuple[int, int], args: argparse.Namespace, config, predictor, stage=None):
-    """:func:`recon.reconstruct` with the camera options and the pixel limit of the command line."""
+@dataclass
+class JobInputs:
+    """What :func:`recon.reconstruct` gets for one job: the image, its cues, its size, the settings, the predictor."""
+
+    image: object  # a path, or the example's (H, W, 3) uint8 image
+    cues: Cues
+    size: tuple[int, int]  # (W, H), upright
+    config: object  # ReconstructionConfig
+    predictor: object | None  # None: every cue is given
+    note: str | None = None  # why the example's cues were used instead of GeoWizard's
+
+
+def job_inputs(job: Job, args: argparse.Namespace, config, get_predictor=None) -> JobInputs:
+    """Read (bounded) and check one job's inputs, and pick its predictor.
+
+    The built-in example (``job.image is None``) is predicted by GeoWizard when
+    a checkpoint is found, else its rendered cues are used (``note`` says why);
+    a photo with a missing cue needs the checkpoint. ``get_predictor(args,
+    required)`` returns (predictor or None, reason); default :func:`make_predictor`.
+    """
+    from dataclasses import replace
+
+    get_predictor = get_predictor or make_predictor
+    if job.image is None:
+        from recon.example import example_scene
+
+        scene = example_scene()
+        config = replace(config, domain=scene.domain)
+        predictor, note = get_predictor(args, required=False)
+        cues = Cues(scene.depth_affine, scene.normals_cv) if predictor is None else Cues()
+        inputs = JobInputs(scene.image, cues, scene.intrinsics.size, config, predictor, note)
+    else:
+        cues, size = _read_inputs(job, args)
+        missing = cues.depth is None or cues.normal is None
+        inputs = JobInputs(job.image, cues, size, config, get_predictor(args, required=True)[0] if missing else None)
+    _check_anchor(config, inputs.size)
+    return inputs
+
+
+def reconstruct_job(inputs: JobInputs, args: argparse.Namespace, stage=None):
+    """:func:`recon.reconstruct` on a job's inputs, with the camera options and the pixel limit of ``args``."""
     from recon.reconstruction import reconstruct
 
     return reconstruct(
-        image,
-        depth=cues.depth,
-        normal=cues.normal,
-        intrinsics=intrinsics_from_args(args, *size),
-        mask=cues.mask,
-        config=config,
-        predictor=predictor,
+        inputs.image,
+        depth=inputs.cues.depth,
+        normal=inputs.cues.normal,
+        intrinsics=intrinsics_from_args(args, *inputs.size),
+        mask=inputs.cues.mask,
+        config=inputs.config,
+        predictor=inputs.predictor,
         stage=stage,
         max_pixels=args.max_pixels,
     )
 
 
 def run_one(job: Job, args: argparse.Namespace, config) -> int:
-    from dataclasses import replace
-
-    if job.image is None:
-        from recon.example import example_scene
-
-        scene = example_scene()
-        config = replace(config, domain=scene.domain)
-        image, cues, size = scene.image, Cues(scene.depth_affine, scene.normals_cv), scene.intrinsics.size
-        predictor, reason = make_predictor(args, required=False)
-        if predictor is None:
-            if not args.quiet:
-                print(f"{PROG}: note: predictor skipped, using the example's rendered cues. {reason}", file=sys.stderr)
-        else:
-            cues = Cues()  # predict the example image's cues with GeoWizard
-    else:
-        image, cues, size = job.image, *_read_inputs(job, args)
-        predictor = None
-        if cues.depth is None or cues.normal is None:
-            predictor, _ = make_predictor(args, required=True)
-    _check_anchor(config, size)
-    progress = Progress(
-        PROG, STAGES if predictor is not None else [s for s in STAGES if s != "predict"], quiet=args.quiet
-    )
+    inputs = job_inputs(job, args, config)
+    if inputs.note is not None and not args.quiet:
+        print(f"{PROG}: note: predictor skipped, using the example's rendered cues. {inputs.note}", file=sys.stderr)
+    stages = STAGES if inputs.predictor is not None else [s for s in STAGES if s != "predict"]
+    progress = Progress(PROG, stages, quiet=args.quiet)
     start = time.perf_counter()
     try:
-        result = _reconstruct(image, cues, size, args, config, predictor, stage=progress.stage)
+        result = reconstruct_job(inputs, args, stage=progress.stage)
         progress.stage("write")
         written = write_outputs(result, job, args)
     finally:
@@ -543,9 +573,8 @@ class MeshTask:
 
         def run(item) -> None:
             job = folder_job(args, item.key, item.path)
-            cues, size = _read_inputs(job, args)
-            _check_anchor(config, size)
-            write_outputs(_reconstruct(job.image, cues, size, args, config, predictor), job, args)
+            inputs = job_inputs(job, args, config, get_predictor=lambda *_, **__: (predictor, None))
+            write_outputs(reconstruct_job(inputs, args), job, args)
 
         return run
 

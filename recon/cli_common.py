@@ -94,6 +94,14 @@ def nonnegative_int(text: str) -> int:
     return value
 
 
+def face_fraction(text: str) -> float:
+    """A fraction in (0, 1]."""
+    value = _number(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1], got {text!r}")
+    return value
+
+
 def fov_degrees(text: str) -> float:
     """A field of view in degrees, strictly between 0 and 180."""
     value = _number(text)

@@ -40,6 +40,12 @@ class MeshConfig:
     structures with only a small step; cutting those fragments them)."""
     min_component_fraction: float = 0.002
     """Drop connected pieces with fewer faces than this fraction of all faces (and fewer than 10 faces)."""
+    face_fraction: float = 1.0
+    """Fraction of the faces kept by quadric decimation (recon.mesh.decimate); 1 keeps every grid face."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.face_fraction <= 1:
+            raise ValueError(f"face_fraction must lie in (0, 1], got {self.face_fraction}")
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,9 @@ documented threshold in :class:`MeshConfig`:
 * the angle between the predicted normals at a face's corners (creases
   seen edge-on, mixed foreground/background pixels).
 
-Then connected pieces with too few faces are dropped. The hand-written
-triangulation is vectorised numpy (trimesh/open3d have no grid
-triangulator with these cuts).
+Then connected pieces with too few faces are dropped, and the mesh is
+optionally decimated (:func:`decimate`). The hand-written triangulation is
+vectorised numpy (trimesh/open3d have no grid triangulator with these cuts).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from recon.camera import Intrinsics, backproject
 from recon.checks import check_shape
 from recon.config import Frame, MeshConfig
 
-__all__ = ["Frame", "GridMesh", "MeshConfig", "depth_to_mesh", "poisson_mesh", "to_trimesh"]
+__all__ = ["Frame", "GridMesh", "MeshConfig", "decimate", "depth_to_mesh", "poisson_mesh", "to_trimesh"]
 
 
 @dataclass(frozen=True)
@@ -120,7 +120,52 @@ def depth_to_mesh(
         raise ValueError(f"frame must be 'opengl' or 'opencv', got {frame!r}")
     uv = np.stack([(cols + 0.5) / width, 1.0 - (rows + 0.5) / height], axis=1)
     vertex_colors = None if colors is None else np.asarray(colors)[rows, cols, :3].astype(np.uint8)
-    return GridMesh(vertices, faces, np.stack([rows, cols], 1), uv, vertex_colors, vertex_normals, frame)
+    mesh = GridMesh(vertices, faces, np.stack([rows, cols], 1), uv, vertex_colors, vertex_normals, frame)
+    return mesh if config.face_fraction == 1 else decimate(mesh, intrinsics, config.face_fraction)
+
+
+def decimate(mesh: GridMesh, intrinsics: Intrinsics, face_fraction: float) -> GridMesh:
+    """Keep about ``face_fraction`` of the faces by quadric edge collapse (fast-simplification).
+
+    The mesh's open borders (its silhouette and the discontinuity cuts) are
+    kept in place. Collapsed vertices move, so each new vertex is projected
+    into the image for its texture coordinate (the mesh is a depth map seen by
+    ``intrinsics``, whose size the texture has), and takes the pixel, colour
+    and normal of the nearest original vertex.
+
+    Parameters
+    ----------
+    mesh : GridMesh
+    intrinsics : Intrinsics
+        The camera the mesh's depth map was made with.
+    face_fraction : float
+        In (0, 1]; the result has about ``face_fraction * len(mesh.faces)`` faces.
+    """
+    import fast_simplification
+    from scipy.spatial import cKDTree
+
+    if not 0 < face_fraction <= 1:
+        raise ValueError(f"face_fraction must lie in (0, 1], got {face_fraction}")
+    if face_fraction == 1 or len(mesh.faces) == 0:
+        return mesh
+    vertices, faces = fast_simplification.simplify(
+        mesh.vertices, mesh.faces.astype(np.int32), target_reduction=1.0 - face_fraction, preserve_border=True
+    )
+    nearest = cKDTree(mesh.vertices).query(vertices)[1]
+    points_cv = vertices * ([1.0, -1.0, -1.0] if mesh.frame == "opengl" else 1.0)
+    z = np.maximum(points_cv[:, 2], 1e-12)
+    cols = intrinsics.fx * points_cv[:, 0] / z + intrinsics.cx
+    rows = intrinsics.fy * points_cv[:, 1] / z + intrinsics.cy
+    uv = np.stack([(cols + 0.5) / intrinsics.width, 1.0 - (rows + 0.5) / intrinsics.height], axis=1)
+    return GridMesh(
+        vertices,
+        faces.astype(np.int64),
+        mesh.pixels[nearest],
+        np.clip(uv, 0.0, 1.0),
+        None if mesh.colors is None else mesh.colors[nearest],
+        None if mesh.normals is None else mesh.normals[nearest],
+        mesh.frame,
+    )
 
 
 def _grid_faces(ok: np.ndarray, points: np.ndarray) -> np.ndarray:

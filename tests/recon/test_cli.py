@@ -85,6 +85,18 @@ def test_example_runs_without_a_checkpoint(tmp_path, capsys, monkeypatch):
     assert main(["--example", str(tmp_path / "quiet.obj"), "--quiet"]) == 0
     assert capsys.readouterr().err == ""  # --quiet: nothing but errors
     assert (tmp_path / "example.obj").is_file() and (tmp_path / "example.mtl").is_file()
+    assert main(["--example", str(tmp_path / "light.ply"), "--quiet", "--decimate", "0.25"]) == 0
+    full = trimesh.load(tmp_path / "example.obj", process=False)
+    light = trimesh.load(tmp_path / "light.ply", process=False)
+    assert 0.24 * len(full.faces) <= len(light.faces) <= 0.3 * len(full.faces)
+
+
+def test_decimate_takes_a_fraction(tmp_path, capsys):
+    with pytest.raises(SystemExit) as raised:
+        main(["--example", str(tmp_path / "out.ply"), "--decimate", "0"])
+    assert raised.value.code == 2
+    assert "argument --decimate: must lie in (0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "out.ply").exists()
 
 
 def test_full_command_with_the_tiny_checkpoint(tmp_path):

@@ -104,3 +104,44 @@ def test_points_and_poisson(tmp_path):
     surface = poisson_mesh(mesh, depth=6)
     radius = np.linalg.norm(surface.vertices - np.array([0.0, 0.0, -2.0]), axis=1)  # sphere centre, OpenGL frame
     assert len(surface.faces) > 100 and np.median(np.abs(radius - 0.6)) < 0.03
+
+
+def boundary_vertices(faces: np.ndarray) -> np.ndarray:
+    """Indices of the vertices on edges used by one face only."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [0, 2]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    return np.unique(unique[counts == 1])
+
+
+@pytest.mark.parametrize("frame", ["opencv", "opengl"])
+def test_decimation_keeps_the_surface_the_border_and_the_texture_mapping(frame):
+    K = Intrinsics.from_fov(192, 144, 60.0)
+    depth, normals, _ = render(K, (Plane((0.1, -0.2, 1.0), 2.0),))
+    depth[40:80, 60:100] = np.nan  # a hole: a second border
+    colors = np.random.default_rng(0).integers(0, 255, (144, 192, 3), dtype=np.uint8)
+    full = depth_to_mesh(depth, K, normals_cv=normals, colors=colors, frame=frame)
+    mesh = depth_to_mesh(depth, K, normals_cv=normals, colors=colors, frame=frame, config=MeshConfig(face_fraction=0.2))
+    # About the fraction asked for; the border vertices stay, so a little above it.
+    # About the fraction asked for; the border vertices stay, so a little above it.
+    assert 0.19 * len(full.faces) <= len(mesh.faces) <= 0.25 * len(full.faces)
+    points_cv = mesh.vertices * ([1, -1, -1] if frame == "opengl" else 1)
+    np.testing.assert_allclose(points_cv @ [0.1, -0.2, 1.0], 2.0, atol=1e-6)  # still on the plane n·p = 2
+    # The border (silhouette and hole) stays where the grid put it: every border vertex is a grid vertex.
+    grid = {tuple(v) for v in np.round(full.vertices, 9)}
+    assert all(tuple(v) in grid for v in np.round(mesh.vertices[boundary_vertices(mesh.faces)], 9))
+    # A vertex that did not move keeps the grid's texture coordinate, pixel and colour.
+    index = {tuple(v): i for i, v in enumerate(np.round(full.vertices, 9))}
+    kept = [(i, index[tuple(v)]) for i, v in enumerate(np.round(mesh.vertices, 9)) if tuple(v) in index]
+    assert len(kept) > 0.5 * len(mesh.vertices)
+    new, old = np.array(kept).T
+    np.testing.assert_allclose(mesh.uv[new], full.uv[old], atol=1e-9)
+    np.testing.assert_array_equal(mesh.pixels[new], full.pixels[old])
+    np.testing.assert_array_equal(mesh.colors[new], full.colors[old])
+    tri = mesh.vertices[mesh.faces]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.all(-np.einsum("fc,fc->f", face_normals, tri.mean(1)) > 0)  # still facing the camera
+
+
+def test_face_fraction_is_checked():
+    with pytest.raises(ValueError, match="face_fraction"):
+        MeshConfig(face_fraction=0.0)
