@@ -150,6 +150,7 @@ def collect_images(inputs: list[Path], out: Path) -> tuple[list[Path], list[str]
 
 def write_prediction(out: Path, stem: str, prediction, normal_convention: str) -> list[Path]:
     """All output files of one image, as one set (each atomic; all appear or none)."""
+    from geowizard.output import colorize_depth
     from recon.conventions import convert_normals
     from recon.io import png_bytes, save_npy_atomic, write_bytes_atomic, write_normals
     from recon.outputs import make_folder, output_set
@@ -172,7 +173,7 @@ def write_prediction(out: Path, stem: str, prediction, normal_convention: str) -
         save_npy_atomic(depth_npy, prediction.depth)
         # Affine depth includes an exact 0 (the nearest pixel), so this is not a metric depth PNG (0 = invalid).
         write_bytes_atomic(depth_png, png_bytes(np.rint(prediction.depth * 65535).astype(np.uint16)))
-        colored = png_bytes(_spectral(prediction.depth))
+        colored = png_bytes(colorize_depth(prediction.depth))
         write_bytes_atomic(depth_colored, colored)
         save_npy_atomic(normal_npy, convert_normals(prediction.normal, "opencv", normal_convention))
         write_normals(normal_png, prediction.normal, normal_convention, bits=16)
@@ -183,15 +184,6 @@ def write_prediction(out: Path, stem: str, prediction, normal_convention: str) -
         normal_rgb = ((prediction.normal_raw + 1.0) / 2.0 * 255.0).astype(np.uint8)  # truncation, as the reference
         write_bytes_atomic(ref_normal_colored, png_bytes(normal_rgb))
     return files
-
-
-def _spectral(depth: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8: matplotlib's Spectral colormap, LUT index floor(d * 256) clamped to 255."""
-    from matplotlib import colormaps
-
-    lut = colormaps["Spectral"](np.linspace(0, 1, 256))[:, :3]
-    index = np.clip((depth * 256).astype(np.int64), 0, 255)
-    return (lut[index] * 255).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------- running

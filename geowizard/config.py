@@ -213,6 +213,12 @@ class PredictorConfig:
         )
         group.add_argument("--device", default=d.device, help="torch device (default: cuda if available, else cpu)")
 
+    def to_arguments(self) -> list[str]:
+        """The options of :meth:`add_arguments` that describe this config (settings that are None are left out,
+        so they take the defaults): how a tool hands its predictor to another tool's command line."""
+        values = {flag: getattr(self, name) for name, flag in _FLAGS.items()}
+        return [text for flag, value in values.items() if value is not None for text in (flag, str(value))]
+
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "PredictorConfig":
         """The config that :meth:`add_arguments`' options describe."""
@@ -229,3 +235,19 @@ class PredictorConfig:
             dtype=args.dtype,
             device=args.device,
         )
+
+
+#: The option of each PredictorConfig field, as :meth:`PredictorConfig.add_arguments` spells it first.
+_FLAGS = {
+    "checkpoint": "--checkpoint",
+    "revision": "--revision",
+    "model_version": "--model-version",
+    "base_checkpoint": "--base-checkpoint",
+    "num_inference_steps": "--steps",
+    "ensemble_size": "--ensemble",
+    "seed": "--seed",
+    "processing_resolution": "--processing-res",
+    "timestep_spacing": "--timestep-spacing",
+    "dtype": "--dtype",
+    "device": "--device",
+}

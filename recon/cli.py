@@ -415,12 +415,13 @@ def intrinsics_from_args(args: argparse.Namespace, width: int, height: int):
 # --------------------------------------------------------------------------- running
 
 
-def make_predictor(args: argparse.Namespace, required: bool):
+def make_predictor(args: argparse.Namespace, required: bool, *, reuse: bool = False):
     """A callable GeoWizard predictor, or None (with the reason) when the checkpoint is missing and not required.
 
     The checkpoint is located before the model code is imported (diffusers,
     transformers: about 5 s), so a run without one stops, or falls back to
-    its cues, at once.
+    its cues, at once. ``reuse=True`` keeps the loaded model for the next call
+    with the same settings (:func:`recon.predictor.as_predictor`; a server's worker).
     """
     from geowizard.config import PredictorConfig
     from geowizard.loading import CheckpointNotFoundError
@@ -432,6 +433,10 @@ def make_predictor(args: argparse.Namespace, required: bool):
         if required:
             raise InputError(str(error)) from None
         return None, str(error)
+    if reuse:
+        from recon.predictor import as_predictor
+
+        return as_predictor(config), None
     return config.load_predictor(progress=not args.quiet), None
 
 
@@ -621,20 +626,19 @@ def _check_anchor(config, size: tuple[int, int]) -> None:
 def write_outputs(result, job: Job, args: argparse.Namespace) -> list[Path]:
     """Every output of one photo, as one set: all of them appear, or none."""
     from recon.export import export_mesh, export_points
-    from recon.mesh import poisson_mesh
     from recon.outputs import make_folder, output_set
 
-    mesh, metadata = result.mesh, result.metadata()
+    metadata = result.metadata()
     with output_set():
         for target in (job.out, job.preview):
             if target is not None:
                 make_folder(target.parent)
         if args.points:
+            mesh = result.mesh
             written = export_points(mesh, job.out, metadata=metadata)
         else:
-            if args.watertight:
-                mesh = poisson_mesh(mesh)
-            written = export_mesh(mesh, job.out, texture=None if args.watertight else result.image, metadata=metadata)
+            mesh, texture = output_mesh(result, args)
+            written = export_mesh(mesh, job.out, texture=texture, metadata=metadata)
         if job.save_cues is not None:
             written += save_cues(result, job.save_cues)
         if job.preview is not None:
@@ -643,6 +647,16 @@ def write_outputs(result, job: Job, args: argparse.Namespace) -> list[Path]:
             save_preview(mesh, job.preview, intrinsics=result.intrinsics)
             written.append(job.preview)
     return written
+
+
+def output_mesh(result, args: argparse.Namespace):
+    """The surface a job writes and its texture: the grid mesh textured with the photo, or with
+    ``--watertight`` the Poisson surface (vertex colours, no texture)."""
+    if args.watertight:
+        from recon.mesh import poisson_mesh
+
+        return poisson_mesh(result.mesh), None
+    return result.mesh, result.image
 
 
 def save_cues(result, folder: Path) -> list[Path]:

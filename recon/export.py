@@ -175,13 +175,13 @@ def _obj(mesh: GridMesh, path: Path, texture, metadata: Metadata) -> dict:
     lines = [f"# {line}" for line in _comment_lines(metadata)]
     if texture is not None:
         lines += [f"mtllib {stem}.mtl", "usemtl material0"]
-    lines += [f"v {x:.6g} {y:.6g} {z:.6g}" for x, y, z in mesh.vertices]
-    lines += [f"vt {u:.6g} {v:.6g}" for u, v in mesh.uv]
+    lines += [_rows("v %.6g %.6g %.6g", mesh.vertices), _rows("vt %.6g %.6g", mesh.uv)]
+    # Face lines are formatted from Python lists: faster than from numpy rows, and than %-formatting ints.
     if mesh.normals is not None:
-        lines += [f"vn {x:.5g} {y:.5g} {z:.5g}" for x, y, z in mesh.normals]
-        lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in mesh.faces + 1]
+        lines.append(_rows("vn %.5g %.5g %.5g", mesh.normals))
+        lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in (mesh.faces + 1).tolist()]
     else:
-        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in mesh.faces + 1]
+        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (mesh.faces + 1).tolist()]
     files = {}
     if texture is not None:
         texture_name = f"{stem}_texture.png"
@@ -192,6 +192,14 @@ def _obj(mesh: GridMesh, path: Path, texture, metadata: Metadata) -> dict:
         ).encode()
     files[path] = ("\n".join(lines) + "\n").encode()
     return files
+
+
+def _rows(line: str, values: np.ndarray) -> str:
+    """One ``line % row`` per row of ``values``, joined by newlines; one %-format over the whole array is
+    several times faster than formatting row by row."""
+    if not len(values):
+        return ""
+    return "\n".join([line] * len(values)) % tuple(np.asarray(values, dtype=np.float64).ravel().tolist())
 
 
 def _glb(mesh: GridMesh, path: Path, texture, metadata: Metadata) -> dict:

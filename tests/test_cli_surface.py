@@ -68,6 +68,24 @@ def test_every_option_has_help_and_its_default_comes_from_the_config(tool):
     assert PredictorConfig.from_args(args) == PredictorConfig()  # one source of the predictor's defaults
 
 
+def test_a_predictor_config_survives_its_own_command_line():
+    changed = PredictorConfig(
+        checkpoint="some/folder",
+        model_version="v2",
+        base_checkpoint="sd2/folder",
+        num_inference_steps=7,
+        ensemble_size=2,
+        seed=11,
+        processing_resolution=0,
+        timestep_spacing="trailing",
+        dtype="bfloat16",
+        device="cpu",
+    )
+    for config in (PredictorConfig(), changed):
+        args = parsers()["recon-mesh"].parse_args(["a", "b", *config.to_arguments()])
+        assert PredictorConfig.from_args(args) == config
+
+
 def test_the_reference_scripts_spellings_are_aliases():
     parser = parsers()["geowizard predict"]
     ours = parser.parse_args(

@@ -1,0 +1,242 @@
+"""recon-app's page (Gradio): the inputs on the left, the mesh, the maps, the report and the downloads on the right.
+
+The handlers only translate between the page and :mod:`recon.app.job`:
+the form becomes an :class:`~recon.app.job.AppRequest`, a
+:class:`~recon.app.worker.WorkerPool` runs it, and its files fill the
+outputs. Each browser session gets a folder under the server's temporary
+root; a new run replaces the session's previous files, and closing the
+page removes them.
+"""
+
+import itertools
+import queue
+import shutil
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import gradio as gr  # this module is the app's Gradio edge: recon.app.cli checks that Gradio is installed first
+
+from recon.app.job import CAMERA_MODES, AppRequest, AppResult
+from recon.app.worker import RunFailed, WorkerPool
+from recon.errors import one_line
+
+__all__ = ["AppSettings", "build_page", "page_theme"]
+
+#: How long Gradio keeps a result's files for the page's links (its cache): every 10 minutes, the files
+#: older than an hour are deleted (and all of them when the server stops).
+CACHE_CLEANUP = (600, 3600)
+#: recon-mesh's stages as the page names them, in order (progress bar).
+STAGES = ("load", "predict", "mask", "scale/shift", "integrate", "mesh", "write", "downloads")
+
+
+@dataclass(frozen=True)
+class AppSettings:
+    """What the server was started with (see ``recon-app --help``)."""
+
+    root: Path
+    """Temporary folder of this server: the sessions' files and Gradio's cache."""
+    predictor: str
+    """What predicts missing cues, for the page's header (a checkpoint, or why there is none)."""
+    max_upload_mb: float = 50.0
+    max_pixels: int = 16_000_000
+    time_limit_s: float = 300.0
+
+
+class Sessions:
+    """One folder per browser session under ``root``; each run gets a fresh one and the previous is removed."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._count = itertools.count()
+
+    def new_run(self, session: str) -> Path:
+        folder = self.root / _safe(session)
+        if folder.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+        run = folder / f"run-{next(self._count)}"
+        run.mkdir(parents=True)
+        return run
+
+    def close(self, session: str) -> None:
+        shutil.rmtree(self.root / _safe(session), ignore_errors=True)
+
+
+def _safe(session: str) -> str:
+    """A session id as a folder name (Gradio's are alphanumeric; anything else is dropped)."""
+    return "".join(c for c in session if c.isalnum())[:64] or "anonymous"
+
+
+def build_page(settings: AppSettings, workers: WorkerPool):
+    """The Gradio ``Blocks`` of the app (not launched)."""
+    from geowizard.config import DOMAINS
+    from recon.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT
+    from recon.conventions import CONVENTIONS
+
+    sessions = Sessions(settings.root / "sessions")
+
+    def run(request: AppRequest, session: str | None, progress):
+        """Run ``request`` on a worker; yield the page's outputs when the mesh is ready and when the downloads are."""
+        folder = sessions.new_run(session or "anonymous")
+        events: queue.Queue = queue.Queue()
+
+        def work() -> None:
+            try:
+                result = workers.run(
+                    request,
+                    folder,
+                    stage=lambda name: events.put(("stage", name)),
+                    shown=lambda partial: events.put(("shown", partial)),
+                )
+            except RunFailed as error:
+                events.put(("error", str(error)))
+            except Exception as error:  # the pool itself failed: still a message, never a stack trace
+                events.put(("error", f"the server failed: {one_line(error)}"))
+            else:
+                events.put(("done", result))
+
+        threading.Thread(target=work, daemon=True).start()
+        while True:
+            kind, value = events.get()
+            if kind == "stage":
+                progress((STAGES.index(value), len(STAGES)) if value in STAGES else None, desc=value)
+            elif kind == "error":
+                raise gr.Error(value, print_exception=False)
+            else:
+                yield outputs_of(value)
+                if kind == "done":
+                    return
+
+    def outputs_of(result: AppResult) -> tuple:
+        photo, depth, normals = (str(p) for p in result.pictures)
+        timings = "| stage | seconds |\n|---|---:|\n" + "\n".join(f"| {n} | {t:.2f} |" for n, t in result.timings)
+        return str(result.mesh), photo, depth, normals, result.report, timings, [str(p) for p in result.downloads]
+
+    # Gradio passes the inputs by position, in the order of ``inputs`` below (the AppRequest's fields), and the
+    # request and the progress bar by their annotations.
+    def reconstruct(
+        example: bool,
+        photo: str | None,
+        depth: str | None,
+        normal: str | None,
+        mask: str | None,
+        depth_kind: str,
+        depth_scale: float | None,
+        normal_convention: str,
+        domain: str,
+        camera: str,
+        camera_value: float | None,
+        median_depth: float | None,
+        anchor: str,
+        fusion: str,
+        prior_weight: float | None,
+        k: float | None,
+        decimate: float,
+        watertight: bool,
+        request: gr.Request,
+        progress=gr.Progress(),  # noqa: B008  (Gradio's way of asking for a progress bar)
+    ):
+        if example:  # it brings its own image and cues
+            photo = depth = normal = mask = None
+        elif photo is None:
+            raise gr.Error("upload a photo first, or run the built-in example", print_exception=False)
+        app_request = AppRequest(
+            photo=photo,
+            depth=depth,
+            normal=normal,
+            mask=mask,
+            depth_kind=depth_kind,
+            depth_scale=depth_scale,
+            normal_convention=normal_convention,
+            domain=domain,
+            camera=camera,
+            camera_value=camera_value,
+            median_depth=median_depth,
+            anchor=parse_anchor(anchor),
+            fusion=fusion,
+            prior_weight=prior_weight,
+            k=2.0 if k is None else k,
+            decimate=decimate,
+            watertight=watertight,
+        )
+        yield from run(app_request, request.session_hash, progress)
+
+    with gr.Blocks(title="geowizard-recon", analytics_enabled=False, delete_cache=CACHE_CLEANUP) as page:
+        gr.Markdown(
+            "## geowizard-recon: a photo to a 3-D mesh\n"
+            f"Depth and normal cues from GeoWizard or from your files; camera, scale and BiNI integration as in "
+            f"`recon-mesh`. Predictor: {settings.predictor}. Uploads up to {settings.max_upload_mb:g} MB and "
+            f"{settings.max_pixels / 1e6:g} megapixels; a run may take {settings.time_limit_s:g} s."
+        )
+        with gr.Row():
+            with gr.Column(scale=1, min_width=320):
+                photo = gr.File(label="Photo", file_types=["image"], elem_id="photo")
+                with gr.Row():
+                    run_button = gr.Button("Reconstruct", variant="primary", elem_id="reconstruct")
+                    example_button = gr.Button("Run the built-in example", elem_id="example")
+                with gr.Accordion("Cues (optional: predicted by GeoWizard when missing)", open=False):
+                    depth = gr.File(label="Depth cue (.npy, 16-bit .png, .exr)", elem_id="depth")
+                    normal = gr.File(label="Normal cue (.npy, .png)", elem_id="normal")
+                    mask = gr.File(label="Mask (.png nonzero, .npy)", elem_id="mask")
+                    depth_kind = gr.Radio(["affine", "metric"], value="affine", label="Depth kind")
+                    depth_scale = gr.Number(None, label="16-bit depth PNG: stored value per metre")
+                    convention = gr.Dropdown(sorted(CONVENTIONS), value="geowizard", label="Normal convention")
+                domain = gr.Radio(list(DOMAINS), value="indoor", label="Scene domain")
+                with gr.Accordion("Camera", open=False):
+                    camera = gr.Radio(list(CAMERA_MODES), value=next(iter(CAMERA_MODES)), label="Camera from")
+                    camera_value = gr.Number(None, label="Value (degrees, pixels or mm)", minimum=0)
+                with gr.Accordion("Scale gauge", open=False):
+                    median_depth = gr.Number(None, label="Median depth, metres (empty: the domain's default)")
+                    anchor = gr.Textbox("", label="Or a known depth: ROW COL METRES", placeholder="e.g. 240 320 2.5")
+                with gr.Accordion("BiNI integration", open=False):
+                    fusion = gr.Dropdown(list(FUSIONS), value="auto", label="Fusion of the depth cue and the normals")
+                    prior_weight = gr.Number(
+                        None, label=f"Prior weight (fusion 'prior'; recommended {RECOMMENDED_PRIOR_WEIGHT:g})"
+                    )
+                    k = gr.Number(2.0, label="Discontinuity sharpness k", minimum=0)
+                with gr.Accordion("Mesh", open=False):
+                    decimate = gr.Slider(0.05, 1.0, value=1.0, step=0.05, label="Keep this fraction of the faces")
+                    watertight = gr.Checkbox(False, label="Watertight (screened Poisson; vertex colours)")
+            with gr.Column(scale=2):
+                model = gr.Model3D(label="Mesh", clear_color=(1.0, 1.0, 1.0, 1.0), height=480, elem_id="mesh")
+                with gr.Row():
+                    shown_photo = gr.Image(label="Photo", type="filepath", format="png", elem_id="shown-photo")
+                    shown_depth = gr.Image(label="Depth", type="filepath", format="png", elem_id="shown-depth")
+                    shown_normals = gr.Image(label="Normals", type="filepath", format="png", elem_id="shown-normals")
+                report = gr.Markdown(elem_id="report")
+                timings = gr.Markdown(elem_id="timings")
+                downloads = gr.File(label="Downloads", file_count="multiple", interactive=False, elem_id="downloads")
+        form = [depth_kind, depth_scale, convention, domain, camera, camera_value, median_depth, anchor]
+        form += [fusion, prior_weight, k, decimate, watertight]
+        shown = [model, shown_photo, shown_depth, shown_normals, report, timings, downloads]
+        # One queue for both buttons, as many at a time as there are workers.
+        limit = dict(concurrency_id="reconstruction", concurrency_limit=len(workers.workers))
+        files = [photo, depth, normal, mask]
+        run_button.click(reconstruct, [gr.State(False), *files, *form], shown, **limit)
+        example_button.click(reconstruct, [gr.State(True), *files, *form], shown, **limit)
+
+        def close(request: gr.Request) -> None:
+            sessions.close(request.session_hash or "anonymous")
+
+        page.unload(close)
+    return page
+
+
+def page_theme():
+    """Gradio's default theme with the system's fonts: the default downloads Google fonts, and a server
+    without internet would wait for them."""
+    system = ["ui-sans-serif", "system-ui", "sans-serif"]
+    return gr.themes.Default(font=system, font_mono=["ui-monospace", "monospace"])
+
+
+def parse_anchor(text: str) -> tuple[float, float, float] | None:
+    """The known-depth field, "ROW COL METRES", as three numbers (None when empty)."""
+    if not text or not text.strip():
+        return None
+    try:
+        values = tuple(float(v) for v in text.split())
+    except ValueError:
+        values = ()
+    if len(values) != 3:
+        raise gr.Error(f"a known depth is ROW COL METRES (three numbers), got {text!r}", print_exception=False)
+    return values
