@@ -106,8 +106,8 @@ def test_the_settings_reach_the_mesh(small_scene, tmp_path):
         (tmp_path / name).mkdir()
         return run_request(scene_request(small_scene, **settings), tmp_path / name)
 
-    faces = [len(trimesh.load(run(name, decimate=f).mesh, force="mesh", process=False).faces) for name, f in (("a", 1), ("b", 0.25))]
-    assert 0.2 * faces[0] <= faces[1] <= 0.35 * faces[0]
+    full, light = (trimesh.load(run(name, decimate=f).mesh, force="mesh") for name, f in (("a", 1), ("b", 0.25)))
+    assert 0.2 * len(full.faces) <= len(light.faces) <= 0.35 * len(full.faces)
     given = run("fov", camera="horizontal field of view (degrees)", camera_value=60)
     assert "**Camera** (given)" in given.report and "horizontal field of view 60.0°" in given.report
 
