@@ -168,11 +168,16 @@ class _ShapeOnly:
     shape: tuple
 
 
+def _megapixels(pixels: int) -> str:
+    """One decimal (12.2), or three significant digits for small limits (0.0144)."""
+    return f"{pixels / 1e6:.1f}" if pixels >= 100_000 else f"{pixels / 1e6:.3g}"
+
+
 def check_pixel_count(width: int, height: int, max_pixels: int, path: "str | os.PathLike[str]") -> None:
     """Raise :class:`InputError` when ``width`` × ``height`` exceeds ``max_pixels``."""
     if width * height > max_pixels:
         raise InputError(
-            f"{width}x{height} is {width * height / 1e6:.1f} megapixels, over the limit of "
+            f"{width}x{height} is {_megapixels(width * height)} megapixels, over the limit of "
             f"{max_pixels / 1e6:g} (--max-pixels)",
             path,
         )

@@ -105,7 +105,7 @@ def serve(args: argparse.Namespace) -> int:
     from geowizard.config import PredictorConfig
 
     root = Path(tempfile.mkdtemp(prefix="recon-app-"))
-    os.environ["GRADIO_TEMP_DIR"] = str(root / "gradio")  # uploads and Gradio's cache inside our root
+    os.environ["GRADIO_TEMP_DIR"] = str(root)  # Gradio keeps its uploads and its cache in our folder
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     import_gradio()
     from recon.app.page import AppSettings, build_page, page_theme
@@ -129,7 +129,7 @@ def serve(args: argparse.Namespace) -> int:
                 server_name=args.host,
                 server_port=args.port,
                 share=args.share,
-                max_file_size=f"{args.max_upload_mb:g}mb",
+                max_file_size=int(args.max_upload_mb * 1e6),  # bytes
                 prevent_thread_lock=True,
                 quiet=True,
                 show_error=True,

@@ -8,6 +8,7 @@ root; a new run replaces the session's previous files, and closing the
 page removes them.
 """
 
+import contextlib
 import itertools
 import queue
 import shutil
@@ -35,7 +36,7 @@ class AppSettings:
     """What the server was started with (see ``recon-app --help``)."""
 
     root: Path
-    """Temporary folder of this server: the sessions' files and Gradio's cache."""
+    """Temporary folder of this server, Gradio's cache folder (its uploads) and the sessions' results."""
     predictor: str
     """What predicts missing cues, for the page's header (a checkpoint, or why there is none)."""
     max_upload_mb: float = 50.0
@@ -44,13 +45,21 @@ class AppSettings:
 
 
 class Sessions:
-    """One folder per browser session under ``root``; each run gets a fresh one and the previous is removed."""
+    """The files of each browser session: a folder of results per run, and the uploads it used.
+
+    A new run replaces the session's previous results; :meth:`close` (the page is closed) removes its
+    results and its uploads. ``root`` lies inside Gradio's cache folder, so Gradio serves the results
+    from there instead of keeping copies of its own.
+    """
 
     def __init__(self, root: Path) -> None:
         self.root = root
         self._count = itertools.count()
+        self._uploads: dict[str, set[Path]] = {}
 
-    def new_run(self, session: str) -> Path:
+    def new_run(self, session: str, uploads=()) -> Path:
+        """A fresh folder for the session's next run (its previous results removed); ``uploads`` go at close."""
+        self._uploads.setdefault(session, set()).update(Path(p) for p in uploads)
         folder = self.root / _safe(session)
         if folder.exists():
             shutil.rmtree(folder, ignore_errors=True)
@@ -60,6 +69,10 @@ class Sessions:
 
     def close(self, session: str) -> None:
         shutil.rmtree(self.root / _safe(session), ignore_errors=True)
+        for upload in self._uploads.pop(session, ()):
+            upload.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):  # Gradio keeps each upload in a folder of its own
+                upload.parent.rmdir()
 
 
 def _safe(session: str) -> str:
@@ -73,11 +86,11 @@ def build_page(settings: AppSettings, workers: WorkerPool):
     from recon.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT
     from recon.conventions import CONVENTIONS
 
-    sessions = Sessions(settings.root / "sessions")
+    sessions = Sessions(settings.root / "sessions")  # settings.root is Gradio's cache folder
 
     def run(request: AppRequest, session: str | None, progress):
         """Run ``request`` on a worker; yield the page's outputs when the mesh is ready and when the downloads are."""
-        folder = sessions.new_run(session or "anonymous")
+        folder = sessions.new_run(session or "anonymous", request.uploads().values())
         events: queue.Queue = queue.Queue()
 
         def work() -> None:
@@ -101,7 +114,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
             if kind == "stage":
                 progress((STAGES.index(value), len(STAGES)) if value in STAGES else None, desc=value)
             elif kind == "error":
-                raise gr.Error(value, print_exception=False)
+                raise gr.Error(value, duration=None, print_exception=False)  # stays until closed
             else:
                 yield outputs_of(value)
                 if kind == "done":
@@ -139,7 +152,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
         if example:  # it brings its own image and cues
             photo = depth = normal = mask = None
         elif photo is None:
-            raise gr.Error("upload a photo first, or run the built-in example", print_exception=False)
+            raise gr.Error("upload a photo first, or run the built-in example", duration=None, print_exception=False)
         app_request = AppRequest(
             photo=photo,
             depth=depth,
@@ -238,5 +251,6 @@ def parse_anchor(text: str) -> tuple[float, float, float] | None:
     except ValueError:
         values = ()
     if len(values) != 3:
-        raise gr.Error(f"a known depth is ROW COL METRES (three numbers), got {text!r}", print_exception=False)
+        message = f"a known depth is ROW COL METRES (three numbers), got {text!r}"
+        raise gr.Error(message, duration=None, print_exception=False)
     return values

@@ -3,10 +3,11 @@
 Each :class:`Worker` is a child process (started with ``spawn``, so it
 shares no threads or locks with the web server) that loads the libraries,
 and the GeoWizard model when one is configured, once, then runs requests
-one at a time. The server talks to it over a pipe: a request goes in; the
-stage names, the first result (mesh and pictures) and the final result or
-a one-line error come back. A request past the time limit kills the
-process; the next request starts a fresh one.
+one at a time. The server talks to it over a pipe: a request goes in; its
+start, the stage names, the first result (mesh and pictures) and the final
+result or a one-line error come back. A request past the time limit
+(counted from its start) kills the process; the next request starts a
+fresh one.
 """
 
 from __future__ import annotations
@@ -74,18 +75,22 @@ class Worker:
         stage: Callable[[str], None] | None = None,
         shown: Callable[[AppResult], None] | None = None,
     ) -> AppResult:
-        """Run one request in the child; raises :class:`RunFailed` with a one-line message when it does not complete."""
+        """Run one request in the child; raises :class:`RunFailed` with a one-line message when it does not complete.
+
+        The time limit starts when the child takes the request up, so a worker still starting (loading
+        the model) does not count against it.
+        """
         self.start()
-        deadline = time.monotonic() + self.time_limit_s
         self._pipe.send((request, str(folder)))
+        deadline = None
         while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if deadline is not None and time.monotonic() >= deadline:
                 self.stop()
                 raise RunFailed(
                     f"the reconstruction took longer than the {self.time_limit_s:g} s time limit and was stopped"
                 )
-            if not self._pipe.poll(min(remaining, 1.0)):
+            wait = 1.0 if deadline is None else min(deadline - time.monotonic(), 1.0)
+            if not self._pipe.poll(max(wait, 0.0)):
                 if not self._process.is_alive():
                     return self._died()
                 continue
@@ -93,7 +98,9 @@ class Worker:
                 kind, value = self._pipe.recv()
             except (EOFError, OSError):
                 return self._died()
-            if kind == "stage" and stage is not None:
+            if kind == "started":
+                deadline = time.monotonic() + self.time_limit_s
+            elif kind == "stage" and stage is not None:
                 stage(value)
             elif kind == "shown" and shown is not None:
                 shown(value)
@@ -158,6 +165,7 @@ def _serve(pipe, options: Sequence[str]) -> None:
             request, folder = pipe.recv()
         except (EOFError, OSError):
             return
+        send("started", None)
         try:
             result = run_request(
                 request,

@@ -1,0 +1,225 @@
+"""recon-app in a real browser: headless Chromium (Debian's package) driven by Playwright against a served app."""
+
+import io
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import zipfile
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from recon.example import example_scene
+from tests.conftest import tiny_predictor_options
+from tests.recon.app.test_job import vertex_colors
+
+pytestmark = pytest.mark.slow
+
+#: The 3-D view's clear colour (recon.app.page): white.
+BACKGROUND = np.array([255, 255, 255])
+
+
+@pytest.fixture(scope="module")
+def browser():
+    pytest.importorskip("gradio", reason="recon-app needs Gradio (pip install 'geowizard-recon[app]')")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the browser tests need Playwright")
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("the browser tests need Chromium (Debian: apt-get install chromium)")
+    with sync_api.sync_playwright() as playwright:
+        # SwiftShader: WebGL on the CPU, so the 3-D view renders on a machine without a GPU.
+        launched = playwright.chromium.launch(
+            executable_path=chromium, headless=True, args=["--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
+        )
+        yield launched
+        launched.close()
+
+
+class ServedApp:
+    """``recon-app`` on a free port of this machine, its temporary files under ``tmp``."""
+
+    def __init__(self, tmp, *options: str) -> None:
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        self.tmp = tmp / "server-tmp"
+        self.tmp.mkdir()
+        env = {**os.environ, "TMPDIR": str(self.tmp), "PYTHONUNBUFFERED": "1"}
+        command = [sys.executable, "-m", "recon.app", "--port", str(port), *options]
+        self.process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.url = f"http://127.0.0.1:{port}/"
+        line = self.process.stdout.readline()  # the first line: "serving URL", or the error that stopped it
+        assert line.startswith(f"recon-app: serving {self.url}"), line
+
+    @property
+    def root(self):
+        """The server's temporary folder."""
+        (root,) = self.tmp.glob("recon-app-*")
+        return root
+
+    @property
+    def sessions(self):
+        return self.root / "sessions"
+
+    def stop(self) -> int:
+        self.process.send_signal(signal.SIGINT)
+        try:
+            return self.process.wait(timeout=60)
+        finally:
+            self.process.kill()
+
+
+@pytest.fixture
+def served(tmp_path, request):
+    apps = []
+
+    def serve(*options: str) -> ServedApp:
+        apps.append(ServedApp(tmp_path, *options))
+        return apps[-1]
+
+    yield serve
+    for app in apps:
+        if app.process.poll() is None:
+            app.stop()
+
+
+def wait_for_run(page, timeout_s: float = 240) -> None:
+    """Until the downloads of the run are listed (the last output to arrive)."""
+    page.wait_for_function("document.querySelectorAll('#downloads a').length >= 5", timeout=timeout_s * 1000)
+
+
+def rendered_mesh(page, timeout_s: float = 60) -> np.ndarray:
+    """(H, W, 3) screenshot of the 3-D view once the mesh covers part of it (it loads and renders after the file)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        shot = np.asarray(Image.open(io.BytesIO(page.locator("#mesh canvas").screenshot())).convert("RGB"))
+        if mesh_pixels(shot).mean() > 0.01 or time.monotonic() > deadline:
+            return shot
+        time.sleep(1)
+
+
+def mesh_pixels(shot: np.ndarray) -> np.ndarray:
+    return np.abs(shot.astype(int) - BACKGROUND).max(axis=2) > 8
+
+
+def download(page, href: str) -> bytes:
+    response = page.request.get(href)
+    assert response.ok, response.status
+    return response.body()
+
+
+def check_downloads(page, tmp_path) -> dict[str, bytes]:
+    """Every download link returns its file: the meshes load with faces and colours, the cue folders unzip."""
+    links = [link.get_attribute("href") for link in page.locator("#downloads a").all()]
+    files = {href.rsplit("/", 1)[-1]: download(page, href) for href in links}
+    assert sorted(files) == sorted(["mesh.glb", "mesh.ply", "mesh_obj.zip", "cues_monosdf.zip", "cues_nerfstudio.zip"])
+    for name in ("mesh.glb", "mesh.ply"):
+        mesh = trimesh.load(io.BytesIO(files[name]), file_type=name.split(".")[1], force="mesh", process=False)
+        assert len(mesh.faces) > 0 and len(vertex_colors(mesh)) == len(mesh.vertices)
+    with zipfile.ZipFile(io.BytesIO(files["mesh_obj.zip"])) as archive:
+        archive.extractall(tmp_path / "obj")
+    obj = trimesh.load(tmp_path / "obj" / "mesh.obj", force="mesh", process=False)
+    assert len(obj.faces) > 0 and obj.visual.material.image is not None
+    with zipfile.ZipFile(io.BytesIO(files["cues_monosdf.zip"])) as archive:
+        assert "scan1/cameras.npz" in archive.namelist() and "scan1/000000_depth.npy" in archive.namelist()
+    with zipfile.ZipFile(io.BytesIO(files["cues_nerfstudio.zip"])) as archive:
+        assert "transforms.json" in archive.namelist() and "depths/frame_000000.png" in archive.namelist()
+    return files
+
+
+def test_the_example_in_a_browser_bad_uploads_and_downloads(browser, served, tmp_path):
+    app = served()
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    page.goto(app.url)
+    page.wait_for_selector("#example")
+    page.screenshot(path=tmp_path / "before.png", full_page=True)
+
+    # An upload that is not an image: a readable message on the page, and the server goes on serving.
+    broken = tmp_path / "holiday.png"
+    broken.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    page.set_input_files("#photo input[type=file]", str(broken))
+    page.wait_for_selector("#photo >> text=holiday.png")
+    page.click("#reconstruct")
+    page.wait_for_selector("text=not a readable image", timeout=60_000)
+    text = page.inner_text("body")
+    assert "Traceback" not in text and str(app.tmp) not in text  # no stack trace, no server path
+
+    page.click("#example")
+    wait_for_run(page)
+    shot = rendered_mesh(page)
+    page.screenshot(path=tmp_path / "after.png", full_page=True)
+    covered = mesh_pixels(shot)
+    assert 0.05 < covered.mean() < 0.95, covered.mean()
+    # The textured mesh shows the photo's colours: a dark or metallic material would not.
+    photo = example_scene().image.reshape(-1, 3).mean(0)
+    seen = shot[covered].mean(0)
+    measured = {"covered": covered.mean(), "mean_rgb_seen": seen.tolist(), "mean_rgb_photo": photo.tolist()}
+    (tmp_path / "render.json").write_text(json.dumps(measured))  # beside the screenshots, for the record
+    # Measured: the matte material 27 levels off at most (the view frames the scene differently from the
+    # photo) and 1.05 times as bright; glTF's default metallic material 41 levels off and 0.69 times as bright.
+    luminance = np.array([0.299, 0.587, 0.114])
+    assert np.abs(seen - photo).max() < 35 and 0.85 < (seen @ luminance) / (photo @ luminance) < 1.25, measured
+    for picture in ("#shown-photo", "#shown-depth", "#shown-normals"):
+        size = page.locator(f"{picture} img").evaluate("img => [img.naturalWidth, img.naturalHeight]")
+        assert size == [768, 576], picture
+    assert "fx = 665.0 px" in page.locator("#report").inner_text()
+    assert "integrate" in page.locator("#timings").inner_text()
+    check_downloads(page, tmp_path)
+
+    # Closing the page removes the session's results and uploads; stopping the server removes the rest.
+    assert len(list(app.root.rglob("mesh.glb"))) == 1 and list(app.root.rglob("holiday.png"))  # served, not copied
+    page.close()
+    deadline = time.monotonic() + 30
+    while any(app.sessions.iterdir()) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not any(app.sessions.iterdir())
+    assert not list(app.root.rglob("mesh.glb")) and not list(app.root.rglob("holiday.png"))
+    assert app.stop() == 0
+    assert not list(app.tmp.glob("recon-app-*"))
+
+
+def test_a_photo_predicted_by_the_tiny_checkpoint(browser, served, tmp_path):
+    from geowizard.testing import save_tiny_checkpoint
+
+    checkpoint = save_tiny_checkpoint(tmp_path / "tiny")
+    app = served(*tiny_predictor_options(checkpoint, steps=1, resolution=32))
+    photo = tmp_path / "photo.jpg"
+    Image.fromarray(example_scene(128, 96).image).save(photo)
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    page.goto(app.url)
+    assert "GeoWizard" in page.locator("text=Predictor:").inner_text()
+    page.set_input_files("#photo input[type=file]", str(photo))
+    page.wait_for_selector("#photo >> text=photo.jpg")
+    page.click("#reconstruct")
+    wait_for_run(page)
+    assert "predicted by GeoWizard" in page.locator("#report").inner_text()
+    assert mesh_pixels(rendered_mesh(page)).mean() > 0.01
+    check_downloads(page, tmp_path)
+
+
+def test_the_limits_of_a_shared_machine(browser, served, tmp_path):
+    app = served("--max-upload-mb", "0.05", "--max-pixels", "10000", "--time-limit", "2")
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    page.goto(app.url)
+    big = tmp_path / "big.png"
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (200, 200, 3), dtype=np.uint8)).save(big)  # 120 kB
+    page.set_input_files("#photo input[type=file]", str(big))
+    page.wait_for_selector("text=/exceed|too large/i", timeout=30_000)
+    many = tmp_path / "many.png"
+    Image.fromarray(np.zeros((120, 120, 3), np.uint8)).save(many)  # 14400 pixels, a few hundred bytes
+    page.set_input_files("#photo input[type=file]", str(many))
+    page.wait_for_selector("#photo >> text=many.png")
+    page.click("#reconstruct")
+    page.screenshot(path=tmp_path / "limits.png", full_page=True)
+    page.wait_for_selector("text=/0.0144 megapixels, over the limit of 0.01/", timeout=60_000)
+    page.click("#example")  # the full-size example takes longer than 2 s
+    page.wait_for_selector("text=/2 s time limit/", timeout=60_000)
+    text = page.inner_text("body")
+    assert "Traceback" not in text and str(app.tmp) not in text
