@@ -12,15 +12,18 @@ install: system-deps torch .installed
 
 # The editable install is redone only when pyproject.toml changes (delete .installed to force it).
 .installed: pyproject.toml
-	$(PYTHON) -m pip install --quiet -e ".[test,ray]"
+	$(PYTHON) -m pip install --quiet -e ".[test,ray,app]"
 	touch $@
 
-# open3d needs libusb at import time.
+# open3d needs libusb at import time; recon-app's browser tests drive Debian's Chromium.
 system-deps:
-	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
-		echo "installing libusb-1.0-0 (needed by open3d)"; \
+	@missing=; \
+	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || missing="$$missing libusb-1.0-0"; \
+	command -v chromium >/dev/null || missing="$$missing chromium"; \
+	if [ -n "$$missing" ]; then \
+		echo "installing$$missing (open3d needs libusb; the browser tests need chromium)"; \
 		if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
-		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; \
+		$$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq $$missing; \
 	fi
 
 torch:

@@ -1,13 +1,14 @@
-"""``python -m recon mesh|cues|eval ...`` runs ``recon-mesh``, ``recon-cues`` or ``recon-eval``."""
+"""``python -m recon mesh|cues|eval|app ...`` runs ``recon-mesh``, ``recon-cues``, ``recon-eval`` or ``recon-app``."""
 
 import sys
 
-TOOLS = {"mesh": "recon.cli", "cues": "recon.cues.cli", "eval": "recon.evaluation.cli"}
+TOOLS = {"mesh": "recon.cli", "cues": "recon.cues.cli", "eval": "recon.evaluation.cli", "app": "recon.app.cli"}
 USAGE = (
-    "usage: python -m recon {mesh,cues,eval} ...  (the same as recon-mesh, recon-cues and recon-eval ...)\n"
+    "usage: python -m recon {mesh,cues,eval,app} ...  (the same as recon-mesh, recon-cues, recon-eval, recon-app)\n"
     "  mesh   a photo (or a folder of photos) to a mesh\n"
     "  cues   monocular cues for MonoSDF, SDFStudio, nerfstudio and dn-splatter\n"
-    "  eval   score depth and normal predictions on the benchmarks"
+    "  eval   score depth and normal predictions on the benchmarks\n"
+    "  app    the local web page: reconstruct, inspect and download"
 )
 
 
@@ -22,7 +23,7 @@ def main(argv: "list[str] | None" = None) -> int:
         print(f"geowizard-recon {__version__}")
         return 0
     if argv[0] not in TOOLS:
-        print(f"python -m recon: error: unknown tool {argv[0]!r}; choose mesh, cues or eval", file=sys.stderr)
+        print(f"python -m recon: error: unknown tool {argv[0]!r}; choose mesh, cues, eval or app", file=sys.stderr)
         return 2
     import importlib
 

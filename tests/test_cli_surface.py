@@ -15,11 +15,17 @@ TOOLS = ["recon-mesh", "recon-cues", "geowizard"]
 
 def parsers():
     from geowizard.cli import build_parser as geowizard_parser
+    from recon.app.cli import build_parser as app_parser
     from recon.cli import build_parser as mesh_parser
     from recon.cues.cli import build_parser as cues_parser
 
     predict = geowizard_parser().commands["predict"]
-    return {"recon-mesh": mesh_parser(), "recon-cues": cues_parser(), "geowizard predict": predict}
+    return {
+        "recon-mesh": mesh_parser(),
+        "recon-cues": cues_parser(),
+        "geowizard predict": predict,
+        "recon-app": app_parser(),
+    }
 
 
 @pytest.mark.parametrize(
@@ -29,10 +35,12 @@ def parsers():
         ["recon-cues", "--version"],
         ["geowizard", "--version"],
         ["recon-eval", "--version"],
+        ["recon-app", "--version"],
         [sys.executable, "-m", "recon", "--version"],
         [sys.executable, "-m", "recon", "eval", "--version"],
         [sys.executable, "-m", "recon", "mesh", "--version"],
         [sys.executable, "-m", "recon", "cues", "--version"],
+        [sys.executable, "-m", "recon", "app", "--version"],
         [sys.executable, "-m", "geowizard", "--version"],
     ],
 )
@@ -45,12 +53,12 @@ def test_every_tool_has_a_version_and_runs_as_a_module(command):
 
 def test_python_m_recon_lists_its_tools():
     done = subprocess.run([sys.executable, "-m", "recon"], capture_output=True, text=True)
-    assert done.returncode == 2 and all(tool in done.stdout for tool in ("mesh", "cues", "eval"))
+    assert done.returncode == 2 and all(tool in done.stdout for tool in ("mesh", "cues", "eval", "app"))
     done = subprocess.run([sys.executable, "-m", "recon", "paint"], capture_output=True, text=True)
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown tool" in done.stderr
 
 
-@pytest.mark.parametrize("tool", ["recon-mesh", "recon-cues", "geowizard predict"])
+@pytest.mark.parametrize("tool", ["recon-mesh", "recon-cues", "geowizard predict", "recon-app"])
 def test_every_option_has_help_and_its_default_comes_from_the_config(tool):
     import argparse
 
@@ -63,6 +71,7 @@ def test_every_option_has_help_and_its_default_comes_from_the_config(tool):
         "recon-mesh": ["a", "b"],
         "recon-cues": ["a", "b", "--format", "monosdf"],
         "geowizard predict": ["a", "-o", "b"],
+        "recon-app": [],
     }[tool]
     args = parser.parse_args(minimal)
     assert PredictorConfig.from_args(args) == PredictorConfig()  # one source of the predictor's defaults

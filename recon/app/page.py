@@ -20,7 +20,7 @@ import gradio as gr  # this module is the app's Gradio edge: recon.app.cli check
 
 from recon.app.job import CAMERA_MODES, AppRequest, AppResult
 from recon.app.worker import RunFailed, WorkerPool
-from recon.errors import one_line
+from recon.errors import InputError, one_line
 
 __all__ = ["AppSettings", "build_page", "page_theme"]
 
@@ -114,11 +114,18 @@ def build_page(settings: AppSettings, workers: WorkerPool):
             if kind == "stage":
                 progress((STAGES.index(value), len(STAGES)) if value in STAGES else None, desc=value)
             elif kind == "error":
-                raise gr.Error(value, duration=None, print_exception=False)  # stays until closed
+                yield failed(value)
+                return
             else:
                 yield outputs_of(value)
                 if kind == "done":
                     return
+
+    def failed(message: str) -> tuple:
+        """The outputs of a run that failed: cleared, the message where the report goes (until the next run),
+        and a notice at the top of the page."""
+        gr.Warning(message, title="Could not reconstruct")
+        return None, None, None, None, f"**Could not reconstruct**: {message}", "", None
 
     def outputs_of(result: AppResult) -> tuple:
         photo, depth, normals = (str(p) for p in result.pictures)
@@ -152,7 +159,13 @@ def build_page(settings: AppSettings, workers: WorkerPool):
         if example:  # it brings its own image and cues
             photo = depth = normal = mask = None
         elif photo is None:
-            raise gr.Error("upload a photo first, or run the built-in example", duration=None, print_exception=False)
+            yield failed("upload a photo first, or run the built-in example")
+            return
+        try:
+            anchor_values = parse_anchor(anchor)
+        except InputError as error:
+            yield failed(str(error))
+            return
         app_request = AppRequest(
             photo=photo,
             depth=depth,
@@ -165,7 +178,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
             camera=camera,
             camera_value=camera_value,
             median_depth=median_depth,
-            anchor=parse_anchor(anchor),
+            anchor=anchor_values,
             fusion=fusion,
             prior_weight=prior_weight,
             k=2.0 if k is None else k,
@@ -251,6 +264,5 @@ def parse_anchor(text: str) -> tuple[float, float, float] | None:
     except ValueError:
         values = ()
     if len(values) != 3:
-        message = f"a known depth is ROW COL METRES (three numbers), got {text!r}"
-        raise gr.Error(message, duration=None, print_exception=False)
+        raise InputError(f"a known depth is ROW COL METRES (three numbers), got {text!r}")
     return values

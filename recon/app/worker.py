@@ -12,8 +12,10 @@ fresh one.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
+import os
 import queue
 import threading
 import time
@@ -26,6 +28,9 @@ from recon.errors import one_line
 __all__ = ["RunFailed", "Worker", "WorkerPool"]
 
 log = logging.getLogger(__name__)
+
+#: Niceness of the writing of the downloads (0 normal, 19 lowest): after the mesh is shown.
+DOWNLOADS_NICENESS = 10
 
 
 class RunFailed(Exception):
@@ -149,7 +154,6 @@ def _serve(pipe, options: Sequence[str]) -> None:
     """The child's loop: warm up, then answer requests until the server closes the pipe."""
     import functools
 
-    from recon.app.job import run_request
     from recon.cli import make_predictor
 
     get_predictor = functools.partial(make_predictor, reuse=True)
@@ -166,19 +170,36 @@ def _serve(pipe, options: Sequence[str]) -> None:
         except (EOFError, OSError):
             return
         send("started", None)
-        try:
-            result = run_request(
-                request,
-                folder,
-                options=options,
-                stage=lambda name: send("stage", name),
-                shown=lambda partial: send("shown", partial),
-                get_predictor=get_predictor,
-            )
-        except Exception as error:
-            send("error", page_message(error, request, folder))
-        else:
-            send("done", result)
+        # A thread per request: the downloads lower its priority (below), and the change ends with it.
+        thread = threading.Thread(target=_answer, args=(send, request, folder, options, get_predictor))
+        thread.start()
+        thread.join()
+
+
+def _answer(send, request: AppRequest, folder: str, options: Sequence[str], get_predictor) -> None:
+    """Run one request and send its stages, its first result, and its result or error."""
+    from recon.app.job import run_request
+
+    def shown(partial: AppResult) -> None:
+        send("shown", partial)
+        # The page now draws the mesh (on a machine without a GPU, with the CPU): the other formats
+        # are written at a lower priority so that the drawing goes first.
+        with contextlib.suppress(OSError, AttributeError):  # setpriority: POSIX only
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), DOWNLOADS_NICENESS)
+
+    try:
+        result = run_request(
+            request,
+            folder,
+            options=options,
+            stage=lambda name: send("stage", name),
+            shown=shown,
+            get_predictor=get_predictor,
+        )
+    except Exception as error:
+        send("error", page_message(error, request, folder))
+    else:
+        send("done", result)
 
 
 def _warm_up(options: Sequence[str], get_predictor) -> None:

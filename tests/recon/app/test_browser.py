@@ -52,7 +52,7 @@ class ServedApp:
         self.tmp = tmp / "server-tmp"
         self.tmp.mkdir()
         env = {**os.environ, "TMPDIR": str(self.tmp), "PYTHONUNBUFFERED": "1"}
-        command = [sys.executable, "-m", "recon.app", "--port", str(port), *options]
+        command = [sys.executable, "-m", "recon", "app", "--port", str(port), *options]
         self.process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.url = f"http://127.0.0.1:{port}/"
         line = self.process.stdout.readline()  # the first line: "serving URL", or the error that stopped it
@@ -88,6 +88,12 @@ def served(tmp_path, request):
     for app in apps:
         if app.process.poll() is None:
             app.stop()
+
+
+def upload(page, path) -> None:
+    """Give the photo input a file and wait until the page lists it (slow while a worker loads a model)."""
+    page.set_input_files("#photo input[type=file]", str(path))
+    page.wait_for_selector(f"#photo >> text={path.name}", timeout=120_000)
 
 
 def wait_for_run(page, timeout_s: float = 240) -> None:
@@ -144,10 +150,9 @@ def test_the_example_in_a_browser_bad_uploads_and_downloads(browser, served, tmp
     # An upload that is not an image: a readable message on the page, and the server goes on serving.
     broken = tmp_path / "holiday.png"
     broken.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
-    page.set_input_files("#photo input[type=file]", str(broken))
-    page.wait_for_selector("#photo >> text=holiday.png")
+    upload(page, broken)
     page.click("#reconstruct")
-    page.wait_for_selector("text=not a readable image", timeout=60_000)
+    page.wait_for_selector("#report >> text=not a readable image", timeout=60_000)  # and a notice at the top
     text = page.inner_text("body")
     assert "Traceback" not in text and str(app.tmp) not in text  # no stack trace, no server path
 
@@ -195,8 +200,7 @@ def test_a_photo_predicted_by_the_tiny_checkpoint(browser, served, tmp_path):
     page = browser.new_page(viewport={"width": 1400, "height": 1100})
     page.goto(app.url)
     assert "GeoWizard" in page.locator("text=Predictor:").inner_text()
-    page.set_input_files("#photo input[type=file]", str(photo))
-    page.wait_for_selector("#photo >> text=photo.jpg")
+    upload(page, photo)
     page.click("#reconstruct")
     wait_for_run(page)
     assert "predicted by GeoWizard" in page.locator("#report").inner_text()
@@ -214,12 +218,10 @@ def test_the_limits_of_a_shared_machine(browser, served, tmp_path):
     page.wait_for_selector("text=/exceed|too large/i", timeout=30_000)
     many = tmp_path / "many.png"
     Image.fromarray(np.zeros((120, 120, 3), np.uint8)).save(many)  # 14400 pixels, a few hundred bytes
-    page.set_input_files("#photo input[type=file]", str(many))
-    page.wait_for_selector("#photo >> text=many.png")
+    upload(page, many)
     page.click("#reconstruct")
-    page.screenshot(path=tmp_path / "limits.png", full_page=True)
-    page.wait_for_selector("text=/0.0144 megapixels, over the limit of 0.01/", timeout=60_000)
+    page.wait_for_selector("#report >> text=/0.0144 megapixels, over the limit of 0.01/", timeout=60_000)
     page.click("#example")  # the full-size example takes longer than 2 s
-    page.wait_for_selector("text=/2 s time limit/", timeout=60_000)
+    page.wait_for_selector("#report >> text=/2 s time limit/", timeout=60_000)
     text = page.inner_text("body")
     assert "Traceback" not in text and str(app.tmp) not in text
