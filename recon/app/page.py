@@ -48,28 +48,33 @@ class Sessions:
     """The files of each browser session: a folder of results per run, and the uploads it used.
 
     A new run replaces the session's previous results; :meth:`close` (the page is closed) removes its
-    results and its uploads. ``root`` lies inside Gradio's cache folder, so Gradio serves the results
-    from there instead of keeping copies of its own.
+    results and its uploads. Both lie inside ``root``, Gradio's cache folder, so Gradio serves the
+    results from there instead of keeping copies of its own, and nothing outside it is ever removed.
     """
 
     def __init__(self, root: Path) -> None:
         self.root = root
+        self.results = root / "sessions"
         self._count = itertools.count()
         self._uploads: dict[str, set[Path]] = {}
+        self._lock = threading.Lock()  # the handlers run in Gradio's threads
 
     def new_run(self, session: str, uploads=()) -> Path:
         """A fresh folder for the session's next run (its previous results removed); ``uploads`` go at close."""
-        self._uploads.setdefault(session, set()).update(Path(p) for p in uploads)
-        folder = self.root / _safe(session)
-        if folder.exists():
+        mine = {Path(p).resolve() for p in uploads}
+        with self._lock:
+            self._uploads.setdefault(session, set()).update(p for p in mine if p.is_relative_to(self.root.resolve()))
+            folder = self.results / _safe(session)
             shutil.rmtree(folder, ignore_errors=True)
-        run = folder / f"run-{next(self._count)}"
-        run.mkdir(parents=True)
+            run = folder / f"run-{next(self._count)}"
+            run.mkdir(parents=True)
         return run
 
     def close(self, session: str) -> None:
-        shutil.rmtree(self.root / _safe(session), ignore_errors=True)
-        for upload in self._uploads.pop(session, ()):
+        with self._lock:
+            shutil.rmtree(self.results / _safe(session), ignore_errors=True)
+            uploads = self._uploads.pop(session, ())
+        for upload in uploads:
             upload.unlink(missing_ok=True)
             with contextlib.suppress(OSError):  # Gradio keeps each upload in a folder of its own
                 upload.parent.rmdir()
@@ -86,7 +91,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
     from recon.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT
     from recon.conventions import CONVENTIONS
 
-    sessions = Sessions(settings.root / "sessions")  # settings.root is Gradio's cache folder
+    sessions = Sessions(settings.root)
 
     def run(request: AppRequest, session: str | None, progress):
         """Run ``request`` on a worker; yield the page's outputs when the mesh is ready and when the downloads are."""

@@ -17,16 +17,28 @@ def test_the_known_depth_field():
 
 
 def test_a_session_keeps_only_its_last_run_and_closing_removes_its_results_and_uploads(tmp_path):
-    sessions = Sessions(tmp_path / "sessions")
-    upload = tmp_path / "gradio-upload-3f2a" / "photo.jpg"
-    upload.parent.mkdir()
+    sessions = Sessions(tmp_path / "cache")
+    upload = tmp_path / "cache" / "gradio-upload-3f2a" / "photo.jpg"
+    upload.parent.mkdir(parents=True)
     upload.write_bytes(b"jpeg")
-    first = sessions.new_run("abc123", [str(upload)])
+    elsewhere = tmp_path / "user" / "photo.jpg"  # a path from outside the cache is never removed
+    elsewhere.parent.mkdir()
+    elsewhere.write_bytes(b"jpeg")
+    first = sessions.new_run("abc123", [str(upload), str(elsewhere)])
     (first / "mesh.glb").write_bytes(b"glb")
     second = sessions.new_run("abc123")
     assert second.is_dir() and not first.exists()
     other = sessions.new_run("other")
     sessions.close("abc123")
     assert not second.parent.exists() and not upload.exists() and not upload.parent.exists()
+    assert elsewhere.exists()
     assert other.is_dir()  # another session's files stay
-    assert sessions.new_run("../../etc").parent == tmp_path / "sessions" / "etc"  # a session id is never a path
+    assert sessions.new_run("../../etc").parent == tmp_path / "cache" / "sessions" / "etc"  # an id is never a path
+
+
+def test_the_server_listens_on_this_machine_only_unless_told():
+    from recon.app.cli import build_parser
+
+    args = build_parser().parse_args([])
+    assert (args.host, args.port, args.share, args.workers) == ("127.0.0.1", 7860, False, 1)
+    assert args.max_upload_mb > 0 and args.max_pixels > 0 and args.time_limit > 0
