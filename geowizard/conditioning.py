@@ -10,6 +10,8 @@ part (4 values) and puts the domain into a text prompt.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
@@ -45,12 +47,24 @@ def domain_embedding(domain: str) -> np.ndarray:
 
 def class_labels(domain: str, members: int, *, version: str = "v1") -> torch.Tensor:
     """(2 * members, 10 | 4) float32 class labels for a batch laid out [depth × members, normal × members]."""
+    return batch_class_labels([domain] * members, version=version)
+
+
+def batch_class_labels(domains: Sequence[str], *, version: str = "v1") -> torch.Tensor:
+    """(2B, 10 | 4) float32 class labels for B samples laid out [depth × B, normal × B].
+
+    Row i (depth) and row B + i (normal) belong to sample i, whose domain is ``domains[i]``: the
+    geometry part is repeated per branch, the domain part (v1 only) tiled over both branches.
+    """
+    if version not in ("v1", "v2"):
+        raise ValueError(f"version must be 'v1' or 'v2', got {version!r}")
     rows = []
     for geometry in ("depth", "normal"):
-        label = geometry_embedding(geometry)
-        if version == "v1":
-            label = np.concatenate([label, domain_embedding(domain)])
-        rows += [label] * members
+        for domain in domains:
+            label = geometry_embedding(geometry)
+            if version == "v1":
+                label = np.concatenate([label, domain_embedding(domain)])
+            rows.append(label)
     return torch.tensor(np.stack(rows), dtype=torch.float32)
 
 

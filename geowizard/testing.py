@@ -73,7 +73,7 @@ def released_size_pipeline():
 
 
 def _unet(
-    class_dim: int,
+    class_dim: int | None,
     widths: tuple[int, ...],
     *,
     head_dims: tuple[int, ...],
@@ -81,14 +81,19 @@ def _unet(
     layers_per_block: int = 2,
     norm_groups: int = 32,
     sample_size: int = 8,
+    in_channels: int = 8,
 ):
-    """GeoWizard's UNet layout at the given widths: cross-attention at every level but the deepest."""
+    """GeoWizard's UNet layout at the given widths: cross-attention at every level but the deepest.
+
+    ``class_dim=None`` and ``in_channels=4``: Stable Diffusion 2's UNet (no class embedding).
+    """
     from diffusers import UNet2DConditionModel
 
     levels = len(widths)
+    classes = {} if class_dim is None else dict(class_embed_type="projection")
     return UNet2DConditionModel(
         sample_size=sample_size,
-        in_channels=8,
+        in_channels=in_channels,
         out_channels=4,
         block_out_channels=widths,
         layers_per_block=layers_per_block,
@@ -98,8 +103,8 @@ def _unet(
         attention_head_dim=head_dims,
         norm_num_groups=norm_groups,
         use_linear_projection=True,
-        class_embed_type="projection",
         projection_class_embeddings_input_dim=class_dim,
+        **classes,
     )
 
 
@@ -165,6 +170,34 @@ def save_tiny_checkpoint(path: "str | os.PathLike[str]", version: str = "v1", *,
     return root
 
 
+#: The text width of :func:`save_tiny_sd2_base`: unlike the tiny CLIP image embedding (32), so a v1 UNet
+#: built from it re-initialises its cross-attention keys and values, as GeoWizard's from SD2 (1024 vs 768).
+TINY_SD2_TEXT_DIM = 48
+
+
+def save_tiny_sd2_base(path: "str | os.PathLike[str]", *, seed: int = 0) -> Path:
+    """Write a tiny random Stable-Diffusion-2-style base and return its folder: what training starts from.
+
+    ``unet/`` (4 input channels, no class embedding, cross-attention width
+    :data:`TINY_SD2_TEXT_DIM`), ``vae/``, ``scheduler/``, ``tokenizer/``, ``text_encoder/``.
+    """
+    root = Path(path)
+    root.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    unet = _unet(
+        None,
+        (32, 64),
+        head_dims=(2, 4),
+        context_dim=TINY_SD2_TEXT_DIM,
+        layers_per_block=1,
+        norm_groups=8,
+        in_channels=4,
+    )
+    unet.save_pretrained(root / "unet")
+    _save_tiny_sd2(root, text_dim=TINY_SD2_TEXT_DIM)
+    return root
+
+
 def save_released_size_checkpoint(path: "str | os.PathLike[str]") -> Path:
     """:func:`released_size_pipeline` written in the released v1 layout (about 5 GB): for timing workers that
     load a checkpoint of the real size (``benchmarks/batch_throughput.py --full-size``). Random weights."""
@@ -204,7 +237,7 @@ def _write_model_index(root: Path) -> None:
     (root / "model_index.json").write_text(json.dumps(index, indent=2))
 
 
-def _save_tiny_sd2(base: Path) -> None:
+def _save_tiny_sd2(base: Path, *, text_dim: int = _CONTEXT_DIM) -> None:
     from transformers import CLIPTextConfig, CLIPTextModel
 
     tiny_vae().save_pretrained(base / "vae")
@@ -212,7 +245,7 @@ def _save_tiny_sd2(base: Path) -> None:
     tokenizer = _tiny_tokenizer(base / "tokenizer")
     text = CLIPTextConfig(
         vocab_size=len(tokenizer),
-        hidden_size=_CONTEXT_DIM,
+        hidden_size=text_dim,
         intermediate_size=37,
         num_hidden_layers=2,
         num_attention_heads=4,

@@ -1,0 +1,133 @@
+"""The settings of a training run, as one frozen dataclass with YAML in and out, and the two presets.
+
+``reference`` is what the reference trainer runs (spec §4–§5: AdamW 3e-5 with weight decay 0.01 on
+every parameter and 10× the rate on the class embedding, a constant rate, clipping at norm 1, EMA,
+4 × 8 GPUs × 8 accumulation = 256 samples per step, 100 epochs); ``paper`` is the paper's account of
+it (Adam at 1e-5, no weight decay, 20,000 steps), everything else equal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+__all__ = ["PRESETS", "TrainConfig", "load_config", "save_config"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every setting of a run; :func:`save_config` writes the resolved copy a run keeps beside its checkpoints."""
+
+    version: Literal["v1", "v2"] = "v1"
+    """GeoWizard v1 (CLIP image context, 10-value class label) or v2 (text context, 4-value label)."""
+    init: Literal["sd2", "geowizard"] = "sd2"
+    """Start from Stable Diffusion 2 (training from scratch) or a released GeoWizard UNet (fine-tuning)."""
+    base: str = "stabilityai/stable-diffusion-2"
+    """The Stable Diffusion 2 folder or Hub id (its UNet for ``init="sd2"``; its VAE, scheduler and, for v2,
+    text encoder always)."""
+    checkpoint: str | None = None
+    """``init="geowizard"``: the released checkpoint folder or Hub id to fine-tune."""
+    image_encoder: str = "lambdalabs/sd-image-variations-diffusers"
+    """v1: where the CLIP image encoder and its preprocessing come from (the reference's hard-coded id)."""
+    image_embed_dim: int = 768
+    """v1: width of the CLIP image embedding, the UNet's cross-attention width."""
+    optimizer: Literal["adamw", "adam"] = "adamw"
+    learning_rate: float = 3e-5
+    weight_decay: float = 0.01
+    """Applied to every parameter, norms and biases included, as the reference does."""
+    class_embedding_lr_mult: float = 10.0
+    """The class embedding's learning rate is this many times ``learning_rate``."""
+    lr_warmup_steps: int = 0
+    max_grad_norm: float = 1.0
+    train_batch_size: int = 4
+    """Samples per process and micro-batch."""
+    gradient_accumulation_steps: int = 8
+    max_train_steps: int | None = None
+    """Optimiser steps; None: ``num_train_epochs`` epochs."""
+    num_train_epochs: int = 100
+    use_ema: bool = True
+    ema_max_decay: float = 0.9999
+    gradient_checkpointing: bool = True
+    mixed_precision: Literal["no", "bf16", "fp16"] = "no"
+    seed: int = 1234
+    resolution: tuple[int, int] = (576, 768)
+    """(height, width) of the training crops."""
+    noise_levels: int = 10
+    noise_discount: float = 0.9
+    noise_ratio_range: tuple[float, float] = (1.5, 3.0)
+    checkpointing_steps: int = 1000
+    output_dir: str = "geowizard-run"
+    datasets: tuple[str, ...] = field(default_factory=tuple)
+    """Dataset folders (the generic folder layout) or adapter specifications."""
+
+    def __post_init__(self) -> None:
+        choices = {
+            "version": ("v1", "v2"),
+            "init": ("sd2", "geowizard"),
+            "optimizer": ("adamw", "adam"),
+            "mixed_precision": ("no", "bf16", "fp16"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.init == "geowizard" and not self.checkpoint:
+            raise ValueError("init='geowizard' fine-tunes a released checkpoint: give checkpoint")
+        for name in ("train_batch_size", "gradient_accumulation_steps", "num_train_epochs", "checkpointing_steps"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+
+
+#: Named starting points; a YAML file names one with ``preset:`` and overrides what it changes.
+PRESETS = {
+    "reference": TrainConfig(),
+    "paper": TrainConfig(optimizer="adam", learning_rate=1e-5, weight_decay=0.0, max_train_steps=20_000),
+}
+
+#: Fields whose YAML lists are tuples in the dataclass.
+_TUPLES = {"resolution", "noise_ratio_range", "datasets"}
+
+
+def load_config(path: "str | os.PathLike[str]") -> TrainConfig:
+    """Read a YAML run file: ``preset:`` (default ``reference``) plus any fields to change.
+
+    Unknown keys are refused with the file named (a misspelt setting must not be ignored).
+    """
+    import yaml
+
+    from recon.errors import InputError
+
+    path = Path(path)
+    try:
+        values = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as error:
+        raise InputError(f"cannot read the run file ({' '.join(str(error).split())})", path) from None
+    if not isinstance(values, dict):
+        raise InputError("a run file is a mapping of settings", path)
+    preset = values.pop("preset", "reference")
+    if preset not in PRESETS:
+        raise InputError(f"unknown preset {preset!r}; use one of {', '.join(PRESETS)}", path)
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise InputError(f"unknown settings {', '.join(unknown)}", path)
+    values = {k: tuple(v) if k in _TUPLES and isinstance(v, list) else v for k, v in values.items()}
+    try:
+        return dataclasses.replace(PRESETS[preset], **values)
+    except (TypeError, ValueError) as error:
+        raise InputError(str(error), path) from None
+
+
+def save_config(config: TrainConfig, path: "str | os.PathLike[str]") -> Path:
+    """Write every field of ``config`` (resolved: no preset, so the file alone reproduces the run), atomically."""
+    import yaml
+
+    from recon.io import write_bytes_atomic
+
+    values = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
+    write_bytes_atomic(path, yaml.safe_dump(values, sort_keys=False).encode())
+    return Path(path)
