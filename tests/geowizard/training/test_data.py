@@ -1,0 +1,88 @@
+"""The training transforms against independent expectations (spec R8, T5: the parts built so far)."""
+
+import numpy as np
+import pytest
+
+from geowizard.training.data.sample import Sample
+from geowizard.training.data.transforms import depth_target, fill_invalid, flip, normal_target, random_crop
+from recon.camera import Intrinsics, pixel_rays
+from recon.example import example_scene
+
+
+@pytest.fixture(scope="module")
+def scene_sample():
+    scene = example_scene(64, 48, scene="object")
+    valid = np.isfinite(scene.depth_true)
+    return Sample(
+        scene.image, np.nan_to_num(scene.depth_true).astype(np.float32), scene.normals_cv, valid, "object", "scene"
+    )
+
+
+def test_flip_negates_the_normals_x_only_and_mirrors_every_map(scene_sample):
+    flipped = flip(scene_sample)
+    np.testing.assert_array_equal(flipped.rgb, scene_sample.rgb[:, ::-1])
+    np.testing.assert_array_equal(flipped.depth, scene_sample.depth[:, ::-1])
+    np.testing.assert_array_equal(flipped.valid, scene_sample.valid[:, ::-1])
+    mirrored = scene_sample.normal[:, ::-1]
+    np.testing.assert_array_equal(flipped.normal[..., 0], -mirrored[..., 0])
+    np.testing.assert_array_equal(flipped.normal[..., 1:], mirrored[..., 1:])
+    # The mirror image of a scene seen by a centred camera: its normals still face the camera (n · ray < 0).
+    rays = pixel_rays(Intrinsics.from_fov(64, 48, 60.0))
+    facing = np.einsum("hwc,hwc->hw", flipped.normal, rays)[flipped.valid]
+    assert np.all(facing < 1e-6)
+    np.testing.assert_array_equal(flip(flipped).normal, scene_sample.normal)
+
+
+def test_invalid_pixels_become_far_and_face_the_camera(scene_sample):
+    filled = fill_invalid(scene_sample, far_plane=5.0)
+    holes = ~scene_sample.valid
+    assert holes.any() and np.all(filled.depth[holes] == 5.0)
+    np.testing.assert_array_equal(filled.normal[holes], np.tile([0.0, 0.0, -1.0], (holes.sum(), 1)))
+    np.testing.assert_array_equal(filled.depth[~holes], scene_sample.depth[~holes])
+
+
+def test_depth_target_maps_the_2nd_and_98th_percentiles_to_minus_and_plus_one():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1, 10, (40, 50)).astype(np.float32)
+    target = depth_target(depth)
+    p2, p98 = np.percentile(depth, [2, 98])
+    expected = np.clip(2 * (depth - p2) / (p98 - p2 + 1e-5) - 1, -1, 1)
+    np.testing.assert_allclose(target, expected, atol=1e-6)
+    assert np.isclose((target == -1).mean(), 0.02, atol=0.005) and np.isclose((target == 1).mean(), 0.02, atol=0.005)
+    assert target[np.unravel_index(depth.argmin(), depth.shape)] == -1  # near = -1
+    # The "mask" policy ignores the fills: the percentiles of the valid pixels alone.
+    valid = rng.random(depth.shape) > 0.3
+    filled = np.where(valid, depth, 80.0)
+    p2, p98 = np.percentile(depth[valid], [2, 98])
+    np.testing.assert_allclose(
+        depth_target(filled, valid)[valid], np.clip(2 * (depth[valid] - p2) / (p98 - p2 + 1e-5) - 1, -1, 1), atol=1e-6
+    )
+    assert np.all(depth_target(filled, valid)[~valid] == 1)  # the far fill lands on +1
+
+
+def test_random_crop_windows_every_map_together_and_refuses_a_small_sample(scene_sample):
+    rng = np.random.default_rng(3)
+    crop = random_crop(scene_sample, 32, 40, rng)
+    assert crop.size == (32, 40)
+    # Find the window by the depth map, then check every map came from the same window.
+    for top in range(48 - 32 + 1):
+        for left in range(64 - 40 + 1):
+            if np.array_equal(scene_sample.depth[top : top + 32, left : left + 40], crop.depth):
+                window = (slice(top, top + 32), slice(left, left + 40))
+    np.testing.assert_array_equal(crop.rgb, scene_sample.rgb[window])
+    np.testing.assert_array_equal(crop.normal, scene_sample.normal[window])
+    np.testing.assert_array_equal(crop.valid, scene_sample.valid[window])
+    with pytest.raises(ValueError, match="smaller than the 768x576 training crop"):
+        random_crop(scene_sample, 576, 768, rng)
+
+
+def test_normal_target_keeps_the_opencv_axes():
+    normal = np.array([[[0.6, -0.8, 0.0], [1.2, 0.0, -1.5]]], dtype=np.float32)
+    np.testing.assert_allclose(normal_target(normal), [[[0.6, -0.8, 0.0], [1.0, 0.0, -1.0]]], rtol=0, atol=1e-7)
+
+
+def test_a_sample_checks_its_maps():
+    with pytest.raises(ValueError, match="normal is"):
+        Sample(np.zeros((4, 5, 3), np.uint8), np.zeros((4, 5)), np.zeros((5, 4, 3)), np.ones((4, 5), bool), "indoor")
+    with pytest.raises(ValueError, match="domain must be"):
+        Sample(np.zeros((4, 5, 3), np.uint8), np.zeros((4, 5)), None, np.ones((4, 5), bool), "kitchen")
