@@ -219,9 +219,9 @@ class GeoWizardPipeline(DiffusionPipeline):
 
         # 1. Image -> [1, 3, H', W'] in [-1, 1] at processing resolution, and its latent.
         pixels = prepare_image(pil, processing_res).to(device, dtype)
-        rgb_latent = self._encode(pixels)  # [1, 4, h, w]
+        rgb_latent = self.encode(pixels)  # [1, 4, h, w]
         # 2. Conditioning: CLIP image embedding (v1) or the domain prompt (v2).
-        context = self._context(pixels, domain)  # [1, T, D]
+        context = self.context(pixels, domain)  # [1, T, D]
         # 3. One noise draw per member, shared by its depth and normal rows.
         noise = [n.to(device, dtype) for n in initial_noise(rgb_latent.shape, ensemble, generator, seed)]
         scheduler = self._scheduler(timestep_spacing)
@@ -266,13 +266,16 @@ class GeoWizardPipeline(DiffusionPipeline):
         if timestep_spacing not in ("leading", "trailing"):
             raise ValueError(f"timestep_spacing must be 'leading' or 'trailing', got {timestep_spacing!r}")
 
-    def _encode(self, pixels: torch.Tensor) -> torch.Tensor:
-        """VAE posterior mean (no sampling) times 0.18215."""
+    def encode(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(N, 4, H/8, W/8) latents of (N, 3, H, W) pixels in [-1, 1]: the VAE posterior mean (no sampling)
+        times 0.18215. Training encodes its RGB, depth and normal targets with it too."""
         moments = self.vae.quant_conv(self.vae.encoder(pixels))
         mean, _ = moments.chunk(2, dim=1)
         return mean * LATENT_SCALE
 
-    def _context(self, pixels: torch.Tensor, domain: str) -> torch.Tensor:
+    def context(self, pixels: torch.Tensor, domain: str) -> torch.Tensor:
+        """The cross-attention context of one image (1, 3, H, W) in [-1, 1] of ``domain``: v1 its CLIP image
+        embedding (1, 1, D), v2 the domain prompt's text embedding (1, T, D)."""
         if self.config.version == "v1":
             crop = self.feature_extractor.crop_size
             clip_in = clip_pixels(

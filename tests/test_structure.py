@@ -44,7 +44,16 @@ EDGE = [
     "geowizard",
 ]
 # The modules of recon that may load the predictor (the command-line tools and the library's edge).
-RECON_TO_GEOWIZARD = {"recon.cli", "recon.cues.cli", "recon.predictor", "recon.evaluation.cli"}
+RECON_TO_GEOWIZARD = {
+    "recon.cli",
+    "recon.cues.cli",
+    "recon.predictor",
+    "recon.evaluation.cli",
+    # recon-app is an edge like the command lines: its page lists the domains, its pictures use GeoWizard's colours.
+    "recon.app.cli",
+    "recon.app.page",
+    "recon.app.job",
+}
 # What of recon the predictor package may use: conventions, readers, errors, the CLI helpers and the batch runner.
 GEOWIZARD_TO_RECON = {
     "recon",

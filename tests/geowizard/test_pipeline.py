@@ -86,7 +86,7 @@ def test_unet_sees_rgb_then_geometry_and_shared_noise(pipe, monkeypatch):
     first, t, labels, context = seen[0]
     assert first.shape[:2] == (4, 8) and len(seen) == 3  # one batched call per step
     pixels = torch.from_numpy(np.asarray(image, np.float64) / 255 * 2 - 1).float().permute(2, 0, 1)[None]
-    rgb_latent = pipe._encode(pixels)
+    rgb_latent = pipe.encode(pixels)
     for row in range(4):
         torch.testing.assert_close(first[row, :4], rgb_latent[0])  # RGB latent first, in every row
     torch.testing.assert_close(first[0, 4:], first[2, 4:])  # member 0: depth and normal share their noise
@@ -187,7 +187,7 @@ def test_half_precision_runs(tiny_v1_path):
 
 def test_v2_text_conditioning(pipe_v2):
     assert pipe_v2.config.version == "v2" and pipe_v2.text_encoder is not None
-    context = pipe_v2._context(torch.zeros(1, 3, 8, 8), "object")
+    context = pipe_v2.context(torch.zeros(1, 3, 8, 8), "object")
     ids = pipe_v2.tokenizer("object geometry", padding="do_not_pad").input_ids
     assert context.shape == (1, len(ids), 32)  # BOS, word tokens, EOS: no padding
     a = run(pipe_v2, random_image(40, 32), domain="object")

@@ -94,19 +94,21 @@ def upload(page, path, attempts: int = 3) -> None:
     """Give the photo input a file and wait until the page lists it.
 
     Gradio's upload has a known race between its upload and upload-progress requests
-    (gradio-app/gradio#9514): now and then the file reaches the server but the page never lists it,
-    as a user would see a stuck upload and try again. So does this helper.
+    (gradio-app/gradio#9514): now and then the file reaches the server but the page never lists it.
+    A user would reload the page and try again; so does this helper.
     """
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
     for attempt in range(attempts):
-        page.set_input_files("#photo input[type=file]", str(path))
         try:
+            page.set_input_files("#photo input[type=file]", str(path))
             page.wait_for_selector(f"#photo >> text={path.name}", timeout=40_000)
             return
         except PlaywrightTimeout:
             if attempt == attempts - 1:
                 raise
+            page.reload()
+            page.wait_for_selector("#example")
 
 
 def wait_for_run(page, timeout_s: float = 240) -> None:
