@@ -65,6 +65,9 @@ GEOWIZARD_TO_RECON = {
     "recon.checks",
     "recon.config",
     "recon.batch",
+    # Training derives missing normals with the toolkit's fitter, at the datasets' cameras (issue 17).
+    "recon.camera",
+    "recon.normals",
 }
 
 

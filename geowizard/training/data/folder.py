@@ -1,0 +1,234 @@
+"""The generic folder dataset (spec R2): your own images with depth, and normals when you have them.
+
+::
+
+    my_data/
+      geowizard_dataset.json      {"domain": "indoor", "depth_type": "planar", ...}
+      rgb/<stem>.png|jpg          required
+      depth/<stem>.npy|png|exr    required (recon.io.read_depth; PNGs need "depth_scale")
+      normal/<stem>.npy|png       optional, in the manifest's "normal_convention"
+      mask/<stem>.png|npy         optional, non-zero = valid
+      camera/<stem>.json          optional {"fx", "fy", "cx", "cy"} at the RGB resolution
+
+Manifest keys: ``domain`` (required), ``depth_type`` ("planar" z-depth, or "ray" length, converted),
+``depth_scale``, ``valid_range`` [min, max], ``far_plane`` (default: the largest valid depth),
+``normal_convention`` (default "opencv"), ``intrinsics`` (when there are no camera files),
+``assume_fov_deg`` (the horizontal field of view to assume when neither gives the camera).
+
+Without ``normal/`` the normals are derived from the depth by the least-squares fit
+(:func:`recon.normals.normals_from_depth`, 5×5 windows, fits across depth jumps over 5 % left out),
+which needs the camera, and cached in ``.derived_normals/`` beside the data. Normals that face away
+from the camera are turned around and counted (:attr:`FolderDataset.flipped`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from geowizard.config import DOMAINS
+from geowizard.training.data.sample import Sample
+from recon.errors import InputError
+
+__all__ = ["MANIFEST", "FolderDataset", "FolderManifest"]
+
+MANIFEST = "geowizard_dataset.json"
+#: The settings of the normal fit that derives missing normals (they key the cache).
+DERIVE = {"window": 5, "max_rel_depth_jump": 0.05}
+_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
+
+
+@dataclass(frozen=True)
+class FolderManifest:
+    """``geowizard_dataset.json`` (see the module's documentation for each key)."""
+
+    domain: str
+    depth_type: str = "planar"
+    depth_scale: float | None = None
+    valid_range: tuple[float, float] | None = None
+    far_plane: float | None = None
+    normal_convention: str = "opencv"
+    intrinsics: dict | None = None
+    assume_fov_deg: float | None = None
+
+    @classmethod
+    def read(cls, path: Path) -> "FolderManifest":
+        from recon.conventions import CONVENTIONS
+
+        try:
+            values = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"no {MANIFEST} (make one with geowizard make-dataset-manifest)", path) from None
+        except (OSError, ValueError) as error:
+            raise InputError(f"cannot read the manifest ({' '.join(str(error).split())})", path) from None
+        if not isinstance(values, dict):
+            raise InputError("the manifest must be a JSON object", path)
+        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise InputError(f"unknown manifest keys {', '.join(unknown)}", path)
+        if values.get("domain") not in DOMAINS:
+            raise InputError(f"the manifest's domain must be one of {', '.join(DOMAINS)}", path)
+        if values.get("depth_type", "planar") not in ("planar", "ray"):
+            raise InputError(f"unknown depth_type {values['depth_type']!r}; use 'planar' or 'ray'", path)
+        if values.get("normal_convention", "opencv") not in CONVENTIONS:
+            raise InputError(
+                f"unknown normal_convention {values['normal_convention']!r}; use one of {', '.join(CONVENTIONS)}", path
+            )
+        if "valid_range" in values:
+            values["valid_range"] = tuple(values["valid_range"])
+        return cls(**values)
+
+
+class FolderDataset(Sequence):
+    """The samples of a folder in the layout above, read (and checked) when indexed.
+
+    Parameters
+    ----------
+    root : path
+        The dataset folder.
+
+    Raises :class:`InputError` naming the file at fault, at construction, for what can be checked
+    without reading the maps: the manifest, unpaired stems, depth PNGs without a scale, and normals
+    to derive without a camera.
+    """
+
+    def __init__(self, root: "str | os.PathLike[str]") -> None:
+        self.root = Path(root)
+        self.manifest = FolderManifest.read(self.root / MANIFEST)
+        self.files = _paired_files(self.root)
+        self.stems = sorted(self.files)
+        self.flipped: dict[str, int] = {}
+        pngs = [self.files[s]["depth"] for s in self.stems if self.files[s]["depth"].suffix.lower() == ".png"]
+        if pngs and self.manifest.depth_scale is None:
+            raise InputError("depth PNGs need 'depth_scale' in the manifest (stored value per depth unit)", pngs[0])
+        if not (self.root / "normal").is_dir() or self.manifest.depth_type == "ray":
+            for stem in self.stems:
+                if not self._has_camera(stem):
+                    raise InputError(
+                        "no camera for this sample: its normals must be derived (or its ray depth converted); give "
+                        "camera/<stem>.json, 'intrinsics' or 'assume_fov_deg' in the manifest",
+                        self.files[stem]["rgb"],
+                    )
+
+    def __len__(self) -> int:
+        return len(self.stems)
+
+    def __getitem__(self, index: int) -> Sample:
+        from recon.io import read_depth, read_image, read_mask, read_normals
+
+        stem = self.stems[index]
+        files = self.files[stem]
+        rgb, _ = read_image(files["rgb"])
+        depth = read_depth(files["depth"], scale=self.manifest.depth_scale).astype(np.float32)
+        if depth.shape != rgb.shape[:2]:
+            raise InputError(f"the depth is {depth.shape[1]}x{depth.shape[0]}, the image is not", files["depth"])
+        if self.manifest.depth_type == "ray":
+            from recon.camera import pixel_rays
+
+            depth = depth / np.linalg.norm(pixel_rays(self.camera(stem, rgb.shape[:2])), axis=2).astype(np.float32)
+        valid = np.isfinite(depth) & (depth > 0)
+        if self.manifest.valid_range is not None:
+            low, high = self.manifest.valid_range
+            valid &= (depth >= low) & (depth <= high)
+        if "mask" in files:
+            valid &= read_mask(files["mask"])
+        if "normal" in files:
+            normal = read_normals(files["normal"], self.manifest.normal_convention)
+        else:
+            normal, fitted = self._derived_normals(stem, depth, valid)
+            valid &= fitted
+        normal = self._facing_camera(stem, normal, depth, valid, rgb.shape[:2])
+        return Sample(rgb, depth, normal.astype(np.float32), valid, self.manifest.domain, name=stem)
+
+    @property
+    def far_plane(self) -> float | None:
+        """The manifest's far plane (None: use each sample's largest valid depth)."""
+        return self.manifest.far_plane
+
+    def camera(self, stem: str, size: tuple[int, int]):
+        """The sample's :class:`recon.camera.Intrinsics`: its camera file, the manifest's, or the assumed view angle."""
+        from recon.camera import Intrinsics
+
+        height, width = size
+        path = self.root / "camera" / f"{stem}.json"
+        values = None
+        if path.is_file():
+            try:
+                values = json.loads(path.read_text())
+            except (OSError, ValueError) as error:
+                raise InputError(f"cannot read the camera ({' '.join(str(error).split())})", path) from None
+        values = values or self.manifest.intrinsics
+        if values is not None:
+            try:
+                fx, fy, cx, cy = (float(values[key]) for key in ("fx", "fy", "cx", "cy"))
+                return Intrinsics(fx, fy, cx, cy, width, height)
+            except (KeyError, TypeError, ValueError) as error:
+                raise InputError(f"a camera is {{fx, fy, cx, cy}} in pixels ({error})", path) from None
+        return Intrinsics.from_fov(width, height, self.manifest.assume_fov_deg)
+
+    def _has_camera(self, stem: str) -> bool:
+        return (
+            (self.root / "camera" / f"{stem}.json").is_file()
+            or self.manifest.intrinsics is not None
+            or self.manifest.assume_fov_deg is not None
+        )
+
+    def _derived_normals(self, stem: str, depth: np.ndarray, valid: np.ndarray):
+        """Normals fitted to the depth (:data:`DERIVE`), cached per sample and fit settings."""
+        from recon.io import read_npy, save_npy_atomic
+        from recon.normals import normals_from_depth
+
+        key = "w{window}_j{max_rel_depth_jump:g}".format(**DERIVE)
+        cache = self.root / ".derived_normals" / f"{stem}.{key}.npy"
+        if cache.is_file():
+            normal = read_npy(cache, "H W 3", name="derived normals")
+            return normal, np.linalg.norm(normal, axis=2) > 0.5
+        normal, fitted = normals_from_depth(depth, self.camera(stem, depth.shape), mask=valid, **DERIVE)
+        normal = np.where(fitted[..., None], normal, 0.0).astype(np.float32)
+        cache.parent.mkdir(exist_ok=True)
+        save_npy_atomic(cache, normal)
+        return normal, fitted
+
+    def _facing_camera(self, stem: str, normal, depth, valid, size) -> np.ndarray:
+        """The normals turned to face the camera where they face away (n · p > 0), counted in :attr:`flipped`."""
+        from recon.camera import pixel_rays
+
+        if not self._has_camera(stem):
+            return normal
+        rays = pixel_rays(self.camera(stem, size))
+        away = valid & (np.einsum("hwc,hwc->hw", normal, rays) > 0)
+        self.flipped[stem] = int(away.sum())
+        return np.where(away[..., None], -normal, normal)
+
+    def __repr__(self) -> str:
+        return f"FolderDataset({str(self.root)!r}, {len(self)} samples, {self.manifest.domain})"
+
+
+def _paired_files(root: Path) -> dict[str, dict[str, Path]]:
+    """Each stem's files by folder; a stem missing from rgb/ or depth/ (or from normal/ or mask/, when they
+    exist) is an error naming the first ones."""
+    folders = {}
+    for name in ("rgb", "depth", "normal", "mask"):
+        folder = root / name
+        if not folder.is_dir():
+            if name in ("rgb", "depth"):
+                raise InputError(f"no {name}/ folder", root)
+            continue
+        files = {p.stem: p for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")}
+        if name == "rgb":
+            files = {stem: p for stem, p in files.items() if p.suffix.lower() in _IMAGE_SUFFIXES}
+        folders[name] = files
+    stems = set(folders["rgb"])
+    for name, files in folders.items():
+        for missing, other in ((sorted(stems - set(files)), name), (sorted(set(files) - stems), "rgb")):
+            if missing:
+                shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+                raise InputError(f"{len(missing)} samples have no {other}/ file: {shown}", root / other)
+    if not stems:
+        raise InputError("no images in rgb/", root / "rgb")
+    return {stem: {name: files[stem] for name, files in folders.items()} for stem in stems}
