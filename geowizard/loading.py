@@ -178,3 +178,21 @@ def checkpoint_identity(*roots: Path) -> str:
                 stat = real.stat()
                 digest.update(f"{path.relative_to(root)}\0{real}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
     return digest.hexdigest()
+
+
+def write_model_index(root: "str | os.PathLike[str]") -> Path:
+    """The released v1 checkpoint's ``model_index.json`` (the reference pipeline's class and its parts)."""
+    import json
+
+    index = {
+        "_class_name": "DepthNormalEstimationPipeline",
+        "_diffusers_version": "0.25.0",
+        "feature_extractor": ["transformers", "CLIPImageProcessor"],
+        "image_encoder": ["transformers", "CLIPVisionModelWithProjection"],
+        "scheduler": ["diffusers", "DDIMScheduler"],
+        "unet": ["diffusers", "UNet2DConditionModel"],
+        "vae": ["diffusers", "AutoencoderKL"],
+    }
+    path = Path(root) / "model_index.json"
+    path.write_text(json.dumps(index, indent=2))
+    return path

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from geowizard.loading import SD2_FOLDERS
+from geowizard.loading import SD2_FOLDERS, write_model_index
 
 #: Where :func:`save_tiny_checkpoint` puts the Stable Diffusion 2 parts of a v2 checkpoint.
 TINY_SD2_FOLDER = "stable-diffusion-2"
@@ -214,7 +214,7 @@ def _save_v1(root: Path, unet, vae, image_encoder, feature_extractor) -> None:
     _write_scheduler(root / "scheduler")
     image_encoder.save_pretrained(root / "image_encoder")
     feature_extractor.save_pretrained(root / "feature_extractor")
-    _write_model_index(root)
+    write_model_index(root)
 
 
 def _write_scheduler(folder: Path) -> None:
@@ -222,19 +222,6 @@ def _write_scheduler(folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     config = {"_class_name": "DDIMScheduler", "_diffusers_version": "0.25.0", **_SCHEDULER}
     (folder / "scheduler_config.json").write_text(json.dumps(config, indent=2))
-
-
-def _write_model_index(root: Path) -> None:
-    index = {
-        "_class_name": "DepthNormalEstimationPipeline",
-        "_diffusers_version": "0.25.0",
-        "feature_extractor": ["transformers", "CLIPImageProcessor"],
-        "image_encoder": ["transformers", "CLIPVisionModelWithProjection"],
-        "scheduler": ["diffusers", "DDIMScheduler"],
-        "unet": ["diffusers", "UNet2DConditionModel"],
-        "vae": ["diffusers", "AutoencoderKL"],
-    }
-    (root / "model_index.json").write_text(json.dumps(index, indent=2))
 
 
 def _save_tiny_sd2(base: Path, *, text_dim: int = _CONTEXT_DIM) -> None:

@@ -1,12 +1,9 @@
 """Training steps on tiny random models and synthetic scenes (spec R8: T6 loss falls; the draws of R5)."""
 
-import numpy as np
 import pytest
 import torch
 
-from geowizard.testing import save_tiny_checkpoint, save_tiny_sd2_base
 from geowizard.training.config import TrainConfig
-from geowizard.training.data.sample import Sample
 from geowizard.training.objective import micro_batch_loss, noise_scheduler
 from geowizard.training.step import (
     draw_timesteps_and_noise,
@@ -16,26 +13,7 @@ from geowizard.training.step import (
     train_micro_batch,
     training_pipeline,
 )
-from recon.example import example_scene
-
-
-@pytest.fixture(scope="module")
-def tiny_config(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny")
-    base = save_tiny_sd2_base(root / "sd2")
-    conditioning = save_tiny_checkpoint(root / "geowizard")  # its image_encoder/ and feature_extractor/
-    return TrainConfig(base=str(base), image_encoder=str(conditioning), image_embed_dim=32, resolution=(48, 64))
-
-
-def scene_samples() -> list[Sample]:
-    """Three synthetic scenes at 64x48 with exact depth and normals (invalid where nothing is hit)."""
-    samples = []
-    for scene, domain in (("floor", "indoor"), ("room", "indoor"), ("object", "object")):
-        rendered = example_scene(64, 48, scene=scene)
-        valid = np.isfinite(rendered.depth_true)
-        depth = np.nan_to_num(rendered.depth_true).astype(np.float32)
-        samples.append(Sample(rendered.image, depth, rendered.normals_cv, valid, domain, scene))
-    return samples
+from tests.geowizard.training.conftest import scene_samples
 
 
 def test_micro_batch_draws_depend_on_the_seed_and_the_index_only():

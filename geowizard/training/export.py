@@ -1,0 +1,87 @@
+"""A trained UNet written in the released layout, so that ``GeoWizardPipeline.from_pretrained`` loads it (spec R6).
+
+v1: ``model_index.json``, ``unet/``, ``vae/``, ``scheduler/`` (DDIM, v-prediction), ``image_encoder/``
+and ``feature_extractor/``; v2: ``unet_v2/`` only (the Stable Diffusion 2 base supplies the rest, as
+for the release). By default the EMA weights are exported, as the released ``unet/`` is the EMA copy.
+``training_info.json`` records where the weights come from. The folder appears complete or not at all.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+from geowizard.loading import write_model_index
+from geowizard.training.model import RELEASED_UNET
+from recon.errors import InputError
+
+__all__ = ["export_release", "make_ema"]
+
+#: Keys diffusers' EMAModel adds to a UNet config, which the released config does not have.
+EMA_KEYS = ("decay", "inv_gamma", "min_decay", "optimization_step", "power", "update_after_step", "use_ema_warmup")
+
+
+def make_ema(unet, *, max_decay: float = 0.9999):
+    """diffusers' EMAModel with the reference's settings: decay min(max_decay, n / (n + 9)) at optimiser step n."""
+    from diffusers.training_utils import EMAModel
+
+    return EMAModel(unet.parameters(), decay=max_decay, model_cls=type(unet), model_config=unet.config)
+
+
+def export_release(
+    pipe, out: "str | os.PathLike[str]", *, ema=None, info: dict | None = None, overwrite: bool = False
+) -> Path:
+    """Write ``pipe`` (the training pipeline, :func:`geowizard.training.step.training_pipeline`) to ``out``.
+
+    Parameters
+    ----------
+    pipe : GeoWizardPipeline
+    out : path
+        A folder that does not exist yet (``overwrite=True`` replaces one).
+    ema : EMAModel, optional
+        Its weights are exported instead of the UNet's own (which are left unchanged).
+    info : dict, optional
+        Provenance for ``training_info.json`` (steps, config hash, data manifests, ...).
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise InputError("the export folder exists already (choose another, or overwrite)", out)
+    staging = out.with_name(f".{out.name}.exporting-{os.getpid()}")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        version = pipe.config.version
+        _save_unet(pipe.unet, staging / RELEASED_UNET[version], ema)
+        if version == "v1":
+            pipe.vae.save_pretrained(staging / "vae")
+            pipe.scheduler.save_pretrained(staging / "scheduler")
+            pipe.image_encoder.save_pretrained(staging / "image_encoder")
+            pipe.feature_extractor.save_pretrained(staging / "feature_extractor")
+            write_model_index(staging)
+        record = {"version": version, "weights": "ema" if ema is not None else "raw", **(info or {})}
+        if ema is not None:
+            record["ema_optimization_step"] = ema.optimization_step
+        (staging / "training_info.json").write_text(json.dumps(record, indent=2, default=str))
+        if out.exists():
+            shutil.rmtree(out)
+        staging.rename(out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return out
+
+
+def _save_unet(unet, folder: Path, ema) -> None:
+    """The UNet (or its EMA weights) with the released config: no EMA keys."""
+    if ema is not None:
+        ema.store(unet.parameters())
+        ema.copy_to(unet.parameters())
+    try:
+        unet.save_pretrained(folder)
+    finally:
+        if ema is not None:
+            ema.restore(unet.parameters())
+    config_path = folder / "config.json"
+    config = json.loads(config_path.read_text())
+    config_path.write_text(json.dumps({k: v for k, v in config.items() if k not in EMA_KEYS}, indent=2))

@@ -1,0 +1,71 @@
+"""Export after a few steps: the released layout, EMA weights, and a pipeline that loads and predicts (T7, T8)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from geowizard.pipeline import GeoWizardPipeline
+from geowizard.training.export import export_release, make_ema
+from geowizard.training.objective import noise_scheduler
+from geowizard.training.step import (
+    encode_batch,
+    make_optimizer,
+    micro_batch_generator,
+    train_micro_batch,
+    training_pipeline,
+)
+from recon.errors import InputError
+from tests.geowizard.training.conftest import scene_samples
+
+
+def train(pipe, config, steps: int, ema=None) -> None:
+    scheduler = noise_scheduler(config.base)
+    batch = encode_batch(pipe, scene_samples(), far_plane=10.0)
+    optimizer = make_optimizer(pipe.unet, config)
+    for step in range(steps):
+        optimizer.zero_grad()
+        train_micro_batch(pipe.unet, scheduler, batch, micro_batch_generator(config.seed, step), config)
+        optimizer.step()
+        if ema is not None:
+            ema.step(pipe.unet.parameters())
+
+
+def test_the_export_has_the_released_layout_and_loads_as_a_pipeline(tiny_config, tmp_path):
+    torch.manual_seed(0)
+    pipe = training_pipeline(tiny_config)
+    ema = make_ema(pipe.unet)
+    assert ema.get_decay(1) == 0 and ema.get_decay(2) == pytest.approx(2 / 11)  # min(0.9999, n / (n + 9))
+    train(pipe, tiny_config, steps=3, ema=ema)
+    raw = {k: v.clone() for k, v in pipe.unet.state_dict().items()}
+    out = export_release(pipe, tmp_path / "export", ema=ema, info={"steps": 3})
+    assert {p.name for p in out.iterdir()} == {
+        "model_index.json",
+        "unet",
+        "vae",
+        "scheduler",
+        "image_encoder",
+        "feature_extractor",
+        "training_info.json",
+    }
+    config = json.loads((out / "unet" / "config.json").read_text())
+    assert config["in_channels"] == 8 and config["projection_class_embeddings_input_dim"] == 10
+    assert "optimization_step" not in config and "decay" not in config
+    assert json.loads((out / "training_info.json").read_text())["ema_optimization_step"] == 3
+    assert all(torch.equal(pipe.unet.state_dict()[k], v) for k, v in raw.items())  # the UNet itself is unchanged
+    loaded = GeoWizardPipeline.from_pretrained(out, device="cpu")
+    exported = loaded.unet.state_dict()
+    assert any(not torch.equal(exported[k], raw[k]) for k in raw)  # the EMA weights, not the raw ones
+    raw_export = export_release(pipe, tmp_path / "raw")
+    from diffusers import UNet2DConditionModel
+
+    raw_unet = UNet2DConditionModel.from_pretrained(raw_export, subfolder="unet").state_dict()
+    assert all(torch.equal(raw_unet[k], v) for k, v in raw.items())
+    image = scene_samples()[0].rgb
+    prediction = loaded(image, domain="indoor", num_inference_steps=2, ensemble_size=1, processing_resolution=0)
+    assert prediction.depth.shape == (48, 64) and np.isfinite(prediction.depth).all()
+    assert np.isfinite(prediction.normal).all()
+    with pytest.raises(InputError, match="exists already"):
+        export_release(pipe, out)
+    assert not list(tmp_path.glob(".*exporting*"))
