@@ -154,8 +154,11 @@ def draw_timesteps_and_noise(batch: EncodedBatch, generator: torch.Generator, co
     return timesteps.to(device), noise.to(device, batch.geometry_latent.dtype)
 
 
-def train_micro_batch(unet, scheduler, batch: EncodedBatch, generator: torch.Generator, config: TrainConfig):
-    """Forward and backward of one micro-batch (gradients accumulate in ``unet``); returns the loss."""
+def train_micro_batch(
+    unet, scheduler, batch: EncodedBatch, generator: torch.Generator, config: TrainConfig, accumulation: int = 1
+):
+    """Forward and backward of one micro-batch (gradients accumulate in ``unet``, the loss divided by
+    ``accumulation`` so that accumulated micro-batches average); returns the loss."""
     timesteps, noise = draw_timesteps_and_noise(batch, generator, config, scheduler)
     loss = micro_batch_loss(
         unet,
@@ -168,5 +171,5 @@ def train_micro_batch(unet, scheduler, batch: EncodedBatch, generator: torch.Gen
         batch.context,
         latent_mask=batch.latent_mask,
     )
-    loss.backward()
+    (loss / accumulation).backward()
     return loss.detach()

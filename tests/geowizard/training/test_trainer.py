@@ -1,0 +1,95 @@
+"""The one-process loop: data order, accumulation, checkpoints, exact resume in a fresh process (spec T9)."""
+
+import dataclasses
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from geowizard.training.data.folder import FolderDataset
+from geowizard.training.trainer import Trainer, complete_checkpoints
+from recon.errors import InputError
+from tests.geowizard.training.test_folder import write_folder
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+@pytest.fixture
+def run_config(tiny_config, tmp_path):
+    write_folder(tmp_path / "data")
+    return dataclasses.replace(
+        tiny_config,
+        output_dir=str(tmp_path / "run"),
+        datasets=(str(tmp_path / "data"),),
+        resolution=(32, 48),
+        train_batch_size=2,
+        gradient_accumulation_steps=2,
+        checkpointing_steps=2,
+        learning_rate=1e-3,
+        gradient_checkpointing=False,
+    )
+
+
+def test_the_data_order_is_a_permutation_per_epoch_with_its_own_crops(run_config):
+    trainer = Trainer(run_config, FolderDataset(run_config.datasets[0]))
+    names = [s.name for k in range(2) for s in trainer.samples(k)]  # 4 samples: epochs 0 and 1 of 2 scenes
+    assert sorted(names[:2]) == sorted(names[2:]) == ["floor", "room"]
+    again = trainer.samples(1)
+    assert all((a.rgb == b.rgb).all() for a, b in zip(trainer.samples(1), again))  # counters, not a stream
+    assert all(s.size == (32, 48) for s in again)
+
+
+def test_checkpoints_are_complete_pruned_and_refuse_another_config(run_config):
+    trainer = Trainer(run_config, FolderDataset(run_config.datasets[0]), keep=2)
+    losses = trainer.train(6)
+    assert len(losses) == 6 and all(torch.isfinite(torch.tensor(losses)))
+    kept = complete_checkpoints(trainer.checkpoints)
+    assert [p.name for p in kept] == ["step-00000004", "step-00000006"]
+    assert {p.name for p in kept[-1].iterdir()} == {
+        "unet",
+        "unet_ema",
+        "optimizer.pt",
+        "lr_scheduler.pt",
+        "trainer_state.json",
+    }
+    other = Trainer(dataclasses.replace(run_config, learning_rate=2e-3), FolderDataset(run_config.datasets[0]))
+    with pytest.raises(InputError, match="made with other settings"):
+        other.resume("latest")
+
+
+@pytest.mark.slow
+def test_a_resumed_run_in_a_fresh_process_is_bit_identical(run_config, tmp_path):
+    straight = Trainer(run_config, FolderDataset(run_config.datasets[0]))
+    straight.train(4)
+    halves = dataclasses.replace(run_config, output_dir=str(tmp_path / "halves"))
+    Trainer(halves, FolderDataset(halves.datasets[0])).train(2)
+    script = textwrap.dedent(
+        """
+        import sys, torch
+        from geowizard.training.config import load_config
+        from geowizard.training.data.folder import FolderDataset
+        from geowizard.training.trainer import Trainer
+        config = load_config(sys.argv[1])
+        trainer = Trainer(config, FolderDataset(config.datasets[0]))
+        trainer.resume("latest")
+        trainer.train(4)
+        torch.save({"unet": trainer.unet.state_dict(), "ema": trainer.ema.shadow_params, "losses": trainer.losses},
+                   sys.argv[2])
+        """
+    )
+    out = tmp_path / "resumed.pt"
+    done = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "halves" / "config.yaml"), str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    resumed = torch.load(out, weights_only=True)
+    assert resumed["losses"] == straight.losses
+    for name, tensor in straight.unet.state_dict().items():
+        assert torch.equal(resumed["unet"][name], tensor), name
+    assert all(torch.equal(a, b) for a, b in zip(resumed["ema"], straight.ema.shadow_params))
