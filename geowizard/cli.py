@@ -81,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="score GeoWizard on a benchmark: recon-eval run --geowizard with the same options "
         "(recon-eval run --help lists them)",
     )
-    parser.commands = {"predict": predict}
+    from geowizard.training.cli import add_commands
+
+    parser.commands = {"predict": predict, **add_commands(commands)}
     return parser
 
 
@@ -234,6 +236,10 @@ def main(argv: "list[str] | None" = None) -> int:
     else:
         args = parser.parse_args(argv)
     configure_logging(PROG, args.quiet)
+    if args.command != "predict":
+        from geowizard.training.cli import run_command
+
+        return run_cli(PROG, lambda: run_command(args), debug=args.debug)
     return run_cli(PROG, lambda: predict(args), debug=args.debug)
 
 

@@ -58,14 +58,20 @@ class FolderManifest:
 
     @classmethod
     def read(cls, path: Path) -> "FolderManifest":
-        from recon.conventions import CONVENTIONS
-
         try:
             values = json.loads(path.read_text())
         except FileNotFoundError:
             raise InputError(f"no {MANIFEST} (make one with geowizard make-dataset-manifest)", path) from None
         except (OSError, ValueError) as error:
             raise InputError(f"cannot read the manifest ({' '.join(str(error).split())})", path) from None
+        return cls.from_values(values, path)
+
+    @classmethod
+    def from_values(cls, values, path: Path) -> "FolderManifest":
+        """The manifest of parsed JSON ``values``; errors name ``path``."""
+        from recon.conventions import CONVENTIONS
+
+        values = dict(values) if isinstance(values, dict) else values
         if not isinstance(values, dict):
             raise InputError("the manifest must be a JSON object", path)
         unknown = sorted(set(values) - set(cls.__dataclass_fields__))
@@ -91,15 +97,17 @@ class FolderDataset(Sequence):
     ----------
     root : path
         The dataset folder.
+    manifest : FolderManifest, optional
+        Instead of the folder's ``geowizard_dataset.json``.
 
     Raises :class:`InputError` naming the file at fault, at construction, for what can be checked
     without reading the maps: the manifest, unpaired stems, depth PNGs without a scale, and normals
     to derive without a camera.
     """
 
-    def __init__(self, root: "str | os.PathLike[str]") -> None:
+    def __init__(self, root: "str | os.PathLike[str]", *, manifest: FolderManifest | None = None) -> None:
         self.root = Path(root)
-        self.manifest = FolderManifest.read(self.root / MANIFEST)
+        self.manifest = manifest or FolderManifest.read(self.root / MANIFEST)
         self.files = _paired_files(self.root)
         self.stems = sorted(self.files)
         self.flipped: dict[str, int] = {}

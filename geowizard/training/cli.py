@@ -1,0 +1,157 @@
+"""``geowizard train``, ``geowizard export`` and ``geowizard make-dataset-manifest``.
+
+Examples::
+
+    geowizard make-dataset-manifest my_data --domain indoor --depth-scale 1000 --fov 60
+    geowizard train --config run.yaml                  # run.yaml: preset, base, datasets, ...
+    geowizard train --config run.yaml --resume latest  # continue exactly where the last checkpoint stopped
+    geowizard export run/ exported/                    # the released layout, EMA weights
+    recon-mesh photo.jpg photo.ply --checkpoint exported/
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+from recon.cli_common import positive_float
+from recon.errors import InputError
+
+__all__ = ["add_commands", "run_command"]
+
+
+def add_commands(commands) -> dict:
+    """Add the training commands to ``geowizard``'s sub-parsers; returns them by name."""
+    from geowizard.config import DOMAINS
+    from recon.conventions import CONVENTIONS
+
+    train = commands.add_parser("train", help="train or fine-tune GeoWizard from a YAML run file")
+    train.add_argument("--config", type=Path, required=True, help="the run file (preset: reference or paper)")
+    train.add_argument("--resume", metavar="CHECKPOINT", help="'latest' or a checkpoint folder of this run")
+    export = commands.add_parser("export", help="write a run's checkpoint in the released layout")
+    export.add_argument("checkpoint", type=Path, help="a run folder (its newest checkpoint) or a checkpoint folder")
+    export.add_argument("out", type=Path, help="the new folder for the exported model")
+    export.add_argument("--no-ema", action="store_true", help="the raw weights instead of their EMA")
+    manifest = commands.add_parser("make-dataset-manifest", help="describe a folder of training data")
+    manifest.add_argument("folder", type=Path, help="with rgb/, depth/ and optionally normal/, mask/, camera/")
+    manifest.add_argument("--domain", choices=DOMAINS, required=True, help="the scene domain of every sample")
+    manifest.add_argument("--depth-type", choices=["planar", "ray"], default="planar", help="z-depth or ray length")
+    manifest.add_argument("--depth-scale", type=positive_float, help="16-bit depth PNGs: stored value per unit")
+    manifest.add_argument("--normal-convention", choices=CONVENTIONS, default="opencv", help="of normal/ files")
+    manifest.add_argument("--fov", type=positive_float, help="horizontal field of view to assume without cameras")
+    manifest.add_argument("--overwrite", action="store_true", help="replace an existing manifest")
+    for parser in (train, export, manifest):
+        parser.add_argument("--quiet", action="store_true", help="print only errors")
+        parser.add_argument("--debug", action="store_true", help="tracebacks for unexpected errors")
+    return {"train": train, "export": export, "make-dataset-manifest": manifest}
+
+
+def run_command(args: argparse.Namespace) -> int:
+    return {"train": train, "export": export, "make-dataset-manifest": make_manifest}[args.command](args)
+
+
+def train(args: argparse.Namespace) -> int:
+    from geowizard.training.config import load_config
+    from geowizard.training.data.folder import FolderDataset
+    from geowizard.training.trainer import Trainer
+
+    config = load_config(args.config)
+    if not config.datasets:
+        raise InputError("the run file names no datasets (datasets: [folder, ...])", args.config)
+    datasets = [FolderDataset(folder) for folder in config.datasets]
+    samples = _Concatenated(datasets)
+    trainer = Trainer(config, samples)
+    if args.resume:
+        trainer.resume(args.resume)
+    per_step = config.train_batch_size * config.gradient_accumulation_steps
+    steps = config.max_train_steps or config.num_train_epochs * math.ceil(len(samples) / per_step)
+    start = time.perf_counter()
+    done = trainer.global_step
+    while trainer.global_step < steps:
+        loss = trainer.step()
+        if trainer.global_step % config.checkpointing_steps == 0 or trainer.global_step == steps:
+            trainer.save()
+        if not args.quiet:
+            rate = (time.perf_counter() - start) / (trainer.global_step - done)
+            lr = trainer.lr_scheduler.get_last_lr()[0]
+            print(f"step {trainer.global_step}/{steps}  loss {loss:.4f}  lr {lr:.2e}  {rate:.2f} s/step", flush=True)
+    if not args.quiet:
+        print(f"checkpoints in {trainer.checkpoints}; export with: geowizard export {trainer.run} <folder>")
+    return 0
+
+
+def export(args: argparse.Namespace) -> int:
+    import torch
+    from diffusers import UNet2DConditionModel
+
+    from geowizard.training.config import load_config
+    from geowizard.training.export import export_release
+    from geowizard.training.step import training_pipeline
+    from geowizard.training.trainer import complete_checkpoints, config_hash
+
+    checkpoint = args.checkpoint
+    if (checkpoint / "checkpoints").is_dir():
+        found = complete_checkpoints(checkpoint / "checkpoints")
+        if not found:
+            raise InputError("the run has no complete checkpoint", checkpoint)
+        checkpoint = found[-1]
+    run = checkpoint.parent.parent
+    config = load_config(run / "config.yaml")
+    state = json.loads((checkpoint / "trainer_state.json").read_text())
+    weights = "unet" if args.no_ema or not (checkpoint / "unet_ema").is_dir() else "unet_ema"
+    torch.manual_seed(0)
+    pipe = training_pipeline(config)
+    pipe.unet.load_state_dict(UNet2DConditionModel.from_pretrained(checkpoint / weights).state_dict())
+    info = {
+        "weights": "ema" if weights == "unet_ema" else "raw",
+        "global_step": state["global_step"],
+        "config_hash": config_hash(config),
+        "checkpoint": str(checkpoint),
+        "datasets": list(config.datasets),
+    }
+    out = export_release(pipe, args.out, info=info)
+    if not args.quiet:
+        print(f"wrote {out} ({info['weights']} weights of step {state['global_step']}); use it with --checkpoint {out}")
+    return 0
+
+
+def make_manifest(args: argparse.Namespace) -> int:
+    from geowizard.training.data.folder import MANIFEST, FolderDataset, FolderManifest
+    from recon.io import write_json_atomic
+
+    path = args.folder / MANIFEST
+    if path.exists() and not args.overwrite:
+        raise InputError("the folder has a manifest already (--overwrite replaces it)", path)
+    values = {"domain": args.domain, "depth_type": args.depth_type, "normal_convention": args.normal_convention}
+    if args.depth_scale is not None:
+        values["depth_scale"] = args.depth_scale
+    if args.fov is not None:
+        values["assume_fov_deg"] = args.fov
+    # The layout is checked now, not at the first training step, and before anything is written.
+    dataset = FolderDataset(args.folder, manifest=FolderManifest.from_values(values, path))
+    write_json_atomic(path, values)
+    if not args.quiet:
+        print(f"wrote {path}: {len(dataset)} samples, {args.domain}")
+    return 0
+
+
+class _Concatenated:
+    """Datasets one after the other (the reference's mixture: shares follow the sizes)."""
+
+    def __init__(self, datasets) -> None:
+        self.datasets = datasets
+        self.starts = [0]
+        for dataset in datasets:
+            self.starts.append(self.starts[-1] + len(dataset))
+
+    def __len__(self) -> int:
+        return self.starts[-1]
+
+    def __getitem__(self, index: int):
+        for dataset, start, end in zip(self.datasets, self.starts, self.starts[1:]):
+            if start <= index < end:
+                return dataset[index - start]
+        raise IndexError(index)

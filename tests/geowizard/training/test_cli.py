@@ -1,0 +1,73 @@
+"""The training commands end to end: make-dataset-manifest, train, export, then recon-mesh on the export."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import trimesh
+import yaml
+
+from tests.geowizard.training.test_folder import write_folder
+
+
+def geowizard(*argv, cwd=None):
+    return subprocess.run([sys.executable, "-m", "geowizard", *map(str, argv)], capture_output=True, text=True, cwd=cwd)
+
+
+def test_make_dataset_manifest_checks_the_folder_before_writing(tmp_path):
+    write_folder(tmp_path / "data", normals=None)
+    (tmp_path / "data" / "geowizard_dataset.json").unlink()
+    (tmp_path / "data" / "depth" / "room.npy").unlink()
+    done = geowizard("make-dataset-manifest", tmp_path / "data", "--domain", "indoor")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "have no depth/ file: room" in done.stderr
+    assert not (tmp_path / "data" / "geowizard_dataset.json").exists()
+    write_folder(tmp_path / "data", normals=None)
+    (tmp_path / "data" / "geowizard_dataset.json").unlink()
+    done = geowizard("make-dataset-manifest", tmp_path / "data", "--domain", "indoor", "--fov", "60")
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "data" / "geowizard_dataset.json").read_text())["assume_fov_deg"] == 60
+    again = geowizard("make-dataset-manifest", tmp_path / "data", "--domain", "indoor")
+    assert again.returncode == 2 and "has a manifest already" in again.stderr
+
+
+def test_a_run_file_with_a_typo_is_one_line(tmp_path):
+    (tmp_path / "run.yaml").write_text("learning_rat: 1\n")
+    done = geowizard("train", "--config", tmp_path / "run.yaml")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown settings learning_rat" in done.stderr
+
+
+@pytest.mark.slow
+def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
+    write_folder(tmp_path / "data")
+    run = {
+        "preset": "reference",
+        "base": tiny_config.base,
+        "image_encoder": tiny_config.image_encoder,
+        "image_embed_dim": 32,
+        "datasets": [str(tmp_path / "data")],
+        "output_dir": str(tmp_path / "run"),
+        "resolution": [32, 48],
+        "train_batch_size": 2,
+        "gradient_accumulation_steps": 1,
+        "max_train_steps": 6,
+        "checkpointing_steps": 3,
+        "learning_rate": 1e-4,
+    }
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(run))
+    trained = geowizard("train", "--config", tmp_path / "run.yaml")
+    assert trained.returncode == 0, trained.stderr[-2000:]
+    assert trained.stdout.count("loss") == 6 and "step 6/6" in trained.stdout
+    resumed = geowizard("train", "--config", tmp_path / "run.yaml", "--resume", "latest")
+    assert resumed.returncode == 0 and "loss" not in resumed.stdout  # the run was complete
+    exported = geowizard("export", tmp_path / "run", tmp_path / "exported")
+    assert exported.returncode == 0, exported.stderr[-2000:]
+    info = json.loads((tmp_path / "exported" / "training_info.json").read_text())
+    assert info["global_step"] == 6 and info["weights"] == "ema"
+    photo = tmp_path / "data" / "rgb" / "room.png"
+    mesh = tmp_path / "room.ply"
+    command = [sys.executable, "-m", "recon", "mesh", photo, mesh, "--checkpoint", tmp_path / "exported"]
+    command += ["--steps", "2", "--ensemble", "1", "--processing-res", "32", "--device", "cpu", "--fov", "60"]
+    meshed = subprocess.run(list(map(str, command)), capture_output=True, text=True)
+    assert meshed.returncode == 0, meshed.stderr[-2000:]
+    assert len(trimesh.load(mesh, process=False).faces) > 0
