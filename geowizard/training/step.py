@@ -102,7 +102,10 @@ def encode_batch(pipe, samples: Sequence[Sample], *, far_plane: float, invalid_p
     normal_pixels = to_tensor(normal.transpose(0, 3, 1, 2))
     with torch.no_grad():
         latents = pipe.encode(torch.cat([rgb_pixels, depth_pixels, normal_pixels]))
-        context = torch.cat([pipe.context(rgb_pixels[i : i + 1], s.domain) for i, s in enumerate(filled)])
+        contexts = [pipe.context(rgb_pixels[i : i + 1], s.domain) for i, s in enumerate(filled)]
+    if len({c.shape[1] for c in contexts}) > 1:  # v2 prompts; padding would change the cross-attention
+        raise ValueError("the domain prompts of this batch tokenise to different lengths: batch one domain at a time")
+    context = torch.cat(contexts)
     b = len(filled)
     mask = None
     if masked:
