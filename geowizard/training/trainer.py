@@ -18,7 +18,7 @@ import os
 import re
 import shutil
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ import torch
 
 from geowizard.training.config import TrainConfig, save_config
 from geowizard.training.data.sample import Sample
-from geowizard.training.data.transforms import flip, random_crop
+from geowizard.training.data.transforms import PHOTOMETRIC, flip, photometric, random_crop
 from geowizard.training.export import make_ema
 from geowizard.training.objective import noise_scheduler
 from geowizard.training.step import (
@@ -86,7 +86,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ data
     def samples(self, micro_batch: int) -> list[Sample]:
-        """The samples of global micro-batch ``micro_batch``, cropped and flipped by their own draws."""
+        """The samples of global micro-batch ``micro_batch``, cropped, flipped and recoloured by their own draws."""
         size, count = self.config.train_batch_size, len(self.dataset)
         chosen = []
         for i in range(micro_batch * size, (micro_batch + 1) * size):
@@ -94,7 +94,8 @@ class Trainer:
             order = np.random.default_rng([self.config.seed, epoch]).permutation(count)
             rng = np.random.default_rng([self.config.seed, epoch, position])
             sample = random_crop(self.dataset[int(order[position])], *self.config.resolution, rng)
-            chosen.append(flip(sample) if rng.random() < FLIP_PROBABILITY else sample)
+            sample = flip(sample) if rng.random() < FLIP_PROBABILITY else sample
+            chosen.append(replace(sample, rgb=photometric(sample.rgb, rng, *PHOTOMETRIC[sample.domain])))
         return chosen
 
     def _far_plane(self, samples: Sequence[Sample]) -> float:

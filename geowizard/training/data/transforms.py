@@ -1,7 +1,8 @@
 """The reference trainer's geometry and target transforms (spec §3.4, §4.1), every random draw from a generator.
 
 In the order a sample goes through them: :func:`random_crop` to the training size, :func:`flip`
-(p = 0.4 in the reference), :func:`fill_invalid` (far depth, normal facing the camera), then the
+(p = 0.4 in the reference), :func:`photometric` colour changes, :func:`fill_invalid` (far depth,
+normal facing the camera), then the
 targets :func:`depth_target` (2/98 percentile normalisation to [-1, 1], near = -1) and
 :func:`normal_target`. ``invalid_policy`` of spec R3: "fill" (the reference) takes the percentiles
 over every pixel, fills included; "mask" over the valid pixels only.
@@ -15,7 +16,10 @@ import numpy as np
 
 from geowizard.training.data.sample import FAR_NORMAL, Sample
 
-__all__ = ["depth_target", "fill_invalid", "flip", "normal_target", "random_crop"]
+__all__ = ["PHOTOMETRIC", "depth_target", "fill_invalid", "flip", "normal_target", "photometric", "random_crop"]
+
+#: (p_photo, p_grey) per domain (spec §3.1): each colour change applies with p_photo; the grey blend with p_grey.
+PHOTOMETRIC = {"indoor": (0.05, 0.1), "object": (0.05, 0.1), "outdoor": (0.1, 0.2)}
 
 
 def random_crop(sample: Sample, height: int, width: int, rng: np.random.Generator) -> Sample:
@@ -83,3 +87,43 @@ def depth_target(depth: np.ndarray, valid: np.ndarray | None = None) -> np.ndarr
 def normal_target(normal: np.ndarray) -> np.ndarray:
     """(H, W, 3) float32: the OpenCV-frame normals clipped to [-1, 1]; x, y, z become the image's three channels."""
     return np.clip(normal, -1, 1).astype(np.float32)
+
+
+def photometric(rgb: np.ndarray, rng: np.random.Generator, p_photo: float, p_grey: float) -> np.ndarray:
+    """The reference's photometric distortion of (H, W, 3) uint8 colours (spec §3.4), in numpy.
+
+    Every parameter is drawn each time: brightness offset β ~ U(-32, 32), contrast factor ~ U(0.5, 1.5)
+    (a plain multiplication), saturation factor ~ U(0.5, 1.5) on HSV's S, hue shift ~ randint(-18, 17)
+    on OpenCV's 0-179 scale, and whether contrast goes first or last. With probability ``p_grey`` the
+    image is blended with its grey version (α ~ U(0.8, 1.0)) and nothing else happens; otherwise each
+    change applies with probability ``p_photo``, clipping to [0, 255] and truncating to uint8 after each.
+    """
+    beta, contrast, saturation = rng.uniform(-32, 32), rng.uniform(0.5, 1.5), rng.uniform(0.5, 1.5)
+    hue, contrast_last, alpha = int(rng.integers(-18, 18)), rng.random() < 0.5, rng.uniform(0.8, 1.0)
+    if rng.random() < p_grey:
+        grey = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+        return _to_uint8((1 - alpha) * rgb + alpha * grey[..., None])
+    brighten = lambda x: _to_uint8(x.astype(np.float64) + beta)
+    stretch = lambda x: _to_uint8(x.astype(np.float64) * contrast)
+    saturate = lambda x: _hsv(x, saturation=saturation)
+    turn = lambda x: _hsv(x, hue=hue)
+    changes = [brighten, *([] if contrast_last else [stretch]), saturate, turn, *([stretch] if contrast_last else [])]
+    out = rgb
+    for change in changes:
+        if rng.random() < p_photo:
+            out = change(out)
+    return out
+
+
+def _to_uint8(values: np.ndarray) -> np.ndarray:
+    return np.clip(values, 0, 255).astype(np.uint8)  # truncation, as the reference's casts
+
+
+def _hsv(rgb: np.ndarray, *, saturation: float = 1.0, hue: int = 0) -> np.ndarray:
+    """Scale HSV's S, or turn H by ``hue`` steps of OpenCV's 0-179 scale (2° each) (scikit-image's HSV)."""
+    from skimage.color import hsv2rgb, rgb2hsv
+
+    hsv = rgb2hsv(rgb)
+    hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 1)
+    hsv[..., 0] = (hsv[..., 0] + hue / 180.0) % 1.0
+    return _to_uint8(np.rint(hsv2rgb(hsv) * 255))

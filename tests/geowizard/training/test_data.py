@@ -86,3 +86,33 @@ def test_a_sample_checks_its_maps():
         Sample(np.zeros((4, 5, 3), np.uint8), np.zeros((4, 5)), np.zeros((5, 4, 3)), np.ones((4, 5), bool), "indoor")
     with pytest.raises(ValueError, match="domain must be"):
         Sample(np.zeros((4, 5, 3), np.uint8), np.zeros((4, 5)), None, np.ones((4, 5), bool), "kitchen")
+
+
+def test_photometric_changes_follow_their_formulas():
+    from geowizard.training.data.transforms import _hsv, photometric
+
+    rgb = np.random.default_rng(0).integers(0, 256, (8, 10, 3), dtype=np.uint8)
+    assert np.array_equal(photometric(rgb, np.random.default_rng(1), p_photo=0.0, p_grey=0.0), rgb)
+    for seed in range(4):  # both orders of contrast
+        draws = np.random.default_rng(seed)
+        beta, contrast, saturation = draws.uniform(-32, 32), draws.uniform(0.5, 1.5), draws.uniform(0.5, 1.5)
+        hue, contrast_last = int(draws.integers(-18, 18)), draws.random() < 0.5
+        clip = lambda x: np.clip(x, 0, 255).astype(np.uint8)
+        expected = clip(rgb.astype(float) + beta)
+        expected = expected if contrast_last else clip(expected.astype(float) * contrast)
+        expected = _hsv(_hsv(expected, saturation=saturation), hue=hue)
+        expected = clip(expected.astype(float) * contrast) if contrast_last else expected
+        np.testing.assert_array_equal(photometric(rgb, np.random.default_rng(seed), p_photo=1.0, p_grey=0.0), expected)
+    grey = photometric(rgb, np.random.default_rng(2), p_photo=1.0, p_grey=1.0)  # the grey blend alone
+    spread = grey.astype(int).max(axis=2) - grey.astype(int).min(axis=2)
+    assert spread.mean() < 0.25 * (rgb.astype(int).max(axis=2) - rgb.astype(int).min(axis=2)).mean()  # α ≥ 0.8
+
+
+def test_photometric_hue_and_saturation_keep_grey_pixels_grey():
+    from geowizard.training.data.transforms import _hsv
+
+    grey = np.full((4, 4, 3), 120, np.uint8)
+    assert np.array_equal(_hsv(grey, saturation=1.5, hue=10), grey)  # no saturation: hue and S change nothing
+    red = np.zeros((1, 1, 3), np.uint8)
+    red[..., 0] = 200
+    np.testing.assert_array_equal(_hsv(red, hue=60)[0, 0], [0, 200, 0])  # 60 steps of 2° = 120°: red to green
