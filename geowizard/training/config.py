@@ -99,13 +99,13 @@ def load_config(path: "str | os.PathLike[str]") -> TrainConfig:
     """
     import yaml
 
-    from recon.errors import InputError
+    from recon.errors import InputError, one_line
 
     path = Path(path)
     try:
         values = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as error:
-        raise InputError(f"cannot read the run file ({' '.join(str(error).split())})", path) from None
+        raise InputError(f"cannot read the run file ({one_line(error)})", path) from None
     if not isinstance(values, dict):
         raise InputError("a run file is a mapping of settings", path)
     preset = values.pop("preset", "reference")

@@ -36,7 +36,7 @@ from geowizard.training.step import (
     train_micro_batch,
     training_pipeline,
 )
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 
 __all__ = ["Trainer", "config_hash"]
 
@@ -178,7 +178,7 @@ class Trainer:
         try:
             state = json.loads(state_path.read_text())
         except (OSError, ValueError) as error:
-            raise InputError(f"not a complete checkpoint ({' '.join(str(error).split())})", path) from None
+            raise InputError(f"not a complete checkpoint ({one_line(error)})", path) from None
         if state.get("config_hash") != config_hash(self.config):
             raise InputError("this checkpoint was made with other settings (its config hash differs)", state_path)
         saved = UNet2DConditionModel.from_pretrained(path / "unet")

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from recon.cli_common import ArgumentParser, add_common_arguments, configure_logging, run_cli
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 
 PROG = "recon-eval"
 PROTOCOL_BENCHMARKS = ("diligent-bini", "diligent-scale-shift")
@@ -507,7 +507,7 @@ def _read_mesh(path: Path):
     try:
         mesh = trimesh.load(path, force="mesh")
     except Exception as error:  # trimesh raises many types for unreadable files
-        raise InputError(f"not a readable mesh ({' '.join(str(error).split())})", path) from None
+        raise InputError(f"not a readable mesh ({one_line(error)})", path) from None
     if len(mesh.vertices) == 0:
         raise InputError("the mesh has no vertices", path)
     return mesh

@@ -33,7 +33,7 @@ import numpy as np
 
 from geowizard.config import DOMAINS
 from geowizard.training.data.sample import Sample
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 
 __all__ = ["MANIFEST", "FolderDataset", "FolderManifest"]
 
@@ -63,7 +63,7 @@ class FolderManifest:
         except FileNotFoundError:
             raise InputError(f"no {MANIFEST} (make one with geowizard make-dataset-manifest)", path) from None
         except (OSError, ValueError) as error:
-            raise InputError(f"cannot read the manifest ({' '.join(str(error).split())})", path) from None
+            raise InputError(f"cannot read the manifest ({one_line(error)})", path) from None
         return cls.from_values(values, path)
 
     @classmethod
@@ -169,7 +169,7 @@ class FolderDataset(Sequence):
             try:
                 values = json.loads(path.read_text())
             except (OSError, ValueError) as error:
-                raise InputError(f"cannot read the camera ({' '.join(str(error).split())})", path) from None
+                raise InputError(f"cannot read the camera ({one_line(error)})", path) from None
         values = values or self.manifest.intrinsics
         if values is not None:
             try:

@@ -17,7 +17,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 from recon.io import DEFAULT_MAX_PIXELS, check_pixel_count, pillow_pixel_limit_lifted
 
 
@@ -128,7 +128,7 @@ def decode_image(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXEL
     except InputError:
         raise
     except Exception as error:  # Pillow raises OSError, SyntaxError, ValueError, ... for damaged files
-        reason = " ".join(str(error).split()) or type(error).__name__
+        reason = one_line(error)
         raise InputError(f"not a readable image ({reason})", where) from None
     return image
 
@@ -154,7 +154,7 @@ def decode_npy(data: bytes, where: str, *, ndim: tuple[int, ...]) -> np.ndarray:
     try:
         array = np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as error:  # numpy raises ValueError/EOFError/OSError for damaged files
-        raise InputError(f"not a readable .npy file ({' '.join(str(error).split())})", where) from None
+        raise InputError(f"not a readable .npy file ({one_line(error)})", where) from None
     if not isinstance(array, np.ndarray) or array.dtype.kind not in "biuf":
         raise InputError("the .npy file holds no numeric array", where)
     if array.ndim not in ndim:
@@ -184,4 +184,4 @@ def decode_exr_rgb(data: bytes, where: str) -> np.ndarray:
                 return np.asarray(channels["RGB"].pixels, dtype=np.float64)
             return np.stack([np.asarray(channels[c].pixels, dtype=np.float64) for c in "RGB"], axis=-1)
     except Exception as error:  # OpenEXR raises RuntimeError, KeyError for missing channels
-        raise InputError(f"not a readable RGB EXR ({' '.join(str(error).split())})", where) from None
+        raise InputError(f"not a readable RGB EXR ({one_line(error)})", where) from None
