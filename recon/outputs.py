@@ -70,6 +70,30 @@ def atomic_output(path: "str | os.PathLike[str]") -> Iterator[Path]:
 
 
 @contextlib.contextmanager
+def atomic_folder(path: "str | os.PathLike[str]", *, replace: bool = False) -> Iterator[Path]:
+    """Yield an empty temporary folder beside ``path``; rename it to ``path`` once the block completes.
+
+    A folder that is written whole or not at all (a checkpoint, an exported model): on any exception
+    the temporary folder is removed and ``path`` is left as it was. An existing ``path`` is an error
+    unless ``replace``, which removes it just before the rename.
+    """
+    import shutil
+
+    path = Path(path)
+    if path.exists() and not replace:
+        raise FileExistsError(f"{path} exists already")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}-", suffix=".tmp", dir=path.parent))
+    try:
+        yield staging
+        if path.exists():
+            shutil.rmtree(path)
+        staging.rename(path)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+@contextlib.contextmanager
 def output_set() -> Iterator[None]:
     """Files written inside the block appear together when it succeeds, and none of them when it fails.
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 from geowizard.loading import write_model_index
 from geowizard.training.model import RELEASED_UNET
 from recon.errors import InputError
+from recon.outputs import atomic_folder
 
 __all__ = ["export_release", "make_ema"]
 
@@ -48,11 +48,8 @@ def export_release(
     out = Path(out)
     if out.exists() and not overwrite:
         raise InputError("the export folder exists already (choose another, or overwrite)", out)
-    staging = out.with_name(f".{out.name}.exporting-{os.getpid()}")
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    try:
-        version = pipe.config.version
+    version = pipe.config.version
+    with atomic_folder(out, replace=overwrite) as staging:
         _save_unet(pipe.unet, staging / RELEASED_UNET[version], ema)
         if version == "v1":
             pipe.vae.save_pretrained(staging / "vae")
@@ -64,11 +61,6 @@ def export_release(
         if ema is not None:
             record["ema_optimization_step"] = ema.optimization_step
         (staging / "training_info.json").write_text(json.dumps(record, indent=2, default=str))
-        if out.exists():
-            shutil.rmtree(out)
-        staging.rename(out)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
     return out
 
 

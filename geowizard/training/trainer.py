@@ -37,6 +37,7 @@ from geowizard.training.step import (
     training_pipeline,
 )
 from recon.errors import InputError, one_line
+from recon.outputs import atomic_folder, make_folder
 
 __all__ = ["Trainer", "config_hash"]
 
@@ -144,27 +145,23 @@ class Trainer:
         """``checkpoints/step-NNNNNNNN/``: ``unet/``, ``unet_ema/``, ``optimizer.pt``, ``lr_scheduler.pt``,
         ``trainer_state.json``; complete or absent. Older ones beyond ``keep`` are removed."""
         target = self.checkpoints / f"step-{self.global_step:08d}"
-        staging = self.checkpoints / f".{target.name}.saving-{os.getpid()}"
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir(parents=True)
-        save_config(self.config, self.run / "config.yaml")
-        self.unet.save_pretrained(staging / "unet")
-        if self.ema is not None:
-            self.ema.save_pretrained(staging / "unet_ema")
-        torch.save(self.optimizer.state_dict(), staging / "optimizer.pt")
-        torch.save(self.lr_scheduler.state_dict(), staging / "lr_scheduler.pt")
-        state = {
-            "global_step": self.global_step,
-            "micro_batches": self.global_step * self.config.gradient_accumulation_steps,
-            "train_batch_size": self.config.train_batch_size,
-            "gradient_accumulation_steps": self.config.gradient_accumulation_steps,
-            "seed": self.config.seed,
-            "config_hash": config_hash(self.config),
-            "losses": self.losses,
-        }
-        (staging / "trainer_state.json").write_text(json.dumps(state, indent=2))
-        shutil.rmtree(target, ignore_errors=True)
-        staging.rename(target)
+        save_config(self.config, make_folder(self.run) / "config.yaml")
+        with atomic_folder(target, replace=True) as staging:
+            self.unet.save_pretrained(staging / "unet")
+            if self.ema is not None:
+                self.ema.save_pretrained(staging / "unet_ema")
+            torch.save(self.optimizer.state_dict(), staging / "optimizer.pt")
+            torch.save(self.lr_scheduler.state_dict(), staging / "lr_scheduler.pt")
+            state = {
+                "global_step": self.global_step,
+                "micro_batches": self.global_step * self.config.gradient_accumulation_steps,
+                "train_batch_size": self.config.train_batch_size,
+                "gradient_accumulation_steps": self.config.gradient_accumulation_steps,
+                "seed": self.config.seed,
+                "config_hash": config_hash(self.config),
+                "losses": self.losses,
+            }
+            (staging / "trainer_state.json").write_text(json.dumps(state, indent=2))
         for old in complete_checkpoints(self.checkpoints)[: -self.keep]:
             shutil.rmtree(old, ignore_errors=True)
         return target

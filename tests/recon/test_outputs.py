@@ -76,3 +76,21 @@ def test_atomic_output_refuses_a_folder_target(tmp_path):
     with pytest.raises(IsADirectoryError), atomic_output(tmp_path / "out.ply"):
         pass
     assert [p.name for p in tmp_path.iterdir()] == ["out.ply"]
+
+
+def test_an_atomic_folder_appears_whole_or_not_at_all(tmp_path):
+    from recon.outputs import atomic_folder
+
+    target = tmp_path / "model"
+    with pytest.raises(RuntimeError), atomic_folder(target) as staging:
+        (staging / "weights.bin").write_bytes(b"half")
+        raise RuntimeError("killed mid-write")
+    assert list(tmp_path.iterdir()) == []  # neither the target nor a temporary
+    with atomic_folder(target) as staging:
+        (staging / "weights.bin").write_bytes(b"whole")
+    assert (target / "weights.bin").read_bytes() == b"whole" and list(tmp_path.iterdir()) == [target]
+    with pytest.raises(FileExistsError), atomic_folder(target):
+        pass
+    with atomic_folder(target, replace=True) as staging:
+        (staging / "other.bin").write_bytes(b"new")
+    assert sorted(p.name for p in target.iterdir()) == ["other.bin"]

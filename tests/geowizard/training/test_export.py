@@ -68,4 +68,4 @@ def test_the_export_has_the_released_layout_and_loads_as_a_pipeline(tiny_config,
     assert np.isfinite(prediction.normal).all()
     with pytest.raises(InputError, match="exists already"):
         export_release(pipe, out)
-    assert not list(tmp_path.glob(".*exporting*"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export", "raw"]  # no temporary folder left
