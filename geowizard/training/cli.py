@@ -54,6 +54,8 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def train(args: argparse.Namespace) -> int:
+    from torch.utils.data import ConcatDataset
+
     from geowizard.training.config import load_config
     from geowizard.training.data.folder import FolderDataset
     from geowizard.training.trainer import Trainer
@@ -61,23 +63,20 @@ def train(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     if not config.datasets:
         raise InputError("the run file names no datasets (datasets: [folder, ...])", args.config)
-    datasets = [FolderDataset(folder) for folder in config.datasets]
-    samples = _Concatenated(datasets)
+    samples = ConcatDataset([FolderDataset(folder) for folder in config.datasets])  # the reference's mixture
     trainer = Trainer(config, samples)
     if args.resume:
         trainer.resume(args.resume)
     per_step = config.train_batch_size * config.gradient_accumulation_steps
     steps = config.max_train_steps or config.num_train_epochs * math.ceil(len(samples) / per_step)
-    start = time.perf_counter()
-    done = trainer.global_step
-    while trainer.global_step < steps:
-        loss = trainer.step()
-        if trainer.global_step % config.checkpointing_steps == 0 or trainer.global_step == steps:
-            trainer.save()
-        if not args.quiet:
-            rate = (time.perf_counter() - start) / (trainer.global_step - done)
-            lr = trainer.lr_scheduler.get_last_lr()[0]
-            print(f"step {trainer.global_step}/{steps}  loss {loss:.4f}  lr {lr:.2e}  {rate:.2f} s/step", flush=True)
+    start, done = time.perf_counter(), trainer.global_step
+
+    def progress(trainer, loss: float) -> None:
+        rate = (time.perf_counter() - start) / (trainer.global_step - done)
+        lr = trainer.lr_scheduler.get_last_lr()[0]
+        print(f"step {trainer.global_step}/{steps}  loss {loss:.4f}  lr {lr:.2e}  {rate:.2f} s/step", flush=True)
+
+    trainer.train(steps, on_step=None if args.quiet else progress)
     if not args.quiet:
         print(f"checkpoints in {trainer.checkpoints}; export with: geowizard export {trainer.run} <folder>")
     return 0
@@ -136,22 +135,3 @@ def make_manifest(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"wrote {path}: {len(dataset)} samples, {args.domain}")
     return 0
-
-
-class _Concatenated:
-    """Datasets one after the other (the reference's mixture: shares follow the sizes)."""
-
-    def __init__(self, datasets) -> None:
-        self.datasets = datasets
-        self.starts = [0]
-        for dataset in datasets:
-            self.starts.append(self.starts[-1] + len(dataset))
-
-    def __len__(self) -> int:
-        return self.starts[-1]
-
-    def __getitem__(self, index: int):
-        for dataset, start, end in zip(self.datasets, self.starts, self.starts[1:]):
-            if start <= index < end:
-                return dataset[index - start]
-        raise IndexError(index)

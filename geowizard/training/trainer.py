@@ -17,7 +17,7 @@ import json
 import os
 import re
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -126,14 +126,19 @@ class Trainer:
         self.losses.append(total / accumulation)
         return self.losses[-1]
 
-    def train(self, steps: int) -> list[float]:
+    def train(self, steps: int, on_step: Callable[["Trainer", float], None] | None = None) -> list[float]:
         """Run until ``steps`` optimiser steps are done in all (a resumed run counts its earlier ones),
-        saving every ``checkpointing_steps`` and at the end; returns this call's losses."""
+        saving every ``checkpointing_steps`` and at the end; returns this call's losses.
+
+        ``on_step(trainer, loss)`` is called after each step (and its checkpoint), e.g. for progress.
+        """
         start = len(self.losses)
         while self.global_step < steps:
-            self.step()
+            loss = self.step()
             if self.global_step % self.config.checkpointing_steps == 0 or self.global_step == steps:
                 self.save()
+            if on_step is not None:
+                on_step(self, loss)
         return self.losses[start:]
 
     # ------------------------------------------------------------------ checkpoints
