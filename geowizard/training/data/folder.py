@@ -127,6 +127,7 @@ class FolderDataset(Sequence):
         return len(self.stems)
 
     def __getitem__(self, index: int) -> Sample:
+        from recon.camera import pixel_rays
         from recon.io import read_depth, read_image, read_mask, read_normals
 
         stem = self.stems[index]
@@ -135,10 +136,11 @@ class FolderDataset(Sequence):
         depth = read_depth(files["depth"], scale=self.manifest.depth_scale).astype(np.float32)
         if depth.shape != rgb.shape[:2]:
             raise InputError(f"the depth is {depth.shape[1]}x{depth.shape[0]}, the image is not", files["depth"])
+        # The camera is read once per sample; __init__ made sure one exists where ray depth or derived normals need it.
+        K = self.camera(stem, rgb.shape[:2]) if self._has_camera(stem) else None
+        rays = None if K is None else pixel_rays(K)
         if self.manifest.depth_type == "ray":
-            from recon.camera import pixel_rays
-
-            depth = depth / np.linalg.norm(pixel_rays(self.camera(stem, rgb.shape[:2])), axis=2).astype(np.float32)
+            depth = depth / np.linalg.norm(rays, axis=2).astype(np.float32)
         valid = np.isfinite(depth) & (depth > 0)
         if self.manifest.valid_range is not None:
             low, high = self.manifest.valid_range
@@ -148,9 +150,10 @@ class FolderDataset(Sequence):
         if "normal" in files:
             normal = read_normals(files["normal"], self.manifest.normal_convention)
         else:
-            normal, fitted = self._derived_normals(stem, depth, valid)
+            normal, fitted = self._derived_normals(stem, depth, valid, K)
             valid &= fitted
-        normal = self._facing_camera(stem, normal, depth, valid, rgb.shape[:2])
+        if rays is not None:
+            normal = self._facing_camera(stem, normal, valid, rays)
         return Sample(rgb, depth, normal.astype(np.float32), valid, self.manifest.domain, name=stem)
 
     @property
@@ -186,7 +189,7 @@ class FolderDataset(Sequence):
             or self.manifest.assume_fov_deg is not None
         )
 
-    def _derived_normals(self, stem: str, depth: np.ndarray, valid: np.ndarray):
+    def _derived_normals(self, stem: str, depth: np.ndarray, valid: np.ndarray, K):
         """Normals fitted to the depth (:data:`DERIVE`), cached per sample and fit settings."""
         from recon.io import read_npy, save_npy_atomic
         from recon.normals import normals_from_depth
@@ -196,19 +199,14 @@ class FolderDataset(Sequence):
         if cache.is_file():
             normal = read_npy(cache, "H W 3", name="derived normals")
             return normal, np.linalg.norm(normal, axis=2) > 0.5
-        normal, fitted = normals_from_depth(depth, self.camera(stem, depth.shape), mask=valid, **DERIVE)
+        normal, fitted = normals_from_depth(depth, K, mask=valid, **DERIVE)
         normal = np.where(fitted[..., None], normal, 0.0).astype(np.float32)
         cache.parent.mkdir(exist_ok=True)
         save_npy_atomic(cache, normal)
         return normal, fitted
 
-    def _facing_camera(self, stem: str, normal, depth, valid, size) -> np.ndarray:
-        """The normals turned to face the camera where they face away (n · p > 0), counted in :attr:`flipped`."""
-        from recon.camera import pixel_rays
-
-        if not self._has_camera(stem):
-            return normal
-        rays = pixel_rays(self.camera(stem, size))
+    def _facing_camera(self, stem: str, normal, valid, rays) -> np.ndarray:
+        """The normals turned to face the camera where they face away (n · ray > 0), counted in :attr:`flipped`."""
         away = valid & (np.einsum("hwc,hwc->hw", normal, rays) > 0)
         self.flipped[stem] = int(away.sum())
         return np.where(away[..., None], -normal, normal)
