@@ -158,11 +158,9 @@ def _serve(pipe, options: Sequence[str]) -> None:
 
     get_predictor = functools.partial(make_predictor, reuse=True)
     _warm_up(options, get_predictor)
-    send_lock = threading.Lock()
 
-    def send(kind: str, value) -> None:
-        with send_lock:
-            pipe.send((kind, value))
+    def send(kind: str, value) -> None:  # one thread at a time: this loop waits for each request's thread
+        pipe.send((kind, value))
 
     while True:
         try:
