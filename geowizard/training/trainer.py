@@ -150,7 +150,7 @@ class Trainer:
         """``checkpoints/step-NNNNNNNN/``: ``unet/``, ``unet_ema/``, ``optimizer.pt``, ``lr_scheduler.pt``,
         ``trainer_state.json``; complete or absent. Older ones beyond ``keep`` are removed."""
         target = self.checkpoints / f"step-{self.global_step:08d}"
-        save_config(self.config, make_folder(self.run) / "config.yaml")
+        self._record_config()
         with atomic_folder(target, replace=True) as staging:
             self.unet.save_pretrained(staging / "unet")
             if self.ema is not None:
@@ -170,6 +170,17 @@ class Trainer:
         for old in complete_checkpoints(self.checkpoints)[: -self.keep]:
             shutil.rmtree(old, ignore_errors=True)
         return target
+
+    def _record_config(self) -> None:
+        """``config.yaml`` of the run, written once and never rewritten: it may be the user's own run file
+        (resuming with it), and a folder holding another run's settings is refused."""
+        from geowizard.training.config import load_config
+
+        path = make_folder(self.run) / "config.yaml"
+        if not path.exists():
+            save_config(self.config, path)
+        elif load_config(path) != self.config:
+            raise InputError("this run folder holds the config.yaml of other settings: choose another output_dir", path)
 
     def resume(self, checkpoint: "str | os.PathLike[str]" = "latest") -> Path:
         """Load a checkpoint of this run (``"latest"``: the newest complete one) and continue from it exactly."""

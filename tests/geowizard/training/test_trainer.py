@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
+from geowizard.training.config import PRESETS, load_config
 from geowizard.training.data.folder import FolderDataset
 from geowizard.training.trainer import Trainer, complete_checkpoints
 from recon.errors import InputError
@@ -70,7 +72,8 @@ def test_a_resumed_run_in_a_fresh_process_is_bit_identical(run_config, tmp_path)
         """
         import sys, torch
         from geowizard.training.config import load_config
-        from geowizard.training.data.folder import FolderDataset
+        from geowizard.training.config import PRESETS, load_config
+from geowizard.training.data.folder import FolderDataset
         from geowizard.training.trainer import Trainer
         config = load_config(sys.argv[1])
         trainer = Trainer(config, FolderDataset(config.datasets[0]))
@@ -93,3 +96,24 @@ def test_a_resumed_run_in_a_fresh_process_is_bit_identical(run_config, tmp_path)
     for name, tensor in straight.unet.state_dict().items():
         assert torch.equal(resumed["unet"][name], tensor), name
     assert all(torch.equal(a, b) for a, b in zip(resumed["ema"], straight.ema.shadow_params))
+
+
+def test_the_run_file_may_live_in_the_run_folder_and_is_never_rewritten(run_config, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    own = run / "config.yaml"  # the user's run file, in preset form: not what the trainer would write
+    reference = PRESETS["reference"]
+    changes = {
+        k: list(v) if isinstance(v, tuple) else v
+        for k, v in dataclasses.asdict(run_config).items()
+        if v != getattr(reference, k)
+    }
+    own.write_text(yaml.safe_dump({"preset": "reference", **changes}))
+    written = own.read_bytes()
+    assert load_config(own) == run_config
+    Trainer(load_config(own), FolderDataset(run_config.datasets[0])).train(2)
+    assert own.read_bytes() == written  # the user's file, as it was
+    other = dataclasses.replace(run_config, learning_rate=2e-3)
+    with pytest.raises(InputError, match=r"holds the config\.yaml of other settings"):
+        Trainer(other, FolderDataset(run_config.datasets[0])).train(2)
+    assert own.read_bytes() == written
