@@ -91,12 +91,16 @@ def export(args: argparse.Namespace) -> int:
     from geowizard.training.step import training_pipeline
     from geowizard.training.trainer import complete_checkpoints, config_hash
 
+    if args.out.exists():  # before any model is loaded
+        raise InputError("the export folder exists already (choose another)", args.out)
     checkpoint = args.checkpoint
     if (checkpoint / "checkpoints").is_dir():
         found = complete_checkpoints(checkpoint / "checkpoints")
         if not found:
             raise InputError("the run has no complete checkpoint", checkpoint)
         checkpoint = found[-1]
+    if not (checkpoint / "trainer_state.json").is_file():
+        raise InputError("not a training run folder nor one of its checkpoints", checkpoint)
     run = checkpoint.parent.parent
     config = load_config(run / "config.yaml")
     state = json.loads((checkpoint / "trainer_state.json").read_text())

@@ -62,6 +62,13 @@ def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
     assert resumed.returncode == 0 and "loss" not in resumed.stdout  # the run was complete
     exported = geowizard("export", tmp_path / "run", tmp_path / "exported")
     assert exported.returncode == 0, exported.stderr[-2000:]
+    for source, out, message in (
+        (tmp_path / "run", tmp_path / "data", "the export folder exists already"),  # never over an input
+        (tmp_path / "nowhere", tmp_path / "other", "not a training run folder nor one of its checkpoints"),
+    ):
+        refused = geowizard("export", source, out)
+        assert refused.returncode == 2 and refused.stderr.count("\n") == 1 and message in refused.stderr
+    assert not (tmp_path / "other").exists()
     info = json.loads((tmp_path / "exported" / "training_info.json").read_text())
     assert info["global_step"] == 6 and info["weights"] == "ema"
     photo = tmp_path / "data" / "rgb" / "room.png"
