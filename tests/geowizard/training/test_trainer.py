@@ -72,8 +72,7 @@ def test_a_resumed_run_in_a_fresh_process_is_bit_identical(run_config, tmp_path)
         """
         import sys, torch
         from geowizard.training.config import load_config
-        from geowizard.training.config import PRESETS, load_config
-from geowizard.training.data.folder import FolderDataset
+        from geowizard.training.data.folder import FolderDataset
         from geowizard.training.trainer import Trainer
         config = load_config(sys.argv[1])
         trainer = Trainer(config, FolderDataset(config.datasets[0]))
