@@ -12,7 +12,7 @@ install: system-deps torch .installed
 
 # The editable install is redone only when pyproject.toml changes (delete .installed to force it).
 .installed: pyproject.toml
-	$(PYTHON) -m pip install --quiet -e ".[test,ray,app]"
+	$(PYTHON) -m pip install --quiet -e ".[test,ray,app,train]"
 	touch $@
 
 # open3d needs libusb at import time; recon-app's browser tests drive Debian's Chromium.

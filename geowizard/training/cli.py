@@ -5,6 +5,7 @@ Examples::
     geowizard make-dataset-manifest my_data --domain indoor --depth-scale 1000 --fov 60
     geowizard train --config run.yaml                  # run.yaml: preset, base, datasets, ...
     geowizard train --config run.yaml --resume latest  # continue exactly where the last checkpoint stopped
+    accelerate launch --config_file 8gpu.yaml -m geowizard train --config run.yaml   # or torchrun
     geowizard export run/ exported/                    # the released layout, EMA weights
     recon-mesh photo.jpg photo.ply --checkpoint exported/
 """
@@ -55,6 +56,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 def train(args: argparse.Namespace) -> int:
     from torch.utils.data import ConcatDataset
+    from tqdm.auto import tqdm
 
     from geowizard.training.config import load_config
     from geowizard.training.data.folder import FolderDataset
@@ -64,20 +66,26 @@ def train(args: argparse.Namespace) -> int:
     if not config.datasets:
         raise InputError("the run file names no datasets (datasets: [folder, ...])", args.config)
     samples = ConcatDataset([FolderDataset(folder) for folder in config.datasets])  # the reference's mixture
-    trainer = Trainer(config, samples)
+    held_out = [sample for folder in config.validation_datasets for sample in FolderDataset(folder)]
+    trainer = Trainer(config, samples, validation=held_out)
     if args.resume:
         trainer.resume(args.resume)
-    per_step = config.train_batch_size * config.gradient_accumulation_steps
-    steps = config.max_train_steps or config.num_train_epochs * math.ceil(len(samples) / per_step)
+    steps = config.max_train_steps or config.num_train_epochs * math.ceil(len(samples) / trainer.global_batch)
+    shown = trainer.accelerator.is_main_process and not args.quiet
+    bar = tqdm(total=steps, initial=trainer.global_step, unit="step", disable=not shown, dynamic_ncols=True)
     start, done = time.perf_counter(), trainer.global_step
 
     def progress(trainer, loss: float) -> None:
         rate = (time.perf_counter() - start) / (trainer.global_step - done)
         lr = trainer.lr_scheduler.get_last_lr()[0]
-        print(f"step {trainer.global_step}/{steps}  loss {loss:.4f}  lr {lr:.2e}  {rate:.2f} s/step", flush=True)
+        bar.set_postfix_str(f"loss {loss:.4f}  lr {lr:.2e}  {rate:.2f} s/step", refresh=False)
+        bar.update()
 
-    trainer.train(steps, on_step=None if args.quiet else progress)
-    if not args.quiet:
+    losses = trainer.train(steps, on_step=progress)
+    bar.close()
+    if shown and losses:
+        print(f"trained steps {done + 1}-{steps}: loss {losses[0]:.4f} -> {losses[-1]:.4f} (first -> last step)")
+    if shown:
         print(f"checkpoints in {trainer.checkpoints}; export with: geowizard export {trainer.run} <folder>")
     return 0
 

@@ -58,10 +58,25 @@ class TrainConfig:
     noise_levels: int = 10
     noise_discount: float = 0.9
     noise_ratio_range: tuple[float, float] = (1.5, 3.0)
+    invalid_policy: Literal["fill", "mask"] = "fill"
+    """"fill": the reference (invalid pixels become the far plane, facing the camera, and are trained on);
+    "mask": for real or sparse data (depth percentiles over valid pixels, loss on fully valid latent cells)."""
+    dataloader_num_workers: int = 0
+    """Processes that read and augment the next micro-batches while the UNet runs (0: the main process)."""
     checkpointing_steps: int = 1000
     output_dir: str = "geowizard-run"
     datasets: tuple[str, ...] = field(default_factory=tuple)
     """Dataset folders (the generic folder layout) or adapter specifications."""
+    validation_datasets: tuple[str, ...] = field(default_factory=tuple)
+    """Held-out dataset folders, scored every ``validation_steps`` with the EMA weights."""
+    validation_steps: int = 1000
+    validation_num_inference_steps: int = 10
+    """DDIM steps of the validation predictions (ensemble 1, a fixed seed, the training resolution)."""
+    report_to: Literal["tensorboard", "wandb", "none"] = "tensorboard"
+    """Where losses, validation metrics and image grids are logged (``<output_dir>/logs`` for TensorBoard)."""
+    lora_rank: int | None = None
+    """Parameter-efficient fine-tuning: rank of the LoRA adapters on the UNet's attention projections (peft);
+    the input convolution and the class embedding stay fully trainable. None: every weight is trained."""
 
     def __post_init__(self) -> None:
         choices = {
@@ -69,15 +84,29 @@ class TrainConfig:
             "init": ("sd2", "geowizard"),
             "optimizer": ("adamw", "adam"),
             "mixed_precision": ("no", "bf16", "fp16"),
+            "invalid_policy": ("fill", "mask"),
+            "report_to": ("tensorboard", "wandb", "none"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         if self.init == "geowizard" and not self.checkpoint:
             raise ValueError("init='geowizard' fine-tunes a released checkpoint: give checkpoint")
-        for name in ("train_batch_size", "gradient_accumulation_steps", "num_train_epochs", "checkpointing_steps"):
+        positive = (
+            "train_batch_size",
+            "gradient_accumulation_steps",
+            "num_train_epochs",
+            "checkpointing_steps",
+            "validation_steps",
+            "validation_num_inference_steps",
+        )
+        for name in positive:
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if not (isinstance(self.dataloader_num_workers, int) and self.dataloader_num_workers >= 0):
+            raise ValueError(f"dataloader_num_workers must be 0 or more, got {self.dataloader_num_workers!r}")
+        if self.lora_rank is not None and not (isinstance(self.lora_rank, int) and self.lora_rank >= 1):
+            raise ValueError(f"lora_rank must be a positive integer or null, got {self.lora_rank!r}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
 
@@ -89,7 +118,7 @@ PRESETS = {
 }
 
 #: Fields whose YAML lists are tuples in the dataclass.
-_TUPLES = {"resolution", "noise_ratio_range", "datasets"}
+_TUPLES = {"resolution", "noise_ratio_range", "datasets", "validation_datasets"}
 
 
 def load_config(path: "str | os.PathLike[str]") -> TrainConfig:

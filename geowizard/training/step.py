@@ -4,12 +4,12 @@ The encoders are those of :class:`geowizard.GeoWizardPipeline` (``encode``, ``co
 training targets and the conditioning are computed by the code that predicts (spec §4.1: "identical
 to inference"). Every random draw of a micro-batch comes from a generator keyed to (seed, global
 micro-batch index) (spec R5), so a run resumes exactly and does not depend on how many processes
-share it. The multi-process loop (accelerate), checkpoints and validation come next (issue 17).
+share it. The loop over steps and processes is :class:`geowizard.training.trainer.Trainer`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,10 +158,19 @@ def draw_timesteps_and_noise(batch: EncodedBatch, generator: torch.Generator, co
 
 
 def train_micro_batch(
-    unet, scheduler, batch: EncodedBatch, generator: torch.Generator, config: TrainConfig, accumulation: int = 1
+    unet,
+    scheduler,
+    batch: EncodedBatch,
+    generator: torch.Generator,
+    config: TrainConfig,
+    accumulation: int = 1,
+    backward: Callable[[torch.Tensor], None] = torch.Tensor.backward,
 ):
     """Forward and backward of one micro-batch (gradients accumulate in ``unet``, the loss divided by
-    ``accumulation`` so that accumulated micro-batches average); returns the loss."""
+    ``accumulation`` so that accumulated micro-batches average); returns the loss.
+
+    ``backward``: e.g. ``accelerator.backward`` (which scales an fp16 loss).
+    """
     timesteps, noise = draw_timesteps_and_noise(batch, generator, config, scheduler)
     loss = micro_batch_loss(
         unet,
@@ -174,5 +183,5 @@ def train_micro_batch(
         batch.context,
         latent_mask=batch.latent_mask,
     )
-    (loss / accumulation).backward()
+    backward(loss / accumulation)
     return loss.detach()

@@ -1,32 +1,36 @@
-"""The training loop on one process: data order, accumulation, EMA, checkpoints and exact resume (spec R5, R6).
+"""The training loop, on one process or many (accelerate): accumulation, EMA, validation, checkpoints
+and exact resume (spec R4–R7).
 
-Every draw is keyed to counters, not to a global generator: sample ``i`` of the run (counting from 0
-over all micro-batches) is position ``i mod N`` of a permutation drawn from (seed, epoch), its crop
-and flip from (seed, epoch, position), and micro-batch ``k``'s timesteps and noise from (seed, k).
-A checkpoint is therefore the weights, the EMA, the optimiser and learning-rate states and two
-counters; a resumed run continues with the very sample it would have drawn. Checkpoints are
-written atomically (a temporary folder, then a rename) and pruned to the last ``keep``.
-
-The multi-process loop (accelerate) and validation come next (issue 17).
+Every draw is keyed to counters, not to a global generator (:mod:`geowizard.training.data.order`):
+micro-batch ``k`` holds the samples ``k·B …`` of per-epoch permutations, augmented by their own
+generators, and its timesteps and noise come from (seed, k). Process ``r`` of ``W`` runs micro-batch
+``(s·A + a)·W + r`` at step ``s``, so one process accumulating A = 2 trains exactly as two with A = 1, and a
+checkpoint is the weights, the EMA, the optimiser and learning-rate states and a step counter: a resumed
+run continues with the very sample it would have drawn. Launch several processes with ``accelerate
+launch`` or ``torchrun``; the gradients are averaged across them by accelerate (DDP). The main process
+alone keeps the EMA, validates, logs and writes checkpoints (atomically: a temporary folder, then a
+rename), pruned to the last ``keep``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import re
 import shutil
+import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from geowizard.training.config import TrainConfig, save_config
+from geowizard.training.data.order import MicroBatches, micro_batch_index
 from geowizard.training.data.sample import Sample
-from geowizard.training.data.transforms import PHOTOMETRIC, flip, photometric, random_crop
 from geowizard.training.export import make_ema
 from geowizard.training.objective import noise_scheduler
 from geowizard.training.step import (
@@ -39,17 +43,46 @@ from geowizard.training.step import (
 from recon.errors import InputError, one_line
 from recon.outputs import atomic_folder, make_folder
 
-__all__ = ["Trainer", "config_hash"]
+__all__ = ["Trainer", "complete_checkpoints", "config_hash", "make_accelerator"]
 
-#: Probability of a horizontal flip (the reference's 0.4).
-FLIP_PROBABILITY = 0.4
 _STEP_FOLDER = re.compile(r"^step-(\d{8})$")
+#: Settings that do not change the weights a step makes: a run may resume with other values.
+_NOT_HASHED = {
+    "output_dir",
+    "max_train_steps",
+    "num_train_epochs",
+    "gradient_accumulation_steps",  # with the world size, as long as the global batch is kept (checked on resume)
+    "dataloader_num_workers",
+    "checkpointing_steps",
+    "validation_datasets",
+    "validation_steps",
+    "validation_num_inference_steps",
+    "report_to",
+}
 
 
 def config_hash(config: TrainConfig) -> str:
-    """A digest of the settings that decide the weights (the output folder and the step budget excluded)."""
-    values = {k: v for k, v in asdict(config).items() if k not in ("output_dir", "max_train_steps", "num_train_epochs")}
+    """A digest of the settings that decide the weights (where and how long to train, and how to log, excluded)."""
+    values = {k: v for k, v in asdict(config).items() if k not in _NOT_HASHED}
     return hashlib.sha256(json.dumps(values, sort_keys=True, default=list).encode()).hexdigest()[:16]
+
+
+def make_accelerator(config: TrainConfig):
+    """The :class:`accelerate.Accelerator` of a run: its precision and trackers; the processes are those of the
+    launcher (``accelerate launch``, ``torchrun``), on the CPU (gloo) where there is no GPU.
+
+    Accumulation is not handed to accelerate: the trainer draws each micro-batch by its global index."""
+    from accelerate import Accelerator
+    from accelerate.utils import ProjectConfiguration
+
+    trackers = None if config.report_to == "none" else config.report_to
+    project = ProjectConfiguration(project_dir=config.output_dir, logging_dir=str(Path(config.output_dir) / "logs"))
+    return Accelerator(
+        mixed_precision=config.mixed_precision,
+        cpu=not torch.cuda.is_available(),
+        log_with=trackers,
+        project_config=project,
+    )
 
 
 class Trainer:
@@ -61,43 +94,65 @@ class Trainer:
     dataset : sequence of Sample
         E.g. a :class:`geowizard.training.data.folder.FolderDataset`.
     far_plane : float, optional
-        Depth given to invalid pixels; default: each sample's largest valid depth.
+        Depth given to invalid pixels; default: each micro-batch's largest valid depth.
     keep : int
         Checkpoints kept (the newest).
+    validation : sequence of Sample, optional
+        Held-out samples, scored every ``config.validation_steps`` (:mod:`geowizard.training.validate`).
+    accelerator : accelerate.Accelerator, optional
+        Default: :func:`make_accelerator`.
     """
 
-    def __init__(self, config: TrainConfig, dataset: Sequence[Sample], *, far_plane: float | None = None, keep=3):
-        if not len(dataset):
-            raise ValueError("the dataset is empty")
-        self.config, self.dataset, self.far_plane, self.keep = config, dataset, far_plane, keep
+    def __init__(
+        self,
+        config: TrainConfig,
+        dataset: Sequence[Sample],
+        *,
+        far_plane: float | None = None,
+        keep: int = 3,
+        validation: Sequence[Sample] = (),
+        accelerator=None,
+    ):
+        self.config, self.far_plane, self.keep, self.validation = config, far_plane, keep, list(validation)
+        self.draws = MicroBatches(
+            dataset, seed=config.seed, batch_size=config.train_batch_size, resolution=config.resolution
+        )
         self.run = Path(config.output_dir)
-        torch.manual_seed(config.seed)  # the fresh tensors of the UNet
-        self.pipe = training_pipeline(config)
+        self.accelerator = accelerator or make_accelerator(config)
+        torch.manual_seed(config.seed)  # the fresh tensors of the UNet, the same on every process
+        self.pipe = training_pipeline(config).to(self.accelerator.device)
         self.unet = self.pipe.unet
         if config.gradient_checkpointing:
             self.unet.enable_gradient_checkpointing()
         self.scheduler = noise_scheduler(config.base)
-        self.optimizer = make_optimizer(self.unet, config)
+        optimizer = make_optimizer(self.unet, config)
+        # The learning-rate schedule is stepped here once per optimiser step, not by accelerate (which would
+        # step it once per process).
         self.lr_scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda step: min(1.0, (step + 1) / (config.lr_warmup_steps + 1))
+            optimizer, lambda step: min(1.0, (step + 1) / (config.lr_warmup_steps + 1))
         )
-        self.ema = make_ema(self.unet, max_decay=config.ema_max_decay) if config.use_ema else None
+        self.model, self.optimizer = self.accelerator.prepare(self.unet, optimizer)
+        main = self.accelerator.is_main_process
+        self.ema = make_ema(self.unet, max_decay=config.ema_max_decay) if config.use_ema and main else None
         self.global_step = 0
         self.losses: list[float] = []
+
+    def __repr__(self) -> str:
+        world = self.accelerator.num_processes
+        return f"Trainer({str(self.run)!r}, step {self.global_step}, {world} process{'es' * (world > 1)})"
 
     # ------------------------------------------------------------------ data
     def samples(self, micro_batch: int) -> list[Sample]:
         """The samples of global micro-batch ``micro_batch``, cropped, flipped and recoloured by their own draws."""
-        size, count = self.config.train_batch_size, len(self.dataset)
-        chosen = []
-        for i in range(micro_batch * size, (micro_batch + 1) * size):
-            epoch, position = divmod(i, count)
-            order = np.random.default_rng([self.config.seed, epoch]).permutation(count)
-            rng = np.random.default_rng([self.config.seed, epoch, position])
-            sample = random_crop(self.dataset[int(order[position])], *self.config.resolution, rng)
-            sample = flip(sample) if rng.random() < FLIP_PROBABILITY else sample
-            chosen.append(replace(sample, rgb=photometric(sample.rgb, rng, *PHOTOMETRIC[sample.domain])))
-        return chosen
+        return self.draws[micro_batch]
+
+    def _micro_batches(self, step: int) -> list[int]:
+        """The global indices of this process's micro-batches at optimiser step ``step``."""
+        state, accumulation = self.accelerator.state, self.config.gradient_accumulation_steps
+        return [
+            micro_batch_index(step, accumulation, state.num_processes, state.process_index, a)
+            for a in range(accumulation)
+        ]
 
     def _far_plane(self, samples: Sequence[Sample]) -> float:
         if self.far_plane is not None:
@@ -105,41 +160,113 @@ class Trainer:
         return max(float(s.depth[s.valid].max()) for s in samples if s.valid.any())
 
     # ------------------------------------------------------------------ steps
-    def step(self) -> float:
-        """One optimiser step over ``gradient_accumulation_steps`` micro-batches; returns the mean loss."""
-        accumulation = self.config.gradient_accumulation_steps
-        self.unet.train()
+    def step(self, micro_batches: Sequence[list[Sample]] | None = None) -> float:
+        """One optimiser step over ``gradient_accumulation_steps`` micro-batches (default: drawn now);
+        returns the loss averaged over them and over the processes."""
+        indices = self._micro_batches(self.global_step)
+        if micro_batches is None:
+            micro_batches = [self.draws[k] for k in indices]
+        accumulation = len(indices)
+        self.model.train()
         self.optimizer.zero_grad(set_to_none=True)
-        total = 0.0
-        for a in range(accumulation):
-            k = self.global_step * accumulation + a
-            samples = self.samples(k)
-            batch = encode_batch(self.pipe, samples, far_plane=self._far_plane(samples))
+        total = torch.zeros((), device=self.accelerator.device)
+        for a, (k, samples) in enumerate(zip(indices, micro_batches)):
+            batch = encode_batch(
+                self.pipe, samples, far_plane=self._far_plane(samples), invalid_policy=self.config.invalid_policy
+            )
             generator = micro_batch_generator(self.config.seed, k)
-            total += float(train_micro_batch(self.unet, self.scheduler, batch, generator, self.config, accumulation))
-        torch.nn.utils.clip_grad_norm_(self.unet.parameters(), self.config.max_grad_norm)
+            # Gradients are averaged across processes once, after the last micro-batch.
+            synced = a == accumulation - 1
+            with contextlib.nullcontext() if synced else self.accelerator.no_sync(self.model):
+                total += train_micro_batch(
+                    self.model, self.scheduler, batch, generator, self.config, accumulation, self.accelerator.backward
+                )
+        self.accelerator.clip_grad_norm_(self.model.parameters(), self.config.max_grad_norm)
         self.optimizer.step()
         self.lr_scheduler.step()
         if self.ema is not None:
             self.ema.step(self.unet.parameters())
         self.global_step += 1
-        self.losses.append(total / accumulation)
+        self.losses.append(float(self.accelerator.reduce(total / accumulation, reduction="mean")))
         return self.losses[-1]
 
     def train(self, steps: int, on_step: Callable[["Trainer", float], None] | None = None) -> list[float]:
         """Run until ``steps`` optimiser steps are done in all (a resumed run counts its earlier ones),
-        saving every ``checkpointing_steps`` and at the end; returns this call's losses.
+        validating every ``validation_steps`` and saving every ``checkpointing_steps`` and at the end;
+        returns this call's losses.
 
         ``on_step(trainer, loss)`` is called after each step (and its checkpoint), e.g. for progress.
         """
+        if self.accelerator.is_main_process:
+            self._record_config()
+            if self.config.report_to != "none":
+                self.accelerator.init_trackers("geowizard", config=_flat(self.config))
+        accumulation = self.config.gradient_accumulation_steps
+        indices = [k for s in range(self.global_step, steps) for k in self._micro_batches(s)]
+        loader = self.draws.loader(indices, self.config.dataloader_num_workers)
         start = len(self.losses)
         while self.global_step < steps:
-            loss = self.step()
+            loss = self.step([next(loader) for _ in range(accumulation)])
+            self.log({"train/loss": loss, "train/lr": self.lr_scheduler.get_last_lr()[0]})
+            if self.validation and self.global_step % self.config.validation_steps == 0:
+                self.run_validation()
             if self.global_step % self.config.checkpointing_steps == 0 or self.global_step == steps:
                 self.save()
             if on_step is not None:
                 on_step(self, loss)
+        self.accelerator.end_training()
         return self.losses[start:]
+
+    # ------------------------------------------------------------------ validation and logs
+    def log(self, values: dict[str, float]) -> None:
+        """Log ``values`` at the current step to the run's trackers (main process; nothing with ``report_to: none``)."""
+        if self.config.report_to != "none":
+            self.accelerator.log(values, step=self.global_step)
+
+    def run_validation(self) -> list:
+        """Score the validation samples with the EMA weights (main process); log the scores and an image grid
+        and append them to ``validation.jsonl``. Every process waits for it."""
+        from geowizard.training.validate import image_grid, validate
+
+        scores = []
+        if self.accelerator.is_main_process:
+            with self._ema_weights():
+                self.unet.eval()
+                scores, predictions = validate(
+                    self.pipe,
+                    self.validation,
+                    num_inference_steps=self.config.validation_num_inference_steps,
+                    processing_resolution=max(self.config.resolution),
+                    seed=self.config.seed,
+                )
+            for domain in scores:
+                self.log(domain.as_log())
+            self._log_image("val/grid", image_grid(self.validation, predictions))
+            record = {"step": self.global_step, "scores": [asdict(domain) for domain in scores]}
+            with open(make_folder(self.run) / "validation.jsonl", "a") as log:
+                log.write(json.dumps(record) + "\n")
+        self.accelerator.wait_for_everyone()
+        return scores
+
+    @contextlib.contextmanager
+    def _ema_weights(self):
+        """The UNet holds the EMA weights inside the block, its own again after it."""
+        if self.ema is None:
+            yield
+            return
+        self.ema.store(self.unet.parameters())
+        self.ema.copy_to(self.unet.parameters())
+        try:
+            yield
+        finally:
+            self.ema.restore(self.unet.parameters())
+
+    def _log_image(self, name: str, grid: np.ndarray) -> None:
+        for tracker in self.accelerator.trackers:
+            if tracker.name == "tensorboard":
+                tracker.log_images({name: grid[None]}, step=self.global_step, dataformats="NHWC")
+            else:
+                tracker.log_images({name: [grid]}, step=self.global_step)
 
     # ------------------------------------------------------------------ checkpoints
     @property
@@ -148,28 +275,41 @@ class Trainer:
 
     def save(self) -> Path:
         """``checkpoints/step-NNNNNNNN/``: ``unet/``, ``unet_ema/``, ``optimizer.pt``, ``lr_scheduler.pt``,
-        ``trainer_state.json``; complete or absent. Older ones beyond ``keep`` are removed."""
+        ``trainer_state.json``; complete or absent, written by the main process while the others wait.
+        Older ones beyond ``keep`` are removed."""
         target = self.checkpoints / f"step-{self.global_step:08d}"
-        self._record_config()
-        with atomic_folder(target, replace=True) as staging:
-            self.unet.save_pretrained(staging / "unet")
-            if self.ema is not None:
-                self.ema.save_pretrained(staging / "unet_ema")
-            torch.save(self.optimizer.state_dict(), staging / "optimizer.pt")
-            torch.save(self.lr_scheduler.state_dict(), staging / "lr_scheduler.pt")
-            state = {
-                "global_step": self.global_step,
-                "micro_batches": self.global_step * self.config.gradient_accumulation_steps,
-                "train_batch_size": self.config.train_batch_size,
-                "gradient_accumulation_steps": self.config.gradient_accumulation_steps,
-                "seed": self.config.seed,
-                "config_hash": config_hash(self.config),
-                "losses": self.losses,
-            }
-            (staging / "trainer_state.json").write_text(json.dumps(state, indent=2))
-        for old in complete_checkpoints(self.checkpoints)[: -self.keep]:
-            shutil.rmtree(old, ignore_errors=True)
+        if self.accelerator.is_main_process:
+            with atomic_folder(target, replace=True) as staging:
+                self.unet.save_pretrained(staging / "unet")
+                if self.ema is not None:
+                    self.ema.save_pretrained(staging / "unet_ema")
+                torch.save(self.optimizer.state_dict(), staging / "optimizer.pt")
+                torch.save(self.lr_scheduler.state_dict(), staging / "lr_scheduler.pt")
+                (staging / "trainer_state.json").write_text(json.dumps(self._state(), indent=2))
+            for old in complete_checkpoints(self.checkpoints)[: -self.keep]:
+                shutil.rmtree(old, ignore_errors=True)
+        self.accelerator.wait_for_everyone()
         return target
+
+    def _state(self) -> dict:
+        world = self.accelerator.num_processes
+        return {
+            "global_step": self.global_step,
+            "micro_batches": self.global_step * self.config.gradient_accumulation_steps * world,
+            "world_size": world,
+            "train_batch_size": self.config.train_batch_size,
+            "gradient_accumulation_steps": self.config.gradient_accumulation_steps,
+            "global_batch": self.global_batch,
+            "seed": self.config.seed,
+            "config_hash": config_hash(self.config),
+            "losses": self.losses,
+        }
+
+    @property
+    def global_batch(self) -> int:
+        """Samples per optimiser step over every process."""
+        config = self.config
+        return config.train_batch_size * config.gradient_accumulation_steps * self.accelerator.num_processes
 
     def _record_config(self) -> None:
         """``config.yaml`` of the run, written once and never rewritten: it may be the user's own run file
@@ -194,6 +334,12 @@ class Trainer:
             raise InputError(f"not a complete checkpoint ({one_line(error)})", path) from None
         if state.get("config_hash") != config_hash(self.config):
             raise InputError("this checkpoint was made with other settings (its config hash differs)", state_path)
+        if state.get("global_batch", self.global_batch) != self.global_batch:
+            warnings.warn(
+                f"{state_path}: the run was trained with {state['global_batch']} samples per step, it goes on with "
+                f"{self.global_batch}: the data order changes from here",
+                stacklevel=2,
+            )
         saved = UNet2DConditionModel.from_pretrained(path / "unet")
         self.unet.load_state_dict(saved.state_dict())
         if self.ema is not None:
@@ -201,7 +347,7 @@ class Trainer:
 
             ema = EMAModel.from_pretrained(path / "unet_ema", model_cls=UNet2DConditionModel)
             self.ema.load_state_dict(ema.state_dict())
-        self.optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True))
+        self.optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True, map_location="cpu"))
         self.lr_scheduler.load_state_dict(torch.load(path / "lr_scheduler.pt", weights_only=True))
         self.global_step, self.losses = state["global_step"], list(state["losses"])
         return path
@@ -220,3 +366,8 @@ def complete_checkpoints(folder: Path) -> list[Path]:
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.iterdir() if _STEP_FOLDER.match(p.name) and (p / "trainer_state.json").is_file())
+
+
+def _flat(config: TrainConfig) -> dict:
+    """The settings as trackers take them (numbers, strings and booleans)."""
+    return {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in asdict(config).items()}

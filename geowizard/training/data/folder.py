@@ -154,7 +154,7 @@ class FolderDataset(Sequence):
             valid &= fitted
         if rays is not None:
             normal = self._facing_camera(stem, normal, valid, rays)
-        return Sample(rgb, depth, normal.astype(np.float32), valid, self.manifest.domain, name=stem)
+        return Sample(rgb, depth, normal.astype(np.float32), valid, self.manifest.domain, name=stem, intrinsics=K)
 
     @property
     def far_plane(self) -> float | None:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geowizard.config import DOMAINS
+from recon.camera import Intrinsics
 
 __all__ = ["FAR_NORMAL", "Sample"]
 
@@ -30,6 +31,8 @@ class Sample:
     domain : {'indoor', 'outdoor', 'object'}
     name : str
         Where the sample came from, for messages.
+    intrinsics : recon.camera.Intrinsics, optional
+        The camera, where known (validation scores geometric consistency with it).
     """
 
     rgb: np.ndarray
@@ -38,6 +41,7 @@ class Sample:
     valid: np.ndarray
     domain: str
     name: str = ""
+    intrinsics: "Intrinsics | None" = None
 
     def __post_init__(self) -> None:
         height, width = self.depth.shape
@@ -47,6 +51,8 @@ class Sample:
         for field, shape in shapes.items():
             if getattr(self, field).shape != shape:
                 raise ValueError(f"{self.name}: {field} is {getattr(self, field).shape}, expected {shape}")
+        if self.intrinsics is not None and self.intrinsics.size != (width, height):
+            raise ValueError(f"{self.name}: the camera is for {self.intrinsics.size}, the maps are {width}x{height}")
         if self.domain not in DOMAINS:
             raise ValueError(f"{self.name}: domain must be one of {', '.join(DOMAINS)}, got {self.domain!r}")
 

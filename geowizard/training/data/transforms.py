@@ -43,6 +43,7 @@ def random_crop(sample: Sample, height: int, width: int, rng: np.random.Generato
         depth=sample.depth[window],
         normal=None if sample.normal is None else sample.normal[window],
         valid=sample.valid[window],
+        intrinsics=None if sample.intrinsics is None else sample.intrinsics.crop(left, top, width, height),
     )
 
 
@@ -58,7 +59,13 @@ def flip(sample: Sample) -> Sample:
         depth=sample.depth[:, ::-1].copy(),
         normal=normal,
         valid=sample.valid[:, ::-1].copy(),
+        intrinsics=None if sample.intrinsics is None else _mirrored(sample.intrinsics),
     )
+
+
+def _mirrored(K):
+    """The camera of the mirror image: column c becomes W − 1 − c (integer pixel centres)."""
+    return replace(K, cx=K.width - 1 - K.cx)
 
 
 def fill_invalid(sample: Sample, far_plane: float) -> Sample:

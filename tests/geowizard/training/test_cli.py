@@ -7,6 +7,7 @@ import sys
 import pytest
 import trimesh
 import yaml
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from tests.geowizard.training.test_folder import write_folder
 
@@ -53,13 +54,22 @@ def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
         "max_train_steps": 6,
         "checkpointing_steps": 3,
         "learning_rate": 1e-4,
+        "validation_datasets": [str(tmp_path / "data")],
+        "validation_steps": 3,
+        "validation_num_inference_steps": 2,
     }
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(run))
     trained = geowizard("train", "--config", tmp_path / "run.yaml")
     assert trained.returncode == 0, trained.stderr[-2000:]
-    assert trained.stdout.count("loss") == 6 and "step 6/6" in trained.stdout
+    assert "trained steps 1-6: loss" in trained.stdout and "6/6" in trained.stderr  # the progress bar
+    validations = [json.loads(line) for line in (tmp_path / "run" / "validation.jsonl").read_text().splitlines()]
+    assert [v["step"] for v in validations] == [3, 6]
+    assert all(0 < v["scores"][0]["abs_rel"] < 10 and v["scores"][0]["domain"] == "indoor" for v in validations)
+    events = EventAccumulator(str(next((tmp_path / "run" / "logs").rglob("events.out.tfevents.*")).parent)).Reload()
+    assert {"train/loss", "val/indoor/abs_rel", "val/indoor/gc"} <= set(events.Tags()["scalars"])
+    assert len(events.Scalars("train/loss")) == 6 and "val/grid" in events.Tags()["images"]
     resumed = geowizard("train", "--config", tmp_path / "run.yaml", "--resume", "latest")
-    assert resumed.returncode == 0 and "loss" not in resumed.stdout  # the run was complete
+    assert resumed.returncode == 0 and "trained steps" not in resumed.stdout  # the run was complete
     exported = geowizard("export", tmp_path / "run", tmp_path / "exported")
     assert exported.returncode == 0, exported.stderr[-2000:]
     for source, out, message in (

@@ -1,0 +1,81 @@
+"""Two processes (gloo, launched by torchrun) train exactly as one process that accumulates (spec R4, R5: T10)."""
+
+import dataclasses
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from geowizard.training.config import save_config
+from tests.geowizard.training.test_folder import write_folder
+
+ROOT = Path(__file__).resolve().parents[3]
+
+# Trains the run file argv[1] for 3 steps; the main process saves the weights and the losses to argv[2].
+SCRIPT = textwrap.dedent(
+    """
+    import sys, torch
+    from geowizard.training.config import load_config
+    from geowizard.training.data.folder import FolderDataset
+    from geowizard.training.trainer import Trainer
+    config = load_config(sys.argv[1])
+    trainer = Trainer(config, FolderDataset(config.datasets[0]))
+    trainer.train(3)
+    if trainer.accelerator.is_main_process:
+        torch.save({"unet": trainer.unet.state_dict(), "losses": trainer.losses,
+                    "processes": trainer.accelerator.num_processes,
+                    "backend": str(trainer.accelerator.state.backend)}, sys.argv[2])
+    """
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _train(tmp_path: Path, config, name: str, launcher: list[str]) -> dict:
+    config = dataclasses.replace(config, output_dir=str(tmp_path / name))
+    run_file = save_config(config, tmp_path / f"{name}.yaml")
+    script = tmp_path / "train3.py"
+    script.write_text(SCRIPT)
+    out = tmp_path / f"{name}.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}
+    done = subprocess.run(
+        [*launcher, str(script), str(run_file), str(out)], capture_output=True, text=True, cwd=ROOT, env=env
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return torch.load(out, weights_only=True)
+
+
+@pytest.mark.slow
+def test_two_processes_train_as_one_process_accumulating_two_micro_batches(tiny_config, tmp_path):
+    write_folder(tmp_path / "data")
+    config = dataclasses.replace(
+        tiny_config,
+        datasets=(str(tmp_path / "data"),),
+        resolution=(32, 48),
+        train_batch_size=1,
+        learning_rate=1e-3,
+        gradient_checkpointing=False,
+        report_to="none",
+    )
+    one = _train(tmp_path, dataclasses.replace(config, gradient_accumulation_steps=2), "one", [sys.executable])
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
+    torchrun += ["--master-addr", "127.0.0.1", "--master-port", str(_free_port())]
+    two = _train(tmp_path, dataclasses.replace(config, gradient_accumulation_steps=1), "two", torchrun)
+    assert (one["processes"], two["processes"]) == (1, 2)
+    assert two["backend"] == "gloo"
+    assert one["losses"] == pytest.approx(two["losses"], rel=1e-6)
+    start = _train(tmp_path, dataclasses.replace(config, learning_rate=1e-12), "untrained", [sys.executable])
+    for name, weight in one["unet"].items():
+        difference = (two["unet"][name] - weight).norm()
+        assert difference <= 1e-6 * weight.norm() + 1e-12, name
+    moved = sum(float((one["unet"][n] - start["unet"][n]).norm()) for n in one["unet"])
+    assert moved > 1e-3  # three steps at lr 1e-3 changed the weights, so the agreement above is not vacuous
