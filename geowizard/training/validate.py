@@ -89,7 +89,7 @@ def image_grid(samples: Sequence[Sample], predictions: Sequence) -> np.ndarray:
         if sample.valid.any():
             low, high = sample.depth[sample.valid].min(), sample.depth[sample.valid].max()
             truth = np.where(sample.valid, (sample.depth - low) / max(high - low, 1e-12), 1.0)
-        normals = ((prediction.normal_raw + 1) * 127.5).clip(0, 255).astype(np.uint8)  # GeoWizard's colours
+        normals = (np.nan_to_num(prediction.normal_raw + 1) * 127.5).clip(0, 255).astype(np.uint8)  # GeoWizard's
         tiles = [sample.rgb, colorize_depth(prediction.depth), normals, colorize_depth(truth)]
         rows.append(np.concatenate([_resized(tile, height, width) for tile in tiles], axis=1))
     return np.concatenate(rows, axis=0)

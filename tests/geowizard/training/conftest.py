@@ -24,5 +24,5 @@ def scene_samples() -> list[Sample]:
         rendered = example_scene(64, 48, scene=scene)
         valid = np.isfinite(rendered.depth_true)
         depth = np.nan_to_num(rendered.depth_true).astype(np.float32)
-        samples.append(Sample(rendered.image, depth, rendered.normals_cv, valid, domain, scene))
+        samples.append(Sample(rendered.image, depth, rendered.normals_cv, valid, domain, scene, rendered.intrinsics))
     return samples

@@ -116,3 +116,25 @@ def test_photometric_hue_and_saturation_keep_grey_pixels_grey():
     red = np.zeros((1, 1, 3), np.uint8)
     red[..., 0] = 200
     np.testing.assert_array_equal(_hsv(red, hue=60)[0, 0], [0, 200, 0])  # 60 steps of 2° = 120°: red to green
+
+
+def test_the_camera_follows_crops_and_flips():
+    """Every pixel back-projects to the same 3-D point after a crop, and to its mirror image after a flip."""
+    from recon.camera import backproject
+
+    scene = example_scene(64, 48, scene="room")
+    rows, columns = np.indices((48, 64))
+    pixel_code = np.stack([rows, columns, np.zeros_like(rows)], axis=2).astype(np.uint8)  # says where a pixel was
+    sample = Sample(pixel_code, scene.depth_true.astype(np.float32), scene.normals_cv, np.isfinite(scene.depth_true),
+                    "indoor", "room", Intrinsics(50.0, 52.0, 30.5, 22.0, 64, 48))
+    points = backproject(sample.depth, sample.intrinsics)
+    cropped = random_crop(sample, 32, 40, np.random.default_rng(3))
+    top, left, _ = cropped.rgb[0, 0]
+    assert top > 0 and left > 0  # a real shift of the principal point
+    np.testing.assert_array_equal(sample.depth[top : top + 32, left : left + 40], cropped.depth)
+    np.testing.assert_allclose(backproject(cropped.depth, cropped.intrinsics), points[top : top + 32, left : left + 40])
+    mirrored = backproject(flip(sample).depth, flip(sample).intrinsics)[:, ::-1]
+    np.testing.assert_allclose(mirrored[..., 0], -points[..., 0], atol=1e-9)
+    np.testing.assert_allclose(mirrored[..., 1:], points[..., 1:])
+    with pytest.raises(ValueError, match="camera is for"):
+        Sample(sample.rgb, sample.depth, None, sample.valid, "indoor", "room", Intrinsics.from_fov(32, 24, 60.0))

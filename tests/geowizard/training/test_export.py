@@ -69,3 +69,39 @@ def test_the_export_has_the_released_layout_and_loads_as_a_pipeline(tiny_config,
     with pytest.raises(InputError, match="exists already"):
         export_release(pipe, out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["export", "raw"]  # no temporary folder left
+
+
+@pytest.mark.slow
+def test_an_exported_model_trained_on_a_scene_predicts_it_better_than_the_untrained_one(tiny_config, tmp_path):
+    """T7: train on one scene, export, load with from_pretrained, and score it on that scene (fixed seed)."""
+    import dataclasses
+
+    from geowizard.training.trainer import Trainer
+    from geowizard.training.validate import validate
+
+    floor = [s for s in scene_samples() if s.name == "floor"]
+    config = dataclasses.replace(
+        tiny_config,
+        output_dir=str(tmp_path / "run"),
+        train_batch_size=1,
+        gradient_accumulation_steps=1,
+        learning_rate=1e-3,
+        gradient_checkpointing=False,
+        report_to="none",
+        checkpointing_steps=1000,
+    )
+    trainer = Trainer(config, floor)
+    export_release(trainer.pipe, tmp_path / "untrained")
+    trainer.train(150)
+    export_release(trainer.pipe, tmp_path / "trained", ema=trainer.ema)
+    scores = {}
+    for name in ("untrained", "trained"):
+        pipe = GeoWizardPipeline.from_pretrained(tmp_path / name)
+        prediction = pipe(floor[0].rgb, num_inference_steps=2, ensemble_size=1, processing_resolution=64)
+        assert prediction.depth.shape == (48, 64) and np.isfinite(prediction.depth).all()
+        assert prediction.normal.shape == (48, 64, 3) and np.isfinite(prediction.normal).all()
+        (scores[name],), _ = validate(pipe, floor, num_inference_steps=10, processing_resolution=64)
+    # Measured: AbsRel 0.596 -> 0.567, delta1 0.03 -> 0.15, normal angle 87 -> 77 degrees.
+    assert scores["trained"].abs_rel < scores["untrained"].abs_rel
+    assert scores["trained"].delta1 > scores["untrained"].delta1
+    assert scores["trained"].normal_mean < scores["untrained"].normal_mean

@@ -6,9 +6,11 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
+from PIL import Image
 
 from geowizard.training.config import PRESETS, load_config
 from geowizard.training.data.folder import FolderDataset
@@ -116,3 +118,33 @@ def test_the_run_file_may_live_in_the_run_folder_and_is_never_rewritten(run_conf
     with pytest.raises(InputError, match=r"holds the config\.yaml of other settings"):
         Trainer(other, FolderDataset(run_config.datasets[0])).train(2)
     assert own.read_bytes() == written
+
+
+def test_data_loading_workers_draw_the_same_micro_batches(run_config):
+    config = dataclasses.replace(run_config, report_to="none", checkpointing_steps=1000)
+    dataset = FolderDataset(config.datasets[0])
+    inline = Trainer(config, dataset).train(2)
+    workers = dataclasses.replace(config, dataloader_num_workers=2, output_dir=config.output_dir + "-workers")
+    assert Trainer(workers, dataset).train(2) == inline
+
+
+def test_the_masked_mode_scores_only_the_valid_latent_cells(run_config, monkeypatch):
+    import geowizard.training.trainer as trainer_module
+
+    seen = []
+    encode = trainer_module.encode_batch
+    monkeypatch.setattr(trainer_module, "encode_batch", lambda *a, **k: seen.append(encode(*a, **k)) or seen[-1])
+    config = dataclasses.replace(run_config, report_to="none", checkpointing_steps=1000, gradient_accumulation_steps=1)
+    (Path(config.datasets[0]) / "mask").mkdir()
+    hole = np.ones((48, 64), np.uint8) * 255
+    hole[:, :20] = 0  # the left 20 columns are not measured
+    for stem in ("floor", "room"):
+        Image.fromarray(hole).save(Path(config.datasets[0]) / "mask" / f"{stem}.png")
+    dataset = FolderDataset(config.datasets[0])
+    filled = Trainer(config, dataset).train(1)
+    assert seen[-1].latent_mask is None
+    masked = Trainer(dataclasses.replace(config, invalid_policy="mask", output_dir=config.output_dir + "-m"), dataset)
+    assert masked.train(1) != filled
+    samples = masked.samples(0)
+    cells = np.stack([s.valid for s in samples]).reshape(len(samples), 4, 8, 6, 8).all(axis=(2, 4))
+    assert torch.equal(seen[-1].latent_mask[:, 0].cpu(), torch.from_numpy(cells)) and not cells.all()
