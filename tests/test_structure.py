@@ -68,6 +68,8 @@ GEOWIZARD_TO_RECON = {
     # Training derives missing normals with the toolkit's fitter, at the datasets' cameras (issue 17).
     "recon.camera",
     "recon.normals",
+    # Validation during training scores with the toolkit's metrics (spec R7), which import only the above.
+    "recon.metrics",
 }
 
 

@@ -92,12 +92,12 @@ def train(args: argparse.Namespace) -> int:
 
 def export(args: argparse.Namespace) -> int:
     import torch
-    from diffusers import UNet2DConditionModel
 
+    from geowizard.training.checkpoint import complete_checkpoints, weights_to_export
     from geowizard.training.config import load_config
     from geowizard.training.export import export_release
     from geowizard.training.step import training_pipeline
-    from geowizard.training.trainer import complete_checkpoints, config_hash
+    from geowizard.training.trainer import config_hash
 
     if args.out.exists():  # before any model is loaded
         raise InputError("the export folder exists already (choose another)", args.out)
@@ -112,12 +112,12 @@ def export(args: argparse.Namespace) -> int:
     run = checkpoint.parent.parent
     config = load_config(run / "config.yaml")
     state = json.loads((checkpoint / "trainer_state.json").read_text())
-    weights = "unet" if args.no_ema or not (checkpoint / "unet_ema").is_dir() else "unet_ema"
     torch.manual_seed(0)
     pipe = training_pipeline(config)
-    pipe.unet.load_state_dict(UNet2DConditionModel.from_pretrained(checkpoint / weights).state_dict())
+    weights = weights_to_export(pipe.unet, checkpoint, use_ema=not args.no_ema)
     info = {
-        "weights": "ema" if weights == "unet_ema" else "raw",
+        "weights": weights,
+        "lora_rank": config.lora_rank,
         "global_step": state["global_step"],
         "config_hash": config_hash(config),
         "checkpoint": str(checkpoint),

@@ -107,6 +107,9 @@ class TrainConfig:
             raise ValueError(f"dataloader_num_workers must be 0 or more, got {self.dataloader_num_workers!r}")
         if self.lora_rank is not None and not (isinstance(self.lora_rank, int) and self.lora_rank >= 1):
             raise ValueError(f"lora_rank must be a positive integer or null, got {self.lora_rank!r}")
+        if self.lora_rank is not None and self.init != "geowizard":
+            # From SD2, v1's cross-attention keys and values are random: frozen under adapters, they stay so.
+            raise ValueError("lora_rank fine-tunes a released checkpoint: set init: geowizard and its checkpoint")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
 

@@ -17,17 +17,30 @@ from geowizard.training.model import RELEASED_UNET
 from recon.errors import InputError
 from recon.outputs import atomic_folder
 
-__all__ = ["export_release", "make_ema"]
+__all__ = ["export_release", "make_ema", "trained_parameters"]
 
 #: Keys diffusers' EMAModel adds to a UNet config, which the released config does not have.
 EMA_KEYS = ("decay", "inv_gamma", "min_decay", "optimization_step", "power", "update_after_step", "use_ema_warmup")
 
 
 def make_ema(unet, *, max_decay: float = 0.9999):
-    """diffusers' EMAModel with the reference's settings: decay min(max_decay, n / (n + 9)) at optimiser step n."""
+    """diffusers' EMAModel of the trained parameters of ``unet``, with the reference's settings: decay
+    min(max_decay, n / (n + 9)) at optimiser step n. Step, store and restore it with :func:`trained_parameters`.
+
+    Under LoRA it follows the adapters (and the other trained tensors) only, and is saved as a state dict.
+    """
     from diffusers.training_utils import EMAModel
 
-    return EMAModel(unet.parameters(), decay=max_decay, model_cls=type(unet), model_config=unet.config)
+    from geowizard.training.checkpoint import is_lora
+
+    if is_lora(unet):
+        return EMAModel(trained_parameters(unet), decay=max_decay)
+    return EMAModel(trained_parameters(unet), decay=max_decay, model_cls=type(unet), model_config=unet.config)
+
+
+def trained_parameters(unet) -> list:
+    """The parameters of ``unet`` that training changes (all of them, or LoRA's), in a fixed order."""
+    return [parameter for parameter in unet.parameters() if parameter.requires_grad]
 
 
 def export_release(
@@ -67,13 +80,13 @@ def export_release(
 def _save_unet(unet, folder: Path, ema) -> None:
     """The UNet (or its EMA weights) with the released config: no EMA keys."""
     if ema is not None:
-        ema.store(unet.parameters())
-        ema.copy_to(unet.parameters())
+        ema.store(trained_parameters(unet))
+        ema.copy_to(trained_parameters(unet))
     try:
         unet.save_pretrained(folder)
     finally:
         if ema is not None:
-            ema.restore(unet.parameters())
+            ema.restore(trained_parameters(unet))
     config_path = folder / "config.json"
     config = json.loads(config_path.read_text())
     config_path.write_text(json.dumps({k: v for k, v in config.items() if k not in EMA_KEYS}, indent=2))

@@ -11,6 +11,9 @@ From SD2 (``init="sd2"``), as the reference trainer builds it:
 
 Joint attention between the depth and normal branches is always installed (our SDPA processor,
 which is differentiable): the reference trained without it unless xformers was enabled.
+
+For fine-tuning on one consumer GPU, :func:`add_lora` freezes the UNet and adds LoRA adapters (peft)
+to its attention projections; :func:`merge_lora` folds them back into plain weights for export.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import torch
 
 from geowizard.attention import install_joint_attention
 
-__all__ = ["build_unet"]
+__all__ = ["LORA_TARGETS", "add_lora", "build_unet", "merge_lora"]
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +33,8 @@ log = logging.getLogger(__name__)
 CLASS_DIMS = {"v1": 10, "v2": 4}
 #: The UNet folder of each version in a released checkpoint.
 RELEASED_UNET = {"v1": "unet", "v2": "unet_v2"}
+#: The attention projections that get LoRA adapters (self-, joint and cross-attention alike).
+LORA_TARGETS = ("to_q", "to_k", "to_v", "to_out.0")
 
 
 def build_unet(
@@ -87,4 +92,29 @@ def _from_sd2(base, version: str, image_embed_dim: int):
     with torch.no_grad():
         weight = base.conv_in.weight
         unet.conv_in.weight.copy_(torch.cat([weight, weight], dim=1) / 2)
+    return unet
+
+
+def add_lora(unet, rank: int):
+    """Freeze ``unet`` and add rank-``rank`` LoRA adapters to :data:`LORA_TARGETS` (in place; returns it).
+
+    The adapters start at zero (peft's Gaussian A, zero B), so the model starts as the checkpoint it
+    fine-tunes. The input convolution and the class embedding stay fully trainable: they are small and
+    carry the geometry and domain switchers.
+    """
+    from peft import LoraConfig
+
+    unet.requires_grad_(False)
+    config = LoraConfig(r=rank, lora_alpha=rank, init_lora_weights="gaussian", target_modules=list(LORA_TARGETS))
+    unet.add_adapter(config)
+    unet.conv_in.requires_grad_(True)
+    unet.class_embedding.requires_grad_(True)
+    return unet
+
+
+def merge_lora(unet):
+    """Fold the LoRA adapters of ``unet`` into its weights and remove them (in place; returns it): a plain
+    UNet with the released layout's tensors."""
+    unet.fuse_lora()
+    unet.unload_lora()
     return unet

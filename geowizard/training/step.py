@@ -45,16 +45,19 @@ class EncodedBatch:
 
 
 def training_pipeline(config: TrainConfig):
-    """A :class:`geowizard.GeoWizardPipeline` whose UNet is the one to train (:func:`build_unet`) and whose
+    """A :class:`geowizard.GeoWizardPipeline` whose UNet is the one to train (:func:`build_unet`, with LoRA
+    adapters when ``config.lora_rank`` is set) and whose
     VAE, scheduler and conditioning encoders (frozen) come from the base (v1's image encoder from
     ``config.image_encoder``): the code path that encodes the training batches and, exported, predicts."""
     from diffusers import AutoencoderKL, DDIMScheduler
 
     from geowizard.pipeline import GeoWizardPipeline, clip_image_processor_class
-    from geowizard.training.model import build_unet
+    from geowizard.training.model import add_lora, build_unet
 
     source = config.checkpoint if config.init == "geowizard" else config.base
     unet = build_unet(source, version=config.version, init=config.init, image_embed_dim=config.image_embed_dim)
+    if config.lora_rank is not None:
+        add_lora(unet, config.lora_rank)
     parts = dict(
         vae=AutoencoderKL.from_pretrained(config.base, subfolder="vae"),
         scheduler=DDIMScheduler.from_pretrained(config.base, subfolder="scheduler"),

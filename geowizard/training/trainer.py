@@ -18,7 +18,6 @@ import contextlib
 import hashlib
 import json
 import os
-import re
 import shutil
 import warnings
 from collections.abc import Callable, Sequence
@@ -28,10 +27,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geowizard.training.checkpoint import complete_checkpoints, load_weights, save_weights
 from geowizard.training.config import TrainConfig, save_config
 from geowizard.training.data.order import MicroBatches, micro_batch_index
 from geowizard.training.data.sample import Sample
-from geowizard.training.export import make_ema
+from geowizard.training.export import make_ema, trained_parameters
 from geowizard.training.objective import noise_scheduler
 from geowizard.training.step import (
     encode_batch,
@@ -43,9 +43,8 @@ from geowizard.training.step import (
 from recon.errors import InputError, one_line
 from recon.outputs import atomic_folder, make_folder
 
-__all__ = ["Trainer", "complete_checkpoints", "config_hash", "make_accelerator"]
+__all__ = ["Trainer", "config_hash", "make_accelerator"]
 
-_STEP_FOLDER = re.compile(r"^step-(\d{8})$")
 #: Settings that do not change the weights a step makes: a run may resume with other values.
 _NOT_HASHED = {
     "output_dir",
@@ -185,7 +184,7 @@ class Trainer:
         self.optimizer.step()
         self.lr_scheduler.step()
         if self.ema is not None:
-            self.ema.step(self.unet.parameters())
+            self.ema.step(trained_parameters(self.unet))
         self.global_step += 1
         self.losses.append(float(self.accelerator.reduce(total / accumulation, reduction="mean")))
         return self.losses[-1]
@@ -254,12 +253,12 @@ class Trainer:
         if self.ema is None:
             yield
             return
-        self.ema.store(self.unet.parameters())
-        self.ema.copy_to(self.unet.parameters())
+        self.ema.store(trained_parameters(self.unet))
+        self.ema.copy_to(trained_parameters(self.unet))
         try:
             yield
         finally:
-            self.ema.restore(self.unet.parameters())
+            self.ema.restore(trained_parameters(self.unet))
 
     def _log_image(self, name: str, grid: np.ndarray) -> None:
         for tracker in self.accelerator.trackers:
@@ -280,9 +279,7 @@ class Trainer:
         target = self.checkpoints / f"step-{self.global_step:08d}"
         if self.accelerator.is_main_process:
             with atomic_folder(target, replace=True) as staging:
-                self.unet.save_pretrained(staging / "unet")
-                if self.ema is not None:
-                    self.ema.save_pretrained(staging / "unet_ema")
+                save_weights(self.unet, self.ema, staging)
                 torch.save(self.optimizer.state_dict(), staging / "optimizer.pt")
                 torch.save(self.lr_scheduler.state_dict(), staging / "lr_scheduler.pt")
                 (staging / "trainer_state.json").write_text(json.dumps(self._state(), indent=2))
@@ -324,8 +321,6 @@ class Trainer:
 
     def resume(self, checkpoint: "str | os.PathLike[str]" = "latest") -> Path:
         """Load a checkpoint of this run (``"latest"``: the newest complete one) and continue from it exactly."""
-        from diffusers import UNet2DConditionModel
-
         path = self._checkpoint(checkpoint)
         state_path = path / "trainer_state.json"
         try:
@@ -340,13 +335,7 @@ class Trainer:
                 f"{self.global_batch}: the data order changes from here",
                 stacklevel=2,
             )
-        saved = UNet2DConditionModel.from_pretrained(path / "unet")
-        self.unet.load_state_dict(saved.state_dict())
-        if self.ema is not None:
-            from diffusers.training_utils import EMAModel
-
-            ema = EMAModel.from_pretrained(path / "unet_ema", model_cls=UNet2DConditionModel)
-            self.ema.load_state_dict(ema.state_dict())
+        load_weights(self.unet, self.ema, path)
         self.optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True, map_location="cpu"))
         self.lr_scheduler.load_state_dict(torch.load(path / "lr_scheduler.pt", weights_only=True))
         self.global_step, self.losses = state["global_step"], list(state["losses"])
@@ -359,13 +348,6 @@ class Trainer:
         if not found:
             raise InputError("no complete checkpoint to resume from", self.checkpoints)
         return found[-1]
-
-
-def complete_checkpoints(folder: Path) -> list[Path]:
-    """The complete checkpoints in ``folder``, oldest first (a half-written one has another name)."""
-    if not folder.is_dir():
-        return []
-    return sorted(p for p in folder.iterdir() if _STEP_FOLDER.match(p.name) and (p / "trainer_state.json").is_file())
 
 
 def _flat(config: TrainConfig) -> dict:

@@ -64,7 +64,9 @@ def validate(
         predictions.append(prediction)
         depth_gt = np.where(sample.valid, sample.depth, 0.0)
         depth = depth_metrics(prediction.depth, depth_gt, sample.valid)
-        normal = np.nan if sample.normal is None else normal_metrics(prediction.normal, sample.normal, sample.valid).mean
+        normal = np.nan
+        if sample.normal is not None:
+            normal = normal_metrics(prediction.normal, sample.normal, sample.valid).mean
         gc = np.nan
         if sample.intrinsics is not None:
             gc = geometric_consistency(prediction.depth, prediction.normal, depth_gt, sample.intrinsics, sample.valid)

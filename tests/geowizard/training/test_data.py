@@ -125,8 +125,15 @@ def test_the_camera_follows_crops_and_flips():
     scene = example_scene(64, 48, scene="room")
     rows, columns = np.indices((48, 64))
     pixel_code = np.stack([rows, columns, np.zeros_like(rows)], axis=2).astype(np.uint8)  # says where a pixel was
-    sample = Sample(pixel_code, scene.depth_true.astype(np.float32), scene.normals_cv, np.isfinite(scene.depth_true),
-                    "indoor", "room", Intrinsics(50.0, 52.0, 30.5, 22.0, 64, 48))
+    sample = Sample(
+        pixel_code,
+        scene.depth_true.astype(np.float32),
+        scene.normals_cv,
+        np.isfinite(scene.depth_true),
+        "indoor",
+        "room",
+        Intrinsics(50.0, 52.0, 30.5, 22.0, 64, 48),
+    )
     points = backproject(sample.depth, sample.intrinsics)
     cropped = random_crop(sample, 32, 40, np.random.default_rng(3))
     top, left, _ = cropped.rgb[0, 0]

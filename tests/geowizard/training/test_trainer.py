@@ -12,9 +12,10 @@ import torch
 import yaml
 from PIL import Image
 
+from geowizard.training.checkpoint import complete_checkpoints
 from geowizard.training.config import PRESETS, load_config
 from geowizard.training.data.folder import FolderDataset
-from geowizard.training.trainer import Trainer, complete_checkpoints
+from geowizard.training.trainer import Trainer
 from recon.errors import InputError
 from tests.geowizard.training.test_folder import write_folder
 

@@ -1,0 +1,101 @@
+"""The weights inside a checkpoint folder (spec R6): written, restored, and chosen for export.
+
+A full run keeps diffusers folders, ``unet/`` and ``unet_ema/``. A LoRA run (``lora_rank``) keeps only
+what it trains, by parameter name, in ``trainable.safetensors`` and its EMA in ``ema_trainable.pt``:
+the frozen rest is the checkpoint it fine-tunes, which the run file names.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import torch
+
+from recon.errors import InputError
+
+__all__ = ["complete_checkpoints", "is_lora", "load_weights", "save_weights", "weights_to_export"]
+
+_STEP_FOLDER = re.compile(r"^step-(\d{8})$")
+
+
+def complete_checkpoints(folder: Path) -> list[Path]:
+    """The complete checkpoints in ``folder``, oldest first (a half-written one has another name)."""
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if _STEP_FOLDER.match(p.name) and (p / "trainer_state.json").is_file())
+
+
+def is_lora(unet) -> bool:
+    """Whether ``unet`` carries LoRA adapters (:func:`geowizard.training.model.add_lora`)."""
+    return bool(getattr(unet, "peft_config", None))
+
+
+def save_weights(unet, ema, folder: Path) -> None:
+    """The weights of ``unet`` (and ``ema``, if any) into the checkpoint folder being written."""
+    if not is_lora(unet):
+        unet.save_pretrained(folder / "unet")
+        if ema is not None:
+            ema.save_pretrained(folder / "unet_ema")
+        return
+    from safetensors.torch import save_file
+
+    save_file({name: p.detach().contiguous().cpu() for name, p in _trained(unet)}, folder / "trainable.safetensors")
+    if ema is not None:
+        torch.save(ema.state_dict(), folder / "ema_trainable.pt")
+
+
+def load_weights(unet, ema, folder: Path) -> None:
+    """Restore what :func:`save_weights` wrote into ``unet`` (and ``ema``)."""
+    if not is_lora(unet):
+        from diffusers import UNet2DConditionModel
+
+        unet.load_state_dict(UNet2DConditionModel.from_pretrained(folder / "unet").state_dict())
+        if ema is not None:
+            from diffusers.training_utils import EMAModel
+
+            saved = EMAModel.from_pretrained(folder / "unet_ema", model_cls=UNet2DConditionModel)
+            ema.load_state_dict(saved.state_dict())
+        return
+    _load_trained(unet, folder / "trainable.safetensors")
+    if ema is not None:
+        ema.load_state_dict(torch.load(folder / "ema_trainable.pt", weights_only=True, map_location="cpu"))
+
+
+def weights_to_export(unet, folder: Path, *, use_ema: bool = True) -> str:
+    """Put the checkpoint's weights to export into ``unet`` (LoRA adapters merged away); returns "ema" or "raw"
+    (raw where the run kept no EMA)."""
+    lora = is_lora(unet)
+    has_ema = (folder / ("ema_trainable.pt" if lora else "unet_ema")).exists()
+    chosen = "ema" if use_ema and has_ema else "raw"
+    if not lora:
+        from diffusers import UNet2DConditionModel
+
+        source = folder / ("unet_ema" if chosen == "ema" else "unet")
+        unet.load_state_dict(UNet2DConditionModel.from_pretrained(source).state_dict())
+        return chosen
+    from geowizard.training.model import merge_lora
+
+    _load_trained(unet, folder / "trainable.safetensors")
+    if chosen == "ema":
+        state = torch.load(folder / "ema_trainable.pt", weights_only=True, map_location="cpu")
+        with torch.no_grad():
+            for (_, parameter), shadow in zip(_trained(unet), state["shadow_params"], strict=True):
+                parameter.copy_(shadow)
+    merge_lora(unet)
+    return chosen
+
+
+def _trained(unet) -> list[tuple[str, torch.nn.Parameter]]:
+    return [(name, p) for name, p in unet.named_parameters() if p.requires_grad]
+
+
+def _load_trained(unet, path: Path) -> None:
+    from safetensors.torch import load_file
+
+    saved, trained = load_file(path), dict(_trained(unet))
+    if set(saved) != set(trained):
+        raise InputError("these adapter weights belong to another model (their parameter names differ)", path)
+    with torch.no_grad():
+        for name, parameter in trained.items():
+            parameter.copy_(saved[name])
