@@ -50,7 +50,7 @@ def load_weights(unet, ema, folder: Path) -> None:
     if not is_lora(unet):
         from diffusers import UNet2DConditionModel
 
-        unet.load_state_dict(UNet2DConditionModel.from_pretrained(folder / "unet").state_dict())
+        unet.load_state_dict(_unet_weights(folder / "unet"))
         if ema is not None:
             from diffusers.training_utils import EMAModel
 
@@ -69,10 +69,7 @@ def weights_to_export(unet, folder: Path, *, use_ema: bool = True) -> str:
     has_ema = (folder / ("ema_trainable.pt" if lora else "unet_ema")).exists()
     chosen = "ema" if use_ema and has_ema else "raw"
     if not lora:
-        from diffusers import UNet2DConditionModel
-
-        source = folder / ("unet_ema" if chosen == "ema" else "unet")
-        unet.load_state_dict(UNet2DConditionModel.from_pretrained(source).state_dict())
+        unet.load_state_dict(_unet_weights(folder / ("unet_ema" if chosen == "ema" else "unet")))
         return chosen
     from geowizard.training.model import merge_lora
 
@@ -84,6 +81,19 @@ def weights_to_export(unet, folder: Path, *, use_ema: bool = True) -> str:
                 parameter.copy_(shadow)
     merge_lora(unet)
     return chosen
+
+
+def _unet_weights(folder: Path) -> dict:
+    """The state dict of a saved UNet folder (an EMA folder's extra config keys are expected: not warned about)."""
+    import diffusers.utils.logging
+    from diffusers import UNet2DConditionModel
+
+    level = diffusers.utils.logging.get_verbosity()
+    diffusers.utils.logging.set_verbosity_error()
+    try:
+        return UNet2DConditionModel.from_pretrained(folder).state_dict()
+    finally:
+        diffusers.utils.logging.set_verbosity(level)
 
 
 def _trained(unet) -> list[tuple[str, torch.nn.Parameter]]:

@@ -63,6 +63,7 @@ def train(args: argparse.Namespace) -> int:
     from geowizard.training.trainer import Trainer
 
     config = load_config(args.config)
+    _quiet_libraries()
     if not config.datasets:
         raise InputError("the run file names no datasets (datasets: [folder, ...])", args.config)
     samples = ConcatDataset([FolderDataset(folder) for folder in config.datasets])  # the reference's mixture
@@ -84,7 +85,10 @@ def train(args: argparse.Namespace) -> int:
     losses = trainer.train(steps, on_step=progress)
     bar.close()
     if shown and losses:
-        print(f"trained steps {done + 1}-{steps}: loss {losses[0]:.4f} -> {losses[-1]:.4f} (first -> last step)")
+        tenth = max(1, len(losses) // 10)  # one step's loss depends on its random timesteps: average a few
+        first, last = sum(losses[:tenth]) / tenth, sum(losses[-tenth:]) / tenth
+        summary = f"mean loss {first:.4f} over the first {tenth} -> {last:.4f} over the last"
+        print(f"trained steps {done + 1}-{steps}: {summary}")
     if shown:
         print(f"checkpoints in {trainer.checkpoints}; export with: geowizard export {trainer.run} <folder>")
     return 0
@@ -101,6 +105,7 @@ def export(args: argparse.Namespace) -> int:
 
     if args.out.exists():  # before any model is loaded
         raise InputError("the export folder exists already (choose another)", args.out)
+    _quiet_libraries()
     checkpoint = args.checkpoint
     if (checkpoint / "checkpoints").is_dir():
         found = complete_checkpoints(checkpoint / "checkpoints")
@@ -127,6 +132,15 @@ def export(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"wrote {out} ({info['weights']} weights of step {state['global_step']}); use it with --checkpoint {out}")
     return 0
+
+
+def _quiet_libraries() -> None:
+    """No per-file loading and saving bars from diffusers and transformers: the command shows its own progress."""
+    import diffusers.utils.logging
+    import transformers.utils.logging
+
+    diffusers.utils.logging.disable_progress_bar()
+    transformers.utils.logging.disable_progress_bar()
 
 
 def make_manifest(args: argparse.Namespace) -> int:

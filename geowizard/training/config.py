@@ -122,12 +122,19 @@ PRESETS = {
 
 #: Fields whose YAML lists are tuples in the dataclass.
 _TUPLES = {"resolution", "noise_ratio_range", "datasets", "validation_datasets"}
+#: Local folders: a relative path in a run file is read from the run file's folder (not the working directory).
+_LOCAL_PATHS = {"output_dir", "datasets", "validation_datasets"}
+#: A folder or a Hub id: a relative path is read from the run file's folder when it exists there.
+_FOLDER_OR_HUB = {"base", "checkpoint", "image_encoder"}
 
 
 def load_config(path: "str | os.PathLike[str]") -> TrainConfig:
     """Read a YAML run file: ``preset:`` (default ``reference``) plus any fields to change.
 
-    Unknown keys are refused with the file named (a misspelt setting must not be ignored).
+    Unknown keys are refused with the file named (a misspelt setting must not be ignored). Relative
+    paths are read from the run file's folder, so a run resumes from any working directory: always for
+    ``output_dir`` and the datasets; for ``base``, ``checkpoint`` and ``image_encoder`` when the path exists
+    there (otherwise they are Hub ids).
     """
     import yaml
 
@@ -148,10 +155,29 @@ def load_config(path: "str | os.PathLike[str]") -> TrainConfig:
     if unknown:
         raise InputError(f"unknown settings {', '.join(unknown)}", path)
     values = {k: tuple(v) if k in _TUPLES and isinstance(v, list) else v for k, v in values.items()}
+    values = {k: _resolved(k, v, path.parent) for k, v in values.items()}
     try:
-        return dataclasses.replace(PRESETS[preset], **values)
+        config = dataclasses.replace(PRESETS[preset], **values)
     except (TypeError, ValueError) as error:
         raise InputError(str(error), path) from None
+    # The default output_dir too: beside the run file.
+    return dataclasses.replace(config, **{k: _resolved(k, getattr(config, k), path.parent) for k in _LOCAL_PATHS})
+
+
+def _resolved(name: str, value, folder: Path):
+    """``value`` of setting ``name`` with its relative paths read from ``folder`` (see :func:`load_config`)."""
+    if name in _LOCAL_PATHS:
+        if isinstance(value, tuple):
+            return tuple(_resolved(name, v, folder) for v in value)
+        if isinstance(value, str):
+            local = Path(value).expanduser()
+            return str(local if local.is_absolute() else (folder / local).resolve())
+    if name in _FOLDER_OR_HUB and isinstance(value, str):
+        local = Path(value).expanduser()
+        beside = local if local.is_absolute() else folder / local
+        if beside.exists():
+            return str(beside.resolve())
+    return value
 
 
 def save_config(config: TrainConfig, path: "str | os.PathLike[str]") -> Path:

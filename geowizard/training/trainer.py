@@ -40,6 +40,7 @@ from geowizard.training.step import (
     train_micro_batch,
     training_pipeline,
 )
+from recon.batch.state import RunLock
 from recon.errors import InputError, one_line
 from recon.outputs import atomic_folder, make_folder
 
@@ -196,24 +197,26 @@ class Trainer:
 
         ``on_step(trainer, loss)`` is called after each step (and its checkpoint), e.g. for progress.
         """
-        if self.accelerator.is_main_process:
-            self._record_config()
-            if self.config.report_to != "none":
-                self.accelerator.init_trackers("geowizard", config=_flat(self.config))
-        accumulation = self.config.gradient_accumulation_steps
-        indices = [k for s in range(self.global_step, steps) for k in self._micro_batches(s)]
-        loader = self.draws.loader(indices, self.config.dataloader_num_workers)
-        start = len(self.losses)
-        while self.global_step < steps:
-            loss = self.step([next(loader) for _ in range(accumulation)])
-            self.log({"train/loss": loss, "train/lr": self.lr_scheduler.get_last_lr()[0]})
-            if self.validation and self.global_step % self.config.validation_steps == 0:
-                self.run_validation()
-            if self.global_step % self.config.checkpointing_steps == 0 or self.global_step == steps:
-                self.save()
-            if on_step is not None:
-                on_step(self, loss)
-        self.accelerator.end_training()
+        with contextlib.ExitStack() as owned:
+            if self.accelerator.is_main_process:
+                owned.enter_context(RunLock(self.run / ".train"))  # one run per output folder
+                self._record_config()
+                if self.config.report_to != "none":
+                    self.accelerator.init_trackers("geowizard", config=_flat(self.config))
+            accumulation = self.config.gradient_accumulation_steps
+            indices = [k for s in range(self.global_step, steps) for k in self._micro_batches(s)]
+            loader = self.draws.loader(indices, self.config.dataloader_num_workers)
+            start = len(self.losses)
+            while self.global_step < steps:
+                loss = self.step([next(loader) for _ in range(accumulation)])
+                self.log({"train/loss": loss, "train/lr": self.lr_scheduler.get_last_lr()[0]})
+                if self.validation and self.global_step % self.config.validation_steps == 0:
+                    self.run_validation()
+                if self.global_step % self.config.checkpointing_steps == 0 or self.global_step == steps:
+                    self.save()
+                if on_step is not None:
+                    on_step(self, loss)
+            self.accelerator.end_training()
         return self.losses[start:]
 
     # ------------------------------------------------------------------ validation and logs

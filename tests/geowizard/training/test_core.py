@@ -190,9 +190,10 @@ def test_presets_and_yaml_round_trip(tmp_path):
         "adam",
         2,
         (48, 64),
-        ("my_data",),
+        (str(tmp_path / "my_data"),),  # read from the run file's folder, not the working directory
     )
-    assert load_config(save_config(config, tmp_path / "resolved.yaml")) == config
+    (tmp_path / "elsewhere").mkdir()
+    assert load_config(save_config(config, tmp_path / "elsewhere" / "resolved.yaml")) == config
     for text, message in (
         ("learning_rat: 1e-4\n", "unknown settings learning_rat"),
         ("preset: fast\n", "unknown preset 'fast'"),
@@ -204,3 +205,14 @@ def test_presets_and_yaml_round_trip(tmp_path):
             load_config(run)
         assert str(run) in str(raised.value)
     assert TrainConfig(init="geowizard", checkpoint="ckpt").checkpoint == "ckpt"
+
+
+def test_a_run_files_relative_paths_are_read_from_its_folder(tmp_path, monkeypatch):
+    (tmp_path / "runs" / "sd2").mkdir(parents=True)
+    run = tmp_path / "runs" / "run.yaml"
+    run.write_text("base: sd2\nimage_encoder: lambdalabs/sd-image-variations-diffusers\noutput_dir: out\n")
+    monkeypatch.chdir(tmp_path)
+    config = load_config(run)
+    assert config.base == str(tmp_path / "runs" / "sd2")  # a folder beside the run file
+    assert config.image_encoder == "lambdalabs/sd-image-variations-diffusers"  # no such folder: a Hub id
+    assert config.output_dir == str(tmp_path / "runs" / "out")

@@ -149,3 +149,22 @@ def test_the_masked_mode_scores_only_the_valid_latent_cells(run_config, monkeypa
     samples = masked.samples(0)
     cells = np.stack([s.valid for s in samples]).reshape(len(samples), 4, 8, 6, 8).all(axis=(2, 4))
     assert torch.equal(seen[-1].latent_mask[:, 0].cpu(), torch.from_numpy(cells)) and not cells.all()
+
+
+def test_a_run_folder_owned_by_a_live_run_is_refused(run_config):
+    import json
+    import os
+
+    lock = Path(run_config.output_dir) / ".train" / "lock"
+    lock.parent.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(json.dumps({"host": os.uname().nodename, "pid": holder.pid, "started": 0}))
+        with pytest.raises(InputError, match=r"another run .* owns this output folder"):
+            Trainer(run_config, FolderDataset(run_config.datasets[0])).train(1)
+        assert not (Path(run_config.output_dir) / "checkpoints").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    Trainer(run_config, FolderDataset(run_config.datasets[0])).train(1)  # its holder is gone: the lock is taken over
+    assert not lock.exists()
