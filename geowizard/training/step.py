@@ -82,16 +82,19 @@ def training_pipeline(config: TrainConfig):
     return GeoWizardPipeline(unet, **parts, version=config.version)
 
 
-def encode_batch(pipe, samples: Sequence[Sample], *, far_plane: float, invalid_policy: str = "fill") -> EncodedBatch:
+def encode_batch(
+    pipe, samples: Sequence[Sample], *, far_plane: float | None = None, invalid_policy: str = "fill"
+) -> EncodedBatch:
     """Encode ``samples`` (equal sizes, multiples of 8) with the pipeline's frozen VAE and conditioning.
 
-    ``invalid_policy``: "fill" (the reference: invalid pixels become ``far_plane`` and face the camera,
+    ``invalid_policy``: "fill" (the reference: invalid pixels become the far plane and face the camera,
     percentiles over every pixel, unmasked loss) or "mask" (percentiles over the valid pixels and the
-    loss on the latent cells whose pixels are all valid).
+    loss on the latent cells whose pixels are all valid). In both, the holes the VAE sees are filled
+    with each sample's :meth:`Sample.fill_depth`, or ``far_plane`` for all when it is given.
     """
     if invalid_policy not in ("fill", "mask"):
         raise ValueError(f"invalid_policy must be 'fill' or 'mask', got {invalid_policy!r}")
-    filled = [fill_invalid(sample, far_plane) for sample in samples]
+    filled = [fill_invalid(s, s.fill_depth() if far_plane is None else far_plane) for s in samples]
     if any(sample.normal is None for sample in filled):
         raise ValueError("every training sample needs normals (derive them from the depth first)")
     masked = invalid_policy == "mask"

@@ -93,8 +93,6 @@ class Trainer:
     config : TrainConfig
     dataset : sequence of Sample
         E.g. a :class:`geowizard.training.data.folder.FolderDataset`.
-    far_plane : float, optional
-        Depth given to invalid pixels; default: each micro-batch's largest valid depth.
     keep : int
         Checkpoints kept (the newest).
     validation : sequence of Sample, optional
@@ -108,12 +106,11 @@ class Trainer:
         config: TrainConfig,
         dataset: Sequence[Sample],
         *,
-        far_plane: float | None = None,
         keep: int = 3,
         validation: Sequence[Sample] = (),
         accelerator=None,
     ):
-        self.config, self.far_plane, self.keep, self.validation = config, far_plane, keep, list(validation)
+        self.config, self.keep, self.validation = config, keep, list(validation)
         self.draws = MicroBatches(
             dataset, seed=config.seed, batch_size=config.train_batch_size, resolution=config.resolution
         )
@@ -154,11 +151,6 @@ class Trainer:
             for a in range(accumulation)
         ]
 
-    def _far_plane(self, samples: Sequence[Sample]) -> float:
-        if self.far_plane is not None:
-            return self.far_plane
-        return max(float(s.depth[s.valid].max()) for s in samples if s.valid.any())
-
     # ------------------------------------------------------------------ steps
     def step(self, micro_batches: Sequence[list[Sample]] | None = None) -> float:
         """One optimiser step over ``gradient_accumulation_steps`` micro-batches (default: drawn now);
@@ -171,9 +163,7 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         total = torch.zeros((), device=self.accelerator.device)
         for a, (k, samples) in enumerate(zip(indices, micro_batches)):
-            batch = encode_batch(
-                self.pipe, samples, far_plane=self._far_plane(samples), invalid_policy=self.config.invalid_policy
-            )
+            batch = encode_batch(self.pipe, samples, invalid_policy=self.config.invalid_policy)
             generator = micro_batch_generator(self.config.seed, k)
             # Gradients are averaged across processes once, after the last micro-batch.
             synced = a == accumulation - 1

@@ -154,12 +154,9 @@ class FolderDataset(Sequence):
             valid &= fitted
         if rays is not None:
             normal = self._facing_camera(stem, normal, valid, rays)
-        return Sample(rgb, depth, normal.astype(np.float32), valid, self.manifest.domain, name=stem, intrinsics=K)
-
-    @property
-    def far_plane(self) -> float | None:
-        """The manifest's far plane (None: use each sample's largest valid depth)."""
-        return self.manifest.far_plane
+        return Sample(
+            rgb, depth, normal.astype(np.float32), valid, self.manifest.domain, stem, K, self.manifest.far_plane
+        )
 
     def camera(self, stem: str, size: tuple[int, int]):
         """The sample's :class:`recon.camera.Intrinsics`: its camera file, the manifest's, or the assumed view angle."""

@@ -33,6 +33,9 @@ class Sample:
         Where the sample came from, for messages.
     intrinsics : recon.camera.Intrinsics, optional
         The camera, where known (validation scores geometric consistency with it).
+    far_plane : float, optional
+        The depth its invalid pixels are trained as (the dataset's "far background", e.g. 5 for the
+        reference's object renders); None: the sample's largest valid depth.
     """
 
     rgb: np.ndarray
@@ -42,6 +45,7 @@ class Sample:
     domain: str
     name: str = ""
     intrinsics: "Intrinsics | None" = None
+    far_plane: float | None = None
 
     def __post_init__(self) -> None:
         height, width = self.depth.shape
@@ -55,6 +59,12 @@ class Sample:
             raise ValueError(f"{self.name}: the camera is for {self.intrinsics.size}, the maps are {width}x{height}")
         if self.domain not in DOMAINS:
             raise ValueError(f"{self.name}: domain must be one of {', '.join(DOMAINS)}, got {self.domain!r}")
+
+    def fill_depth(self) -> float:
+        """The depth of its invalid pixels when they are filled: :attr:`far_plane`, or the largest valid depth."""
+        if self.far_plane is not None:
+            return float(self.far_plane)
+        return float(self.depth[self.valid].max()) if self.valid.any() else 1.0
 
     @property
     def size(self) -> tuple[int, int]:

@@ -1,9 +1,11 @@
 """The generic folder dataset (spec R2) on synthetic scenes written by the test: T5's data checks and T13's errors."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from geowizard.training.data.folder import FolderDataset
@@ -147,3 +149,17 @@ def test_png_depth_with_its_scale(tmp_path):
     sample = FolderDataset(tmp_path)[0]
     hit = np.isfinite(scenes[sample.name].depth_true)
     np.testing.assert_allclose(sample.depth[hit], scenes[sample.name].depth_true[hit], atol=0.6e-3)  # mm steps
+
+
+def test_the_manifests_far_plane_is_what_invalid_pixels_are_trained_as(tmp_path, tiny_config):
+    from geowizard.training.step import encode_batch, training_pipeline
+
+    write_folder(tmp_path / "far", manifest={"far_plane": 7.5})
+    write_folder(tmp_path / "default")
+    far, default = FolderDataset(tmp_path / "far")[1], FolderDataset(tmp_path / "default")[1]
+    assert far.fill_depth() == 7.5 and default.fill_depth() == default.depth[default.valid].max()
+    pipe = training_pipeline(tiny_config)
+    holed = dataclasses.replace(far, valid=far.valid & (np.arange(64) >= 16))  # the left 16 columns unmeasured
+    per_sample = encode_batch(pipe, [holed]).geometry_latent
+    torch.testing.assert_close(per_sample, encode_batch(pipe, [holed], far_plane=7.5).geometry_latent)
+    assert not torch.allclose(per_sample, encode_batch(pipe, [holed], far_plane=20.0).geometry_latent)
