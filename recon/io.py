@@ -471,22 +471,31 @@ def write_depth(path: "str | os.PathLike[str]", depth: np.ndarray, *, scale: flo
 
 
 def _read_exr_depth(path: Path, max_pixels: int) -> np.ndarray:
+    channels = read_exr_channels(path, what="depth map", max_pixels=max_pixels)
+    depth = channels["Z"] if "Z" in channels else next(iter(channels.values()))
+    if depth.ndim != 2:
+        raise InputError(f"EXR depth must be one channel, got shape {depth.shape}", path)
+    return depth
+
+
+def read_exr_channels(
+    path: "str | os.PathLike[str]", *, what: str = "image", max_pixels: int = DEFAULT_MAX_PIXELS
+) -> dict[str, np.ndarray]:
+    """Every channel of an OpenEXR file by name (``"R"``, ``"G"``, ``"B"``, ``"A"``, ``"Z"``, ...), each (H, W).
+
+    The pixel count is checked against ``max_pixels`` from the header, before any pixel is read.
+    """
     OpenEXR = _import_openexr()
-    path = _existing_file(path, "depth map")
+    path = _existing_file(Path(path), what)
     try:
         (xmin, ymin), (xmax, ymax) = OpenEXR.File(str(path), header_only=True).header()["dataWindow"]
         check_pixel_count(int(xmax) - int(xmin) + 1, int(ymax) - int(ymin) + 1, max_pixels, path)
         with OpenEXR.File(str(path), separate_channels=True) as exr:
-            channels = exr.channels()
-            key = "Z" if "Z" in channels else next(iter(channels))
-            depth = np.asarray(channels[key].pixels)
+            return {name: np.asarray(channel.pixels) for name, channel in exr.channels().items()}
     except InputError:
         raise
     except Exception as error:  # OpenEXR raises RuntimeError/ValueError/KeyError for damaged files
-        raise InputError(f"not a readable EXR depth map ({_reason(error, path)})", path) from None
-    if depth.ndim != 2:
-        raise InputError(f"EXR depth must be one channel, got shape {depth.shape}", path)
-    return depth
+        raise InputError(f"not a readable EXR {what} ({_reason(error, path)})", path) from None
 
 
 # --------------------------------------------------------------------------- BiNI-style folders

@@ -55,19 +55,25 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def train(args: argparse.Namespace) -> int:
-    from torch.utils.data import ConcatDataset
     from tqdm.auto import tqdm
 
     from geowizard.training.config import load_config
-    from geowizard.training.data.folder import FolderDataset
+    from geowizard.training.data.mixture import MixtureDataset, dataset_weight, open_dataset
     from geowizard.training.trainer import Trainer
 
     config = load_config(args.config)
     _quiet_libraries()
     if not config.datasets:
         raise InputError("the run file names no datasets (datasets: [folder, ...])", args.config)
-    samples = ConcatDataset([FolderDataset(folder) for folder in config.datasets])  # the reference's mixture
-    held_out = [sample for folder in config.validation_datasets for sample in FolderDataset(folder)]
+    opened = [open_dataset(spec, source=args.config) for spec in config.datasets]
+    weights = None
+    if config.dataset_mixture == "weighted":
+        try:
+            weights = [dataset_weight(spec, dataset) for spec, dataset in zip(config.datasets, opened)]
+        except ValueError as error:
+            raise InputError(str(error), args.config) from None
+    samples = MixtureDataset(opened, weights, seed=config.seed)
+    held_out = [s for spec in config.validation_datasets for s in open_dataset(spec, source=args.config)]
     trainer = Trainer(config, samples, validation=held_out)
     if args.resume:
         trainer.resume(args.resume)

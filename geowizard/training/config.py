@@ -65,10 +65,12 @@ class TrainConfig:
     """Processes that read and augment the next micro-batches while the UNet runs (0: the main process)."""
     checkpointing_steps: int = 1000
     output_dir: str = "geowizard-run"
-    datasets: tuple[str, ...] = field(default_factory=tuple)
-    """Dataset folders (the generic folder layout) or adapter specifications."""
-    validation_datasets: tuple[str, ...] = field(default_factory=tuple)
-    """Held-out dataset folders, scored every ``validation_steps`` with the EMA weights."""
+    datasets: tuple[str | dict, ...] = field(default_factory=tuple)
+    """Dataset folders (the generic folder layout) or adapter mappings (:mod:`geowizard.training.data.mixture`)."""
+    dataset_mixture: Literal["concat", "weighted"] = "concat"
+    """"concat": the reference (shares follow the sizes); "weighted": each dataset's share follows its weight."""
+    validation_datasets: tuple[str | dict, ...] = field(default_factory=tuple)
+    """Held-out datasets (as ``datasets``), scored every ``validation_steps`` with the EMA weights."""
     validation_steps: int = 1000
     validation_num_inference_steps: int = 10
     """DDIM steps of the validation predictions (ensemble 1, a fixed seed, the training resolution)."""
@@ -86,6 +88,7 @@ class TrainConfig:
             "mixed_precision": ("no", "bf16", "fp16"),
             "invalid_policy": ("fill", "mask"),
             "report_to": ("tensorboard", "wandb", "none"),
+            "dataset_mixture": ("concat", "weighted"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -169,6 +172,10 @@ def _resolved(name: str, value, folder: Path):
     if name in _LOCAL_PATHS:
         if isinstance(value, tuple):
             return tuple(_resolved(name, v, folder) for v in value)
+        if isinstance(value, dict):  # an adapter's entry: its path-valued keys
+            from geowizard.training.data.mixture import PATH_KEYS
+
+            return {k: _resolved(name, v, folder) if k in PATH_KEYS else v for k, v in value.items()}
         if isinstance(value, str):
             local = Path(value).expanduser()
             return str(local if local.is_absolute() else (folder / local).resolve())

@@ -17,6 +17,7 @@ import torch
 
 from geowizard.output import colorize_depth
 from geowizard.training.data.sample import Sample
+from geowizard.training.data.transforms import nearest_resize
 
 __all__ = ["DomainScores", "image_grid", "validate"]
 
@@ -93,11 +94,5 @@ def image_grid(samples: Sequence[Sample], predictions: Sequence) -> np.ndarray:
             truth = np.where(sample.valid, (sample.depth - low) / max(high - low, 1e-12), 1.0)
         normals = (np.nan_to_num(prediction.normal_raw + 1) * 127.5).clip(0, 255).astype(np.uint8)  # GeoWizard's
         tiles = [sample.rgb, colorize_depth(prediction.depth), normals, colorize_depth(truth)]
-        rows.append(np.concatenate([_resized(tile, height, width) for tile in tiles], axis=1))
+        rows.append(np.concatenate([nearest_resize(tile, height, width) for tile in tiles], axis=1))
     return np.concatenate(rows, axis=0)
-
-
-def _resized(tile: np.ndarray, height: int, width: int) -> np.ndarray:
-    rows = np.arange(height) * tile.shape[0] // height
-    columns = np.arange(width) * tile.shape[1] // width
-    return tile[rows][:, columns]

@@ -13,7 +13,8 @@
 Manifest keys: ``domain`` (required), ``depth_type`` ("planar" z-depth, or "ray" length, converted),
 ``depth_scale``, ``valid_range`` [min, max], ``far_plane`` (default: the largest valid depth),
 ``normal_convention`` (default "opencv"), ``intrinsics`` (when there are no camera files),
-``assume_fov_deg`` (the horizontal field of view to assume when neither gives the camera).
+``assume_fov_deg`` (the horizontal field of view to assume when neither gives the camera), ``weight``
+(the dataset's share in a weighted mixture, :class:`geowizard.training.data.mixture.MixtureDataset`).
 
 Without ``normal/`` the normals are derived from the depth by the least-squares fit
 (:func:`recon.normals.normals_from_depth`, 5×5 windows, fits across depth jumps over 5 % left out),
@@ -33,6 +34,7 @@ import numpy as np
 
 from geowizard.config import DOMAINS
 from geowizard.training.data.sample import Sample
+from recon.cli_common import IMAGE_SUFFIXES
 from recon.errors import InputError, one_line
 
 __all__ = ["MANIFEST", "FolderDataset", "FolderManifest"]
@@ -40,7 +42,6 @@ __all__ = ["MANIFEST", "FolderDataset", "FolderManifest"]
 MANIFEST = "geowizard_dataset.json"
 #: The settings of the normal fit that derives missing normals (they key the cache).
 DERIVE = {"window": 5, "max_rel_depth_jump": 0.05}
-_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,7 @@ class FolderManifest:
     normal_convention: str = "opencv"
     intrinsics: dict | None = None
     assume_fov_deg: float | None = None
+    weight: float = 1.0
 
     @classmethod
     def read(cls, path: Path) -> "FolderManifest":
@@ -85,6 +87,8 @@ class FolderManifest:
             raise InputError(
                 f"unknown normal_convention {values['normal_convention']!r}; use one of {', '.join(CONVENTIONS)}", path
             )
+        if not (isinstance(values.get("weight", 1.0), (int, float)) and values.get("weight", 1.0) > 0):
+            raise InputError(f"the manifest's weight must be a positive number, got {values['weight']!r}", path)
         if "valid_range" in values:
             values["valid_range"] = tuple(values["valid_range"])
         return cls(**values)
@@ -222,9 +226,13 @@ def _paired_files(root: Path) -> dict[str, dict[str, Path]]:
             if name in ("rgb", "depth"):
                 raise InputError(f"no {name}/ folder", root)
             continue
-        files = {p.stem: p for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")}
+        paths = [p for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")]
         if name == "rgb":
-            files = {stem: p for stem, p in files.items() if p.suffix.lower() in _IMAGE_SUFFIXES}
+            paths = [p for p in paths if p.suffix.lower() in IMAGE_SUFFIXES]
+        files = {p.stem: p for p in paths}
+        if len(files) < len(paths):  # e.g. room.png and room.jpg: which one pairs with depth/room.npy?
+            twice = sorted({p.stem for p in paths if sum(q.stem == p.stem for q in paths) > 1})
+            raise InputError(f"several files share the stem {twice[0]!r}; keep one per sample", folder)
         folders[name] = files
     stems = set(folders["rgb"])
     for name, files in folders.items():

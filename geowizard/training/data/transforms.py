@@ -68,6 +68,41 @@ def _mirrored(K):
     return replace(K, cx=K.width - 1 - K.cx)
 
 
+def nearest_resize(array: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(height, width, ...) nearest-neighbour resampling, pixel edges to pixel edges (maps keep their values)."""
+    rows = ((np.arange(height) + 0.5) * array.shape[0] / height).astype(int)
+    columns = ((np.arange(width) + 0.5) * array.shape[1] / width).astype(int)
+    return array[rows][:, columns]
+
+
+def resize_and_pad(sample: Sample, height: int, width: int) -> Sample:
+    """The reference's framing of object renders (512² → 576 × 768): scaled to ``height`` rows (colours
+    bicubic; depth, normals and validity nearest, depth values unchanged), then padded left and right to
+    ``width`` columns with white, invalid pixels. The camera follows."""
+    from PIL import Image
+
+    scaled_width = round(sample.size[1] * height / sample.size[0])
+    if scaled_width > width:
+        raise ValueError(f"{sample.name}: {scaled_width} columns at height {height} do not fit in {width}")
+    left = (width - scaled_width) // 2
+    right = width - scaled_width - left
+    rgb = np.asarray(Image.fromarray(sample.rgb).resize((scaled_width, height), Image.BICUBIC))
+    pad = ((0, 0), (left, right))
+    normal = None if sample.normal is None else nearest_resize(sample.normal, height, scaled_width)
+    K = sample.intrinsics
+    if K is not None:
+        K = K.resize(scaled_width, height)
+        K = replace(K, cx=K.cx + left, width=width)
+    return replace(
+        sample,
+        rgb=np.pad(rgb, (*pad, (0, 0)), constant_values=255),
+        depth=np.pad(nearest_resize(sample.depth, height, scaled_width), pad),
+        normal=None if normal is None else np.pad(normal, (*pad, (0, 0))),
+        valid=np.pad(nearest_resize(sample.valid, height, scaled_width), pad),
+        intrinsics=K,
+    )
+
+
 def fill_invalid(sample: Sample, far_plane: float) -> Sample:
     """Invalid pixels as the reference trains them: depth ``far_plane``, normal (0, 0, -1) facing the camera."""
     depth = np.where(sample.valid, sample.depth, np.float32(far_plane)).astype(np.float32)
