@@ -66,6 +66,8 @@ def resolve_checkpoint(
     *,
     revision: str | None = None,
     cache_dir: "str | os.PathLike[str] | None" = None,
+    what: str = "GeoWizard checkpoint",
+    use: str = "pass that folder (--checkpoint FOLDER)",
 ) -> Path:
     """Return a local folder holding ``folders`` of the checkpoint.
 
@@ -79,6 +81,8 @@ def resolve_checkpoint(
         Hub revision (commit hash, branch or tag); ignored for local folders.
     cache_dir : str or PathLike, optional
         Hugging Face cache to use instead of the default.
+    what, use : str
+        For the message when it cannot be found: what it is, and how to use a downloaded folder.
     """
     local = Path(path_or_repo_id).expanduser()
     if local.is_dir():
@@ -86,13 +90,13 @@ def resolve_checkpoint(
         return local
     repo_id = str(path_or_repo_id)
     if local.is_absolute() or repo_id.startswith(".") or repo_id.count("/") != 1:
-        raise CheckpointNotFoundError(f"{repo_id}: no such checkpoint folder")
-    root = _from_hub(repo_id, folders, revision, cache_dir)
+        raise CheckpointNotFoundError(f"{repo_id}: no such {what} folder")
+    root = _from_hub(repo_id, folders, revision, cache_dir, what, use)
     _check_folders(root, folders, f"{repo_id}@{revision or 'main'}")
     return root
 
 
-def _from_hub(repo_id: str, folders: Sequence[str], revision: str | None, cache_dir) -> Path:
+def _from_hub(repo_id: str, folders: Sequence[str], revision: str | None, cache_dir, what: str, use: str) -> Path:
     """The cached snapshot if there is one; else a download when the Hub can be reached."""
     from huggingface_hub import constants, snapshot_download
 
@@ -116,7 +120,7 @@ def _from_hub(repo_id: str, folders: Sequence[str], revision: str | None, cache_
         except Exception as error:  # not cached, unknown revision, network failure: try the next way, then explain
             last_error = error
     reason = f" ({type(last_error).__name__}: {' '.join(str(last_error).split())[:200]})" if len(attempts) > 1 else ""
-    raise CheckpointNotFoundError(_download_help(repo_id, revision) + reason) from last_error
+    raise CheckpointNotFoundError(_download_help(repo_id, revision, what, use) + reason) from last_error
 
 
 def _may_reach(endpoint: str, timeout_s: float = 3.0) -> bool:
@@ -141,13 +145,13 @@ def _may_reach(endpoint: str, timeout_s: float = 3.0) -> bool:
         return False
 
 
-def _download_help(repo_id: str, revision: str | None) -> str:
+def _download_help(repo_id: str, revision: str | None, what: str, use: str) -> str:
     rev = f" --revision {revision}" if revision else ""
     return (
-        f"GeoWizard checkpoint {repo_id}{'@' + revision[:7] if revision else ''} is not in the Hugging Face cache "
+        f"{what} {repo_id}{'@' + revision[:7] if revision else ''} is not in the Hugging Face cache "
         f"and could not be downloaded. On a machine with internet access run "
-        f"`hf download {repo_id}{rev} --local-dir geowizard-checkpoint` and pass that folder "
-        f"(--checkpoint geowizard-checkpoint), or fill the cache with the same command without --local-dir."
+        f"`hf download {repo_id}{rev} --local-dir FOLDER` and {use}, "
+        f"or fill the cache with the same command without --local-dir."
     )
 
 

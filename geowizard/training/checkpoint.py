@@ -7,7 +7,9 @@ the frozen rest is the checkpoint it fine-tunes, which the run file names.
 
 from __future__ import annotations
 
+import contextlib
 import re
+import warnings
 from pathlib import Path
 
 import torch
@@ -54,7 +56,8 @@ def load_weights(unet, ema, folder: Path) -> None:
         if ema is not None:
             from diffusers.training_utils import EMAModel
 
-            saved = EMAModel.from_pretrained(folder / "unet_ema", model_cls=UNet2DConditionModel)
+            with _quiet_diffusers():
+                saved = EMAModel.from_pretrained(folder / "unet_ema", model_cls=UNet2DConditionModel)
             ema.load_state_dict(saved.state_dict())
         return
     _load_trained(unet, folder / "trainable.safetensors")
@@ -84,14 +87,24 @@ def weights_to_export(unet, folder: Path, *, use_ema: bool = True) -> str:
 
 
 def _unet_weights(folder: Path) -> dict:
-    """The state dict of a saved UNet folder (an EMA folder's extra config keys are expected: not warned about)."""
-    import diffusers.utils.logging
+    """The state dict of a saved UNet folder."""
     from diffusers import UNet2DConditionModel
+
+    with _quiet_diffusers():
+        return UNet2DConditionModel.from_pretrained(folder).state_dict()
+
+
+@contextlib.contextmanager
+def _quiet_diffusers():
+    """diffusers warns about the EMA keys of an EMA folder's config and about its own EMA loading: expected here."""
+    import diffusers.utils.logging
 
     level = diffusers.utils.logging.get_verbosity()
     diffusers.utils.logging.set_verbosity_error()
     try:
-        return UNet2DConditionModel.from_pretrained(folder).state_dict()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            yield
     finally:
         diffusers.utils.logging.set_verbosity(level)
 

@@ -9,7 +9,10 @@ it (Adam at 1e-5, no weight decay, 20,000 steps), everything else equal.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -81,40 +84,86 @@ class TrainConfig:
     the input convolution and the class embedding stay fully trainable. None: every weight is trained."""
 
     def __post_init__(self) -> None:
-        choices = {
-            "version": ("v1", "v2"),
-            "init": ("sd2", "geowizard"),
-            "optimizer": ("adamw", "adam"),
-            "mixed_precision": ("no", "bf16", "fp16"),
-            "invalid_policy": ("fill", "mask"),
-            "report_to": ("tensorboard", "wandb", "none"),
-            "dataset_mixture": ("concat", "weighted"),
-        }
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        for name, hint in _field_types().items():  # every setting has its annotated type (Literal choices too)
+            if not _conforms(getattr(self, name), hint):
+                raise ValueError(f"{name} must be {_describe(hint)}, got {getattr(self, name)!r}")
         if self.init == "geowizard" and not self.checkpoint:
             raise ValueError("init='geowizard' fine-tunes a released checkpoint: give checkpoint")
-        positive = (
-            "train_batch_size",
-            "gradient_accumulation_steps",
-            "num_train_epochs",
-            "checkpointing_steps",
-            "validation_steps",
-            "validation_num_inference_steps",
-        )
-        for name in positive:
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if not (isinstance(self.dataloader_num_workers, int) and self.dataloader_num_workers >= 0):
-            raise ValueError(f"dataloader_num_workers must be 0 or more, got {self.dataloader_num_workers!r}")
-        if self.lora_rank is not None and not (isinstance(self.lora_rank, int) and self.lora_rank >= 1):
-            raise ValueError(f"lora_rank must be a positive integer or null, got {self.lora_rank!r}")
+        at_least = dict.fromkeys(_POSITIVE_INTEGERS, 1) | {"dataloader_num_workers": 0, "lr_warmup_steps": 0}
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if value is not None and value < low:
+                raise ValueError(f"{name} must be {'positive' if low else '0 or more'}, got {value!r}")
         if self.lora_rank is not None and self.init != "geowizard":
             # From SD2, v1's cross-attention keys and values are random: frozen under adapters, they stay so.
             raise ValueError("lora_rank fine-tunes a released checkpoint: set init: geowizard and its checkpoint")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        for name in ("learning_rate", "max_grad_norm", "class_embedding_lr_mult"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not (self.weight_decay >= 0 and 0 < self.ema_max_decay < 1 and 0 < self.noise_discount <= 1):
+            raise ValueError("weight_decay must be >= 0, ema_max_decay in (0, 1) and noise_discount in (0, 1]")
+        if any(side < 8 or side % 8 for side in self.resolution):
+            raise ValueError(
+                f"resolution must be (height, width) in multiples of 8 (the latent grid), got {self.resolution}"
+            )
+        low, high = self.noise_ratio_range
+        if not 1 < low < high:
+            raise ValueError(f"noise_ratio_range must be (low, high) with 1 < low < high, got {self.noise_ratio_range}")
+
+
+#: Integer settings that must be at least 1 (when set).
+_POSITIVE_INTEGERS = (
+    "train_batch_size",
+    "gradient_accumulation_steps",
+    "num_train_epochs",
+    "max_train_steps",
+    "checkpointing_steps",
+    "validation_steps",
+    "validation_num_inference_steps",
+    "image_embed_dim",
+    "noise_levels",
+    "lora_rank",
+)
+
+
+def _field_types() -> dict:
+    return typing.get_type_hints(TrainConfig)
+
+
+def _conforms(value, hint) -> bool:
+    """Whether ``value`` is of the annotated type ``hint`` (the few forms TrainConfig uses)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Literal:
+        return value in args
+    if origin in (typing.Union, types.UnionType):
+        return any(_conforms(value, a) for a in args)
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_conforms(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_conforms(v, a) for v, a in zip(value, args))
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _describe(hint) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(map(str, args))
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list (each {_describe(args[0])})"
+        return f"a list of {len(args)} ({', '.join(_describe(a) for a in args)})"
+    return {type(None): "null", int: "an integer", float: "a finite number", str: "a string", bool: "true or false",
+            dict: "a mapping"}.get(hint, getattr(hint, "__name__", str(hint)))  # fmt: skip
 
 
 #: Named starting points; a YAML file names one with ``preset:`` and overrides what it changes.

@@ -28,6 +28,7 @@ __all__ = [
     "encode_batch",
     "make_optimizer",
     "micro_batch_generator",
+    "model_sources",
     "train_micro_batch",
     "training_pipeline",
 ]
@@ -54,32 +55,53 @@ def training_pipeline(config: TrainConfig):
     from geowizard.pipeline import GeoWizardPipeline, clip_image_processor_class
     from geowizard.training.model import add_lora, build_unet
 
-    source = config.checkpoint if config.init == "geowizard" else config.base
-    unet = build_unet(source, version=config.version, init=config.init, image_embed_dim=config.image_embed_dim)
+    sources = model_sources(config)
+    unet = build_unet(sources["unet"], version=config.version, init=config.init, image_embed_dim=config.image_embed_dim)
     if config.lora_rank is not None:
         add_lora(unet, config.lora_rank)
     parts = dict(
-        vae=AutoencoderKL.from_pretrained(config.base, subfolder="vae"),
-        scheduler=DDIMScheduler.from_pretrained(config.base, subfolder="scheduler"),
+        vae=AutoencoderKL.from_pretrained(sources["base"], subfolder="vae"),
+        scheduler=DDIMScheduler.from_pretrained(sources["base"], subfolder="scheduler"),
     )
     if config.version == "v1":
         from transformers import CLIPVisionModelWithProjection
 
         parts["image_encoder"] = CLIPVisionModelWithProjection.from_pretrained(
-            config.image_encoder, subfolder="image_encoder"
+            sources["image_encoder"], subfolder="image_encoder"
         )
         parts["feature_extractor"] = clip_image_processor_class().from_pretrained(
-            config.image_encoder, subfolder="feature_extractor"
+            sources["image_encoder"], subfolder="feature_extractor"
         )
     else:
         from transformers import CLIPTextModel, CLIPTokenizer
 
-        parts["text_encoder"] = CLIPTextModel.from_pretrained(config.base, subfolder="text_encoder")
-        parts["tokenizer"] = CLIPTokenizer.from_pretrained(config.base, subfolder="tokenizer")
+        parts["text_encoder"] = CLIPTextModel.from_pretrained(sources["base"], subfolder="text_encoder")
+        parts["tokenizer"] = CLIPTokenizer.from_pretrained(sources["base"], subfolder="tokenizer")
     for name in ("vae", "image_encoder", "text_encoder"):
         if name in parts:
             parts[name].requires_grad_(False).eval()
     return GeoWizardPipeline(unet, **parts, version=config.version)
+
+
+def model_sources(config: TrainConfig) -> dict:
+    """The local folders a run loads from (``base``, ``unet``, v1's ``image_encoder``): local paths as they
+    are, Hub ids through the cache or a download, each checked for the sub-folders used before anything
+    loads. Raises :class:`geowizard.loading.CheckpointNotFoundError` saying how to fetch a missing one."""
+    from geowizard.loading import resolve_checkpoint
+    from geowizard.training.model import RELEASED_UNET
+
+    use = "name that folder in the run file"
+    base_parts = ["vae", "scheduler"] + (["unet"] if config.init == "sd2" else [])
+    base_parts += ["text_encoder", "tokenizer"] if config.version == "v2" else []
+    sources = {"base": resolve_checkpoint(config.base, base_parts, what="Stable Diffusion 2 base", use=use)}
+    sources["unet"] = sources["base"]
+    if config.init == "geowizard":
+        unet_folder = [RELEASED_UNET[config.version]]
+        sources["unet"] = resolve_checkpoint(config.checkpoint, unet_folder, what="GeoWizard checkpoint", use=use)
+    if config.version == "v1":
+        parts = ["image_encoder", "feature_extractor"]
+        sources["image_encoder"] = resolve_checkpoint(config.image_encoder, parts, what="image encoder", use=use)
+    return sources
 
 
 def encode_batch(

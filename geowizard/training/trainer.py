@@ -191,6 +191,7 @@ class Trainer:
             if self.accelerator.is_main_process:
                 owned.enter_context(RunLock(self.run / ".train"))  # one run per output folder
                 self._record_config()
+                self._sweep_staging()
                 if self.config.report_to != "none":
                     self.accelerator.init_trackers("geowizard", config=_flat(self.config))
             accumulation = self.config.gradient_accumulation_steps
@@ -281,6 +282,12 @@ class Trainer:
         self.accelerator.wait_for_everyone()
         return target
 
+    def _sweep_staging(self) -> None:
+        """Remove the half-written checkpoints a killed run left (this run owns the folder: it holds the lock)."""
+        if self.checkpoints.is_dir():
+            for staging in self.checkpoints.glob(".step-*.tmp"):
+                shutil.rmtree(staging, ignore_errors=True)
+
     def _state(self) -> dict:
         world = self.accelerator.num_processes
         return {
@@ -303,13 +310,14 @@ class Trainer:
 
     def _record_config(self) -> None:
         """``config.yaml`` of the run, written once and never rewritten: it may be the user's own run file
-        (resuming with it), and a folder holding another run's settings is refused."""
+        (resuming with it). A folder holding the settings of another run is refused; settings that do not
+        change the weights (the step budget, logging, validation, accumulation) may differ."""
         from geowizard.training.config import load_config
 
         path = make_folder(self.run) / "config.yaml"
         if not path.exists():
             save_config(self.config, path)
-        elif load_config(path) != self.config:
+        elif config_hash(load_config(path)) != config_hash(self.config):  # more steps, other logging: the same run
             raise InputError("this run folder holds the config.yaml of other settings: choose another output_dir", path)
 
     def resume(self, checkpoint: "str | os.PathLike[str]" = "latest") -> Path:

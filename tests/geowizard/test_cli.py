@@ -57,7 +57,7 @@ def test_predict_missing_checkpoint_is_a_one_line_error(tmp_path, capsys, monkey
     code = main(["predict", str(tmp_path / "x.png"), "-o", str(tmp_path / "o"), "--checkpoint", str(tmp_path / "none")])
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "no such checkpoint folder" in err[0]
+    assert len(err) == 1 and "no such GeoWizard checkpoint folder" in err[0]
 
 
 def _args(inputs, out, checkpoint, *extra):

@@ -47,7 +47,7 @@ def test_folder_in_the_wrong_layout_is_rejected(tmp_path, tiny_v1_path):
     shutil.rmtree(partial / "image_encoder")
     with pytest.raises(CheckpointNotFoundError, match="lacks image_encoder"):
         GeoWizardPipeline.from_pretrained(partial)
-    with pytest.raises(CheckpointNotFoundError, match="no such checkpoint folder"):
+    with pytest.raises(CheckpointNotFoundError, match="no such GeoWizard checkpoint folder"):
         GeoWizardPipeline.from_pretrained(tmp_path / "nowhere")
     with pytest.raises(CheckpointNotFoundError, match="lacks unet_v2"):
         GeoWizardPipeline.from_pretrained(tiny_v1_path, version="v2")

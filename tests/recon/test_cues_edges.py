@@ -235,7 +235,7 @@ def test_the_cache_is_keyed_on_every_setting_and_never_trusts_a_bad_entry(
     argv = predicted_args(workspace, tiny_checkpoint)
     argv[argv.index("--checkpoint") + 1] = str(workspace / "nonexistent")
     assert recon_cues(argv) == 2
-    one_error_line(capsys, "no such checkpoint folder")
+    one_error_line(capsys, "no such GeoWizard checkpoint folder")
 
 
 # --------------------------------------------------------------------------- names consumers sort

@@ -38,6 +38,15 @@ def test_a_run_file_with_a_typo_is_one_line(tmp_path):
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown settings learning_rat" in done.stderr
 
 
+def test_a_missing_base_model_is_one_line_before_anything_loads(tmp_path):
+    write_folder(tmp_path / "data")
+    (tmp_path / "run.yaml").write_text(f"base: {tmp_path / 'sd2'}\ndatasets: [{tmp_path / 'data'}]\n")
+    done = geowizard("train", "--config", tmp_path / "run.yaml")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert f"{tmp_path / 'sd2'}: no such Stable Diffusion 2 base folder" in done.stderr
+    assert not (tmp_path / "geowizard-run").exists()
+
+
 @pytest.mark.slow
 def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
     write_folder(tmp_path / "data")
@@ -88,3 +97,47 @@ def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
     meshed = subprocess.run(list(map(str, command)), capture_output=True, text=True)
     assert meshed.returncode == 0, meshed.stderr[-2000:]
     assert len(trimesh.load(mesh, process=False).faces) > 0
+
+
+@pytest.mark.slow
+def test_a_killed_run_leaves_its_last_checkpoint_loadable_and_resumes(tiny_config, tmp_path):
+    import os
+    import signal
+    import time
+
+    from geowizard.training.checkpoint import complete_checkpoints
+
+    write_folder(tmp_path / "data")
+    run = {
+        "base": tiny_config.base,
+        "image_encoder": tiny_config.image_encoder,
+        "image_embed_dim": 32,
+        "datasets": [str(tmp_path / "data")],
+        "output_dir": str(tmp_path / "run"),
+        "resolution": [32, 48],
+        "train_batch_size": 1,
+        "gradient_accumulation_steps": 1,
+        "max_train_steps": 100000,
+        "checkpointing_steps": 1,  # a checkpoint after every step: the kill lands in or between saves
+        "report_to": "none",
+    }
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(run))
+    command = [sys.executable, "-m", "geowizard", "train", "--config", str(tmp_path / "run.yaml"), "--quiet"]
+    child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    checkpoints = tmp_path / "run" / "checkpoints"
+    deadline = time.monotonic() + 120
+    while len(complete_checkpoints(checkpoints)) < 3 and time.monotonic() < deadline and child.poll() is None:
+        time.sleep(0.05)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    latest = complete_checkpoints(checkpoints)[-1]
+    step = json.loads((latest / "trainer_state.json").read_text())["global_step"]
+    assert step >= 3
+    run["max_train_steps"] = step + 2
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(run))
+    resumed = geowizard("train", "--config", tmp_path / "run.yaml", "--resume", "latest")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]  # the dead run's lock is taken over
+    assert f"trained steps {step + 1}-{step + 2}" in resumed.stdout
+    assert not list(checkpoints.glob(".*.tmp"))  # no half-written checkpoint is left
+    exported = geowizard("export", tmp_path / "run", tmp_path / "exported")
+    assert exported.returncode == 0, exported.stderr[-2000:]

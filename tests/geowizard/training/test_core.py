@@ -1,5 +1,7 @@
 """The training core against the spec's own formulas (geowizard-training.md R8, T1-T4) on tiny random models."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -216,3 +218,25 @@ def test_a_run_files_relative_paths_are_read_from_its_folder(tmp_path, monkeypat
     assert config.base == str(tmp_path / "runs" / "sd2")  # a folder beside the run file
     assert config.image_encoder == "lambdalabs/sd-image-variations-diffusers"  # no such folder: a Hub id
     assert config.output_dir == str(tmp_path / "runs" / "out")
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("datasets: 5\n", "datasets must be a list (each a string or a mapping), got 5"),
+        ("train_batch_size: true\n", "train_batch_size must be an integer, got True"),
+        ("learning_rate: .inf\n", "learning_rate must be a finite number, got inf"),
+        ("resolution: [33, 48]\n", "resolution must be (height, width) in multiples of 8"),
+        ("resolution: 7\n", "resolution must be a list of 2"),
+        ("max_train_steps: 0\n", "max_train_steps must be positive, got 0"),
+        ("noise_ratio_range: [3, 1]\n", "1 < low < high"),
+        ("optimizer: sgd\n", "optimizer must be one of adamw, adam, got 'sgd'"),
+        ("seed: [1]\n", "seed must be an integer, got [1]"),
+    ],
+)
+def test_every_setting_is_checked_against_its_type_and_range(tmp_path, text, message):
+    run = tmp_path / "run.yaml"
+    run.write_text(text)
+    with pytest.raises(InputError, match=re.escape(message)) as raised:
+        load_config(run)
+    assert str(raised.value).endswith(str(run))
