@@ -34,7 +34,7 @@ import numpy as np
 from geowizard.training.data.sample import Sample
 from recon.errors import InputError, one_line
 
-__all__ = ["HypersimDataset", "hypersim_intrinsics"]
+__all__ = ["HypersimDataset", "hypersim_intrinsics", "read_hdf5"]
 
 _DEPTH = re.compile(r"^(ai_\d{3}_\d{3})/images/scene_(cam_\d{2})_geometry_hdf5/frame\.(\d{4})\.depth_meters\.hdf5$")
 _CAMERA_KEYS = [f"M_cam_from_uv_{i}{j}" for i in range(3) for j in range(3)]
@@ -136,8 +136,8 @@ class HypersimDataset:
         files, K = self.files(frame), self.intrinsics[frame[0]]
         name = "/".join(frame)
         rgb, _ = read_image(files["rgb"])
-        distance = _read_hdf5(files["depth"], (K.height, K.width))
-        normal_gl = _read_hdf5(files["normal"], (K.height, K.width, 3))
+        distance = read_hdf5(files["depth"], (K.height, K.width))
+        normal_gl = read_hdf5(files["normal"], (K.height, K.width, 3))
         if rgb.shape[:2] != (K.height, K.width):
             raise InputError(
                 f"the image is {rgb.shape[1]}x{rgb.shape[0]}, its camera {K.width}x{K.height}", files["rgb"]
@@ -172,7 +172,7 @@ def _read_csv(path: Path, required: list[str]) -> list[dict[str, str]]:
     return rows
 
 
-def _read_hdf5(path: Path, shape: tuple[int, ...]) -> np.ndarray:
+def read_hdf5(path: Path, shape: tuple[int, ...]) -> np.ndarray:
     """The ``dataset`` array of a Hypersim HDF5 file as float32, checked against ``shape``."""
     try:
         import h5py

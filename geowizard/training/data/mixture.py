@@ -7,6 +7,7 @@ A run file's ``datasets`` entry is a folder in the generic layout, or a mapping 
       - {type: hypersim, path: hypersim, camera_parameters: metadata_camera_parameters.csv,
          split_file: metadata_images_split_scene_v1.csv, split: train, weight: 1}
       - {type: gobjaverse, path: gobjaverse, views: ["00000", "00010", "00020", "00030"], weight: 2}
+      - {type: reference, path: metric3d_data, datasets: [hypersim, replica]}   # the reference's own layout
 
 Mixing as the reference does (``dataset_mixture: concat``) draws every sample once per epoch, so each
 dataset's share is its size's. ``weighted`` gives dataset d the share w_d / Σw instead: an epoch holds
@@ -33,6 +34,7 @@ ADAPTERS = {
     "folder": (),
     "hypersim": ("camera_parameters", "split_file", "split"),
     "gobjaverse": ("views", "fit"),
+    "reference": ("datasets",),
 }
 #: Keys of an adapter mapping that are paths (read from the run file's folder).
 PATH_KEYS = ("path", "camera_parameters", "split_file")
@@ -64,6 +66,10 @@ def open_dataset(
                 "a hypersim dataset entry needs camera_parameters (metadata_camera_parameters.csv)", source
             )
         return HypersimDataset(spec["path"], **options)
+    if kind == "reference":
+        from geowizard.training.data.reference_layout import reference_datasets
+
+        return MixtureDataset(reference_datasets(spec["path"], options.get("datasets")))  # concatenated, as there
     from geowizard.training.data.gobjaverse import GObjaverseDataset
 
     if "views" in options:

@@ -75,31 +75,40 @@ def nearest_resize(array: np.ndarray, height: int, width: int) -> np.ndarray:
     return array[rows][:, columns]
 
 
-def resize_and_pad(sample: Sample, height: int, width: int) -> Sample:
-    """The reference's framing of object renders (512² → 576 × 768): scaled to ``height`` rows (colours
-    bicubic; depth, normals and validity nearest, depth values unchanged), then padded left and right to
-    ``width`` columns with white, invalid pixels. The camera follows."""
+def rescale(sample: Sample, factor: float) -> Sample:
+    """The sample resampled by ``factor`` (colours bicubic; depth, normals and validity nearest, depth values
+    unchanged); the camera follows."""
     from PIL import Image
 
-    scaled_width = round(sample.size[1] * height / sample.size[0])
+    height, width = (max(1, round(side * factor)) for side in sample.size)
+    rgb = np.asarray(Image.fromarray(sample.rgb).resize((width, height), Image.BICUBIC))
+    return replace(
+        sample,
+        rgb=rgb,
+        depth=nearest_resize(sample.depth, height, width),
+        normal=None if sample.normal is None else nearest_resize(sample.normal, height, width),
+        valid=nearest_resize(sample.valid, height, width),
+        intrinsics=None if sample.intrinsics is None else sample.intrinsics.resize(width, height),
+    )
+
+
+def resize_and_pad(sample: Sample, height: int, width: int) -> Sample:
+    """The reference's framing of object renders (512² → 576 × 768): :func:`rescale` to ``height`` rows, then
+    padded left and right to ``width`` columns with white, invalid pixels. The camera follows."""
+    scaled = rescale(sample, height / sample.size[0])
+    scaled_width = scaled.size[1]
     if scaled_width > width:
         raise ValueError(f"{sample.name}: {scaled_width} columns at height {height} do not fit in {width}")
     left = (width - scaled_width) // 2
-    right = width - scaled_width - left
-    rgb = np.asarray(Image.fromarray(sample.rgb).resize((scaled_width, height), Image.BICUBIC))
-    pad = ((0, 0), (left, right))
-    normal = None if sample.normal is None else nearest_resize(sample.normal, height, scaled_width)
-    K = sample.intrinsics
-    if K is not None:
-        K = K.resize(scaled_width, height)
-        K = replace(K, cx=K.cx + left, width=width)
+    pad = ((0, 0), (left, width - scaled_width - left))
+    K = scaled.intrinsics
     return replace(
-        sample,
-        rgb=np.pad(rgb, (*pad, (0, 0)), constant_values=255),
-        depth=np.pad(nearest_resize(sample.depth, height, scaled_width), pad),
-        normal=None if normal is None else np.pad(normal, (*pad, (0, 0))),
-        valid=np.pad(nearest_resize(sample.valid, height, scaled_width), pad),
-        intrinsics=K,
+        scaled,
+        rgb=np.pad(scaled.rgb, (*pad, (0, 0)), constant_values=255),
+        depth=np.pad(scaled.depth, pad),
+        normal=None if scaled.normal is None else np.pad(scaled.normal, (*pad, (0, 0))),
+        valid=np.pad(scaled.valid, pad),
+        intrinsics=None if K is None else replace(K, cx=K.cx + left, width=width),
     )
 
 
