@@ -141,7 +141,7 @@ def test_metadata_pickles_cannot_run_code(tmp_path):
             return (print, ("pwned",))
 
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"rgb": Exploit()}))
-    with pytest.raises(InputError, match="refusing to load builtins.print") as raised:
+    with pytest.raises(InputError, match=r"refusing to load builtins\.print") as raised:
         read_metadata(tmp_path / "evil.pkl")
     assert str(raised.value).endswith("evil.pkl")
     (tmp_path / "array.pkl").write_bytes(pickle.dumps({"cam_in": np.arange(4.0)}))
