@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib.util
 import json
 import os
 import shutil
@@ -76,6 +77,8 @@ def make_accelerator(config: TrainConfig):
     from accelerate.utils import ProjectConfiguration
 
     trackers = None if config.report_to == "none" else config.report_to
+    if trackers is not None and importlib.util.find_spec(trackers) is None:  # accelerate would only warn
+        raise ValueError(f"report_to: {trackers} needs the {trackers} package (pip install {trackers}), or use none")
     project = ProjectConfiguration(project_dir=config.output_dir, logging_dir=str(Path(config.output_dir) / "logs"))
     return Accelerator(
         mixed_precision=config.mixed_precision,

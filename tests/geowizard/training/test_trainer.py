@@ -168,3 +168,12 @@ def test_a_run_folder_owned_by_a_live_run_is_refused(run_config):
         holder.wait()
     Trainer(run_config, FolderDataset(run_config.datasets[0])).train(1)  # its holder is gone: the lock is taken over
     assert not lock.exists()
+
+
+def test_a_tracker_that_is_not_installed_is_refused_before_training(run_config, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(ValueError, match=r"report_to: wandb needs the wandb package"):
+        Trainer(dataclasses.replace(run_config, report_to="wandb"), FolderDataset(run_config.datasets[0]))

@@ -62,3 +62,33 @@ def test_a_v2_step_is_text_conditioned_and_exports_as_v2(tiny_config, tmp_path):
         samples[0].rgb, domain="indoor", num_inference_steps=2, ensemble_size=1, processing_resolution=0
     )
     assert prediction.depth.shape == (48, 64) and np.isfinite(prediction.normal).all()
+
+
+def test_a_run_in_bf16_trains_through_accelerate(tiny_config, tmp_path):
+    """mixed_precision: bf16 in a run: accelerate's autocast around the UNet, fp32 master weights (own process:
+    accelerate keeps one precision per process)."""
+    import dataclasses
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from geowizard.training.config import save_config
+
+    config = dataclasses.replace(
+        tiny_config, mixed_precision="bf16", train_batch_size=1, gradient_accumulation_steps=1,
+        gradient_checkpointing=False, report_to="none", output_dir=str(tmp_path / "run"), resolution=(32, 48),
+    )  # fmt: skip
+    run_file = save_config(config, tmp_path / "run.yaml")
+    script = (
+        "import sys, math, torch\n"
+        "from geowizard.training.config import load_config\n"
+        "from geowizard.training.trainer import Trainer\n"
+        "from tests.geowizard.training.conftest import scene_samples\n"
+        "trainer = Trainer(load_config(sys.argv[1]), scene_samples())\n"
+        "losses = trainer.train(2)\n"
+        "assert trainer.accelerator.mixed_precision == 'bf16' and all(map(math.isfinite, losses)), losses\n"
+        "assert next(trainer.unet.parameters()).dtype == torch.float32\n"
+    )
+    root = Path(__file__).resolve().parents[3]
+    done = subprocess.run([sys.executable, "-c", script, str(run_file)], capture_output=True, text=True, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
