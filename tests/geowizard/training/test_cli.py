@@ -47,8 +47,8 @@ def test_a_missing_base_model_is_one_line_before_anything_loads(tmp_path):
     assert not (tmp_path / "geowizard-run").exists()
 
 
-@pytest.mark.slow
-def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
+def write_run_file(tiny_config, tmp_path, **settings) -> dict:
+    """``tmp_path/run.yaml``: the tiny components, a two-scene folder dataset and ``settings``; returns its values."""
     write_folder(tmp_path / "data")
     run = {
         "preset": "reference",
@@ -58,16 +58,18 @@ def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
         "datasets": [str(tmp_path / "data")],
         "output_dir": str(tmp_path / "run"),
         "resolution": [32, 48],
-        "train_batch_size": 2,
         "gradient_accumulation_steps": 1,
-        "max_train_steps": 6,
-        "checkpointing_steps": 3,
-        "learning_rate": 1e-4,
-        "validation_datasets": [str(tmp_path / "data")],
-        "validation_steps": 3,
-        "validation_num_inference_steps": 2,
+        **settings,
     }
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(run))
+    return run
+
+
+@pytest.mark.slow
+def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
+    settings = dict(train_batch_size=2, max_train_steps=6, checkpointing_steps=3, learning_rate=1e-4)
+    settings |= dict(validation_datasets=[str(tmp_path / "data")], validation_steps=3, validation_num_inference_steps=2)
+    write_run_file(tiny_config, tmp_path, **settings)
     trained = geowizard("train", "--config", tmp_path / "run.yaml")
     assert trained.returncode == 0, trained.stderr[-2000:]
     assert "trained steps 1-6: mean loss" in trained.stdout and "6/6" in trained.stderr  # the progress bar
@@ -107,21 +109,10 @@ def test_a_killed_run_leaves_its_last_checkpoint_loadable_and_resumes(tiny_confi
 
     from geowizard.training.checkpoint import complete_checkpoints
 
-    write_folder(tmp_path / "data")
-    run = {
-        "base": tiny_config.base,
-        "image_encoder": tiny_config.image_encoder,
-        "image_embed_dim": 32,
-        "datasets": [str(tmp_path / "data")],
-        "output_dir": str(tmp_path / "run"),
-        "resolution": [32, 48],
-        "train_batch_size": 1,
-        "gradient_accumulation_steps": 1,
-        "max_train_steps": 100000,
-        "checkpointing_steps": 1,  # a checkpoint after every step: the kill lands in or between saves
-        "report_to": "none",
-    }
-    (tmp_path / "run.yaml").write_text(yaml.safe_dump(run))
+    # A checkpoint after every step: the kill lands in or between saves.
+    run = write_run_file(
+        tiny_config, tmp_path, train_batch_size=1, max_train_steps=100000, checkpointing_steps=1, report_to="none"
+    )
     command = [sys.executable, "-m", "geowizard", "train", "--config", str(tmp_path / "run.yaml"), "--quiet"]
     child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     checkpoints = tmp_path / "run" / "checkpoints"
