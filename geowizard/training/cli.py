@@ -43,6 +43,8 @@ def add_commands(commands) -> dict:
     manifest.add_argument("--depth-scale", type=positive_float, help="16-bit depth PNGs: stored value per unit")
     manifest.add_argument("--normal-convention", choices=CONVENTIONS, default="opencv", help="of normal/ files")
     manifest.add_argument("--fov", type=positive_float, help="horizontal field of view to assume without cameras")
+    manifest.add_argument("--far-plane", type=positive_float, help="depth of invalid pixels (default: the farthest)")
+    manifest.add_argument("--weight", type=positive_float, help="share in a weighted mixture (default 1)")
     manifest.add_argument("--overwrite", action="store_true", help="replace an existing manifest")
     for parser in (train, export, manifest):
         parser.add_argument("--quiet", action="store_true", help="print only errors")
@@ -157,10 +159,9 @@ def make_manifest(args: argparse.Namespace) -> int:
     if path.exists() and not args.overwrite:
         raise InputError("the folder has a manifest already (--overwrite replaces it)", path)
     values = {"domain": args.domain, "depth_type": args.depth_type, "normal_convention": args.normal_convention}
-    if args.depth_scale is not None:
-        values["depth_scale"] = args.depth_scale
-    if args.fov is not None:
-        values["assume_fov_deg"] = args.fov
+    optional = {"depth_scale": args.depth_scale, "assume_fov_deg": args.fov, "far_plane": args.far_plane}
+    optional["weight"] = args.weight
+    values |= {key: value for key, value in optional.items() if value is not None}
     # The layout is checked now, not at the first training step, and before anything is written.
     dataset = FolderDataset(args.folder, manifest=FolderManifest.from_values(values, path))
     write_json_atomic(path, values)

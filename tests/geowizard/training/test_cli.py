@@ -25,9 +25,10 @@ def test_make_dataset_manifest_checks_the_folder_before_writing(tmp_path):
     assert not (tmp_path / "data" / "geowizard_dataset.json").exists()
     write_folder(tmp_path / "data", normals=None)
     (tmp_path / "data" / "geowizard_dataset.json").unlink()
-    done = geowizard("make-dataset-manifest", tmp_path / "data", "--domain", "indoor", "--fov", "60")
+    done = geowizard("make-dataset-manifest", tmp_path / "data", "--domain", "indoor", "--fov", "60", "--weight", "2")
     assert done.returncode == 0, done.stderr
-    assert json.loads((tmp_path / "data" / "geowizard_dataset.json").read_text())["assume_fov_deg"] == 60
+    written = json.loads((tmp_path / "data" / "geowizard_dataset.json").read_text())
+    assert (written["assume_fov_deg"], written["weight"]) == (60, 2) and "far_plane" not in written
     again = geowizard("make-dataset-manifest", tmp_path / "data", "--domain", "indoor")
     assert again.returncode == 2 and "has a manifest already" in again.stderr
 
