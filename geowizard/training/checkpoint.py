@@ -8,13 +8,14 @@ the frozen rest is the checkpoint it fine-tunes, which the run file names.
 from __future__ import annotations
 
 import contextlib
+import pickle
 import re
 import warnings
 from pathlib import Path
 
 import torch
 
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 
 __all__ = ["complete_checkpoints", "is_lora", "load_weights", "save_weights", "weights_to_export"]
 
@@ -67,7 +68,16 @@ def load_weights(unet, ema, folder: Path) -> None:
 
 def weights_to_export(unet, folder: Path, *, use_ema: bool = True) -> str:
     """Put the checkpoint's weights to export into ``unet`` (LoRA adapters merged away); returns "ema" or "raw"
-    (raw where the run kept no EMA)."""
+    (raw where the run kept no EMA). A damaged checkpoint is an :class:`InputError` naming it."""
+    try:
+        return _weights_to_export(unet, folder, use_ema)
+    except InputError:
+        raise
+    except (OSError, ValueError, RuntimeError, KeyError, pickle.UnpicklingError) as error:  # the loaders' own errors
+        raise InputError(f"cannot load the checkpoint's weights ({one_line(error)})", folder) from None
+
+
+def _weights_to_export(unet, folder: Path, use_ema: bool) -> str:
     lora = is_lora(unet)
     has_ema = (folder / ("ema_trainable.pt" if lora else "unet_ema")).exists()
     chosen = "ema" if use_ema and has_ema else "raw"

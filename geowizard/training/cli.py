@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from recon.cli_common import positive_float
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 
 __all__ = ["add_commands", "run_command"]
 
@@ -90,8 +90,10 @@ def train(args: argparse.Namespace) -> int:
         bar.set_postfix_str(f"loss {loss:.4f}  lr {lr:.2e}  {rate:.2f} s/step", refresh=False)
         bar.update()
 
-    losses = trainer.train(steps, on_step=progress)
-    bar.close()
+    try:
+        losses = trainer.train(steps, on_step=progress)
+    finally:
+        bar.close()  # an error is then printed on a line of its own
     if shown and losses:
         tenth = max(1, len(losses) // 10)  # one step's loss depends on its random timesteps: average a few
         first, last = sum(losses[:tenth]) / tenth, sum(losses[-tenth:]) / tenth
@@ -124,21 +126,26 @@ def export(args: argparse.Namespace) -> int:
         raise InputError("not a training run folder nor one of its checkpoints", checkpoint)
     run = checkpoint.parent.parent
     config = load_config(run / "config.yaml")
-    state = json.loads((checkpoint / "trainer_state.json").read_text())
+    state_path = checkpoint / "trainer_state.json"
+    try:
+        state = json.loads(state_path.read_text())
+        step = int(state["global_step"])
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise InputError(f"not a complete checkpoint ({one_line(error)})", state_path) from None
     torch.manual_seed(0)
     pipe = training_pipeline(config)
     weights = weights_to_export(pipe.unet, checkpoint, use_ema=not args.no_ema)
     info = {
         "weights": weights,
         "lora_rank": config.lora_rank,
-        "global_step": state["global_step"],
+        "global_step": step,
         "config_hash": config_hash(config),
         "checkpoint": str(checkpoint),
         "datasets": list(config.datasets),
     }
     out = export_release(pipe, args.out, info=info)
     if not args.quiet:
-        print(f"wrote {out} ({info['weights']} weights of step {state['global_step']}); use it with --checkpoint {out}")
+        print(f"wrote {out} ({info['weights']} weights of step {step}); use it with --checkpoint {out}")
     return 0
 
 

@@ -19,6 +19,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import pickle
 import shutil
 import warnings
 from collections.abc import Callable, Sequence
@@ -339,9 +340,14 @@ class Trainer:
                 f"{self.global_batch}: the data order changes from here",
                 stacklevel=2,
             )
-        load_weights(self.unet, self.ema, path)
-        self.optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True, map_location="cpu"))
-        self.lr_scheduler.load_state_dict(torch.load(path / "lr_scheduler.pt", weights_only=True))
+        try:
+            load_weights(self.unet, self.ema, path)
+            self.optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True, map_location="cpu"))
+            self.lr_scheduler.load_state_dict(torch.load(path / "lr_scheduler.pt", weights_only=True))
+        except InputError:
+            raise
+        except (OSError, ValueError, RuntimeError, KeyError, pickle.UnpicklingError) as error:
+            raise InputError(f"cannot load the checkpoint ({one_line(error)})", path) from None
         self.global_step, self.losses = state["global_step"], list(state["losses"])
         return path
 

@@ -177,3 +177,19 @@ def test_a_tracker_that_is_not_installed_is_refused_before_training(run_config, 
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
     with pytest.raises(ValueError, match=r"report_to: wandb needs the wandb package"):
         Trainer(dataclasses.replace(run_config, report_to="wandb"), FolderDataset(run_config.datasets[0]))
+
+
+def test_a_damaged_checkpoint_is_one_line_naming_it(run_config):
+    from geowizard.training.checkpoint import weights_to_export
+
+    config = dataclasses.replace(run_config, report_to="none")
+    trainer = Trainer(config, FolderDataset(config.datasets[0]))
+    trainer.train(2)
+    latest = complete_checkpoints(trainer.checkpoints)[-1]
+    (latest / "optimizer.pt").write_bytes(b"not a torch file")
+    with pytest.raises(InputError, match="cannot load the checkpoint") as raised:
+        Trainer(config, FolderDataset(config.datasets[0])).resume("latest")
+    assert str(raised.value).endswith(latest.name)
+    (latest / "unet_ema" / "diffusion_pytorch_model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="cannot load the checkpoint's weights"):
+        weights_to_export(trainer.unet, latest)
