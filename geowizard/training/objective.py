@@ -9,17 +9,21 @@ both branches weighed equally.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 
 import torch
 
 __all__ = ["micro_batch_loss", "noise_scheduler", "velocity_target"]
 
 
-def noise_scheduler(base: "str | os.PathLike[str]"):
-    """The training scheduler: DDPM with the base's (SD2's) betas and v-prediction, 1000 steps."""
+def noise_scheduler(base: "str | os.PathLike[str] | Mapping"):
+    """The training scheduler: DDPM with the base's (SD2's) betas and v-prediction, 1000 steps.
+
+    ``base``: the Stable Diffusion 2 folder, or its scheduler's config (e.g. a loaded pipeline's).
+    """
     from diffusers import DDPMScheduler
 
-    config = DDPMScheduler.load_config(base, subfolder="scheduler")
+    config = dict(base) if isinstance(base, Mapping) else DDPMScheduler.load_config(base, subfolder="scheduler")
     return DDPMScheduler.from_config({**config, "prediction_type": "v_prediction"})
 
 

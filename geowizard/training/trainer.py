@@ -125,7 +125,7 @@ class Trainer:
         self.unet = self.pipe.unet
         if config.gradient_checkpointing:
             self.unet.enable_gradient_checkpointing()
-        self.scheduler = noise_scheduler(config.base)
+        self.scheduler = noise_scheduler(self.pipe.scheduler.config)  # the base as resolved for the pipeline
         optimizer = make_optimizer(self.unet, config)
         # The learning-rate schedule is stepped here once per optimiser step, not by accelerate (which would
         # step it once per process).

@@ -138,10 +138,10 @@ def test_the_whole_layout_opens_as_one_concatenated_dataset_with_the_objaverse_l
 def test_metadata_pickles_cannot_run_code(tmp_path):
     class Exploit:
         def __reduce__(self):
-            return (print, ("pwned",))
+            return (eval, ("print('pwned')",))
 
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"rgb": Exploit()}))
-    with pytest.raises(InputError, match=r"refusing to load builtins\.print") as raised:
+    with pytest.raises(InputError, match=r"refusing to load builtins\.eval") as raised:
         read_metadata(tmp_path / "evil.pkl")
     assert str(raised.value).endswith("evil.pkl")
     (tmp_path / "array.pkl").write_bytes(pickle.dumps({"cam_in": np.arange(4.0)}))
