@@ -3,6 +3,11 @@
 preset: paper
 base: stabilityai/stable-diffusion-2
 image_encoder: lambdalabs/sd-image-variations-diffusers
-datasets: [data/hypersim, data/replica, data/kenburns, data/objaverse]   # folders in the geowizard_dataset.json layout
+datasets:
+  - {type: hypersim, path: data/hypersim, camera_parameters: data/hypersim/metadata_camera_parameters.csv,
+     split_file: data/hypersim/metadata_images_split_scene_v1.csv, split: train}
+  - data/replica        # converted to the geowizard_dataset.json folder layout
+  - data/kenburns       # likewise
+  - {type: gobjaverse, path: data/gobjaverse, views: ["00000", "00010", "00020", "00030"]}
 validation_datasets: [data/val_indoor, data/val_object]
 output_dir: runs/geowizard-paper
