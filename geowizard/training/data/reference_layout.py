@@ -98,7 +98,12 @@ class ReferenceDataset(Sequence):
             raise InputError("the annotation's files must be a list of {'meta_data': ...}", self.annotations)
         self.entries = [entry["meta_data"] for entry in files]
         if kind in ("hypersim", "replica"):  # the frames the reference skips (it reads every pickle to know)
-            kept = [entry for entry in self.entries if _usable(kind, self._read(entry))]
+            try:
+                kept = [entry for entry in self.entries if _usable(kind, self._read(entry))]
+            except InputError:
+                raise
+            except (TypeError, ValueError, AttributeError) as error:
+                raise InputError(f"unusable is_complete or invalid_num ({one_line(error)})", self.annotations) from None
             self.skipped, self.entries = len(self.entries) - len(kept), kept
         else:
             self.skipped = 0
