@@ -75,6 +75,8 @@ class TrainConfig:
     validation_datasets: tuple[str | dict, ...] = field(default_factory=tuple)
     """Held-out datasets (as ``datasets``), scored every ``validation_steps`` with the EMA weights."""
     validation_steps: int = 1000
+    keep_best: bool = False
+    """Keep the checkpoint of the lowest mean validation AbsRel in ``checkpoints/best/`` (export it like any other)."""
     validation_num_inference_steps: int = 10
     """DDIM steps of the validation predictions (ensemble 1, a fixed seed, the training resolution)."""
     report_to: Literal["tensorboard", "wandb", "none"] = "tensorboard"

@@ -59,6 +59,7 @@ _NOT_HASHED = {
     "validation_datasets",
     "validation_steps",
     "validation_num_inference_steps",
+    "keep_best",
     "report_to",
 }
 
@@ -137,6 +138,7 @@ class Trainer:
         self.ema = make_ema(self.unet, max_decay=config.ema_max_decay) if config.use_ema and main else None
         self.global_step = 0
         self.losses: list[float] = []
+        self.best_score: float | None = None  # the lowest mean validation AbsRel so far (keep_best)
 
     def __repr__(self) -> str:
         world = self.accelerator.num_processes
@@ -242,6 +244,10 @@ class Trainer:
             record = {"step": self.global_step, "scores": [asdict(domain) for domain in scores]}
             with open(make_folder(self.run) / "validation.jsonl", "a") as log:
                 log.write(json.dumps(record) + "\n")
+            score = float(np.mean([domain.abs_rel for domain in scores]))
+            if self.config.keep_best and (self.best_score is None or score < self.best_score):
+                self.best_score = score
+                self._write_checkpoint(self.checkpoints / "best")
         self.accelerator.wait_for_everyone()
         return scores
 
@@ -273,18 +279,21 @@ class Trainer:
     def save(self) -> Path:
         """``checkpoints/step-NNNNNNNN/``: ``unet/``, ``unet_ema/``, ``optimizer.pt``, ``lr_scheduler.pt``,
         ``trainer_state.json``; complete or absent, written by the main process while the others wait.
-        Older ones beyond ``keep`` are removed."""
+        Older ones beyond ``keep`` are removed (``checkpoints/best/`` is not one of them)."""
         target = self.checkpoints / f"step-{self.global_step:08d}"
         if self.accelerator.is_main_process:
-            with atomic_folder(target, replace=True) as staging:
-                save_weights(self.unet, self.ema, staging)
-                torch.save(self.optimizer.state_dict(), staging / "optimizer.pt")
-                torch.save(self.lr_scheduler.state_dict(), staging / "lr_scheduler.pt")
-                (staging / "trainer_state.json").write_text(json.dumps(self._state(), indent=2))
+            self._write_checkpoint(target)
             for old in complete_checkpoints(self.checkpoints)[: -self.keep]:
                 shutil.rmtree(old, ignore_errors=True)
         self.accelerator.wait_for_everyone()
         return target
+
+    def _write_checkpoint(self, target: Path) -> None:
+        with atomic_folder(target, replace=True) as staging:
+            save_weights(self.unet, self.ema, staging)
+            torch.save(self.optimizer.state_dict(), staging / "optimizer.pt")
+            torch.save(self.lr_scheduler.state_dict(), staging / "lr_scheduler.pt")
+            (staging / "trainer_state.json").write_text(json.dumps(self._state(), indent=2))
 
     def _sweep_staging(self) -> None:
         """Remove the half-written checkpoints a killed run left (this run owns the folder: it holds the lock)."""
@@ -303,6 +312,7 @@ class Trainer:
             "global_batch": self.global_batch,
             "seed": self.config.seed,
             "config_hash": config_hash(self.config),
+            "best_score": self.best_score,
             "losses": self.losses,
         }
 
@@ -349,6 +359,7 @@ class Trainer:
         except (OSError, ValueError, RuntimeError, KeyError, pickle.UnpicklingError) as error:
             raise InputError(f"cannot load the checkpoint ({one_line(error)})", path) from None
         self.global_step, self.losses = state["global_step"], list(state["losses"])
+        self.best_score = state.get("best_score")
         return path
 
     def _checkpoint(self, checkpoint) -> Path:

@@ -193,3 +193,23 @@ def test_a_damaged_checkpoint_is_one_line_naming_it(run_config):
     (latest / "unet_ema" / "diffusion_pytorch_model.safetensors").write_bytes(b"garbage")
     with pytest.raises(InputError, match="cannot load the checkpoint's weights"):
         weights_to_export(trainer.unet, latest)
+
+
+def test_keep_best_keeps_the_checkpoint_of_the_lowest_validation_abs_rel(run_config):
+    import json
+
+    from geowizard.training.checkpoint import weights_to_export
+
+    config = dataclasses.replace(
+        run_config, report_to="none", keep_best=True, validation_steps=1, validation_num_inference_steps=2
+    )
+    dataset = FolderDataset(config.datasets[0])
+    trainer = Trainer(config, dataset, validation=list(dataset))
+    trainer.train(4)
+    records = [json.loads(line) for line in (trainer.run / "validation.jsonl").read_text().splitlines()]
+    means = [np.mean([s["abs_rel"] for s in r["scores"]]) for r in records]
+    best = trainer.checkpoints / "best"
+    state = json.loads((best / "trainer_state.json").read_text())
+    assert state["global_step"] == records[int(np.argmin(means))]["step"] and state["best_score"] == min(means)
+    assert best not in complete_checkpoints(trainer.checkpoints)  # never pruned, never "latest"
+    assert weights_to_export(trainer.unet, best) == "ema"
