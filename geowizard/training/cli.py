@@ -89,6 +89,12 @@ def train(args: argparse.Namespace) -> int:
         lr = trainer.lr_scheduler.get_last_lr()[0]
         bar.set_postfix_str(f"loss {loss:.4f}  lr {lr:.2e}  {rate:.2f} s/step", refresh=False)
         bar.update()
+        if shown and held_out and trainer.global_step % config.validation_steps == 0:
+            scores = "; ".join(
+                f"{s.domain} AbsRel {s.abs_rel:.4f} δ1 {s.delta1:.3f} normals {s.normal_mean:.1f}°"
+                for s in trainer.validation_scores
+            )
+            bar.write(f"validation at step {trainer.global_step}: {scores}")
 
     try:
         losses = trainer.train(steps, on_step=progress)

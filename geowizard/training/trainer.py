@@ -139,6 +139,7 @@ class Trainer:
         self.global_step = 0
         self.losses: list[float] = []
         self.best_score: float | None = None  # the lowest mean validation AbsRel so far (keep_best)
+        self.validation_scores: list = []  # the latest validation's, per domain (main process)
 
     def __repr__(self) -> str:
         world = self.accelerator.num_processes
@@ -244,6 +245,7 @@ class Trainer:
             record = {"step": self.global_step, "scores": [asdict(domain) for domain in scores]}
             with open(make_folder(self.run) / "validation.jsonl", "a") as log:
                 log.write(json.dumps(record) + "\n")
+            self.validation_scores = scores
             score = float(np.mean([domain.abs_rel for domain in scores]))
             if self.config.keep_best and (self.best_score is None or score < self.best_score):
                 self.best_score = score

@@ -74,6 +74,7 @@ def test_train_export_and_mesh_with_the_exported_model(tiny_config, tmp_path):
     trained = geowizard("train", "--config", tmp_path / "run.yaml")
     assert trained.returncode == 0, trained.stderr[-2000:]
     assert "trained steps 1-6: mean loss" in trained.stdout and "6/6" in trained.stderr  # the progress bar
+    assert trained.stdout.count("validation at step") == 2 and "indoor AbsRel" in trained.stdout
     validations = [json.loads(line) for line in (tmp_path / "run" / "validation.jsonl").read_text().splitlines()]
     assert [v["step"] for v in validations] == [3, 6]
     assert all(0 < v["scores"][0]["abs_rel"] < 10 and v["scores"][0]["domain"] == "indoor" for v in validations)
