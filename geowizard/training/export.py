@@ -8,6 +8,7 @@ for the release). By default the EMA weights are exported, as the released ``une
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from pathlib import Path
@@ -78,7 +79,17 @@ def export_release(
 
 
 def _save_unet(unet, folder: Path, ema) -> None:
-    """The UNet (or its EMA weights) with the released config: no EMA keys."""
+    """The UNet (or its EMA weights) with the released config: no EMA keys, no LoRA adapters."""
+    from geowizard.training.checkpoint import is_lora
+
+    if is_lora(unet):  # merged in a copy: the training model keeps its adapters
+        from geowizard.training.model import merge_lora
+
+        unet = copy.deepcopy(unet)
+        if ema is not None:
+            ema.copy_to(trained_parameters(unet))
+            ema = None
+        merge_lora(unet)
     if ema is not None:
         ema.store(trained_parameters(unet))
         ema.copy_to(trained_parameters(unet))

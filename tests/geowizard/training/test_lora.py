@@ -89,6 +89,11 @@ def test_a_lora_run_resumes_exactly_and_exports_merged_weights(lora_config, rele
     assert weights_to_export(fresh.unet, checkpoint) == "ema"
     torch.testing.assert_close(unet_output(fresh.unet), expected_ema, rtol=1e-4, atol=1e-5)
     assert not torch.allclose(expected_ema, unet_output(straight.unet))
+    direct = export_release(resumed.pipe, tmp_path / "direct", ema=resumed.ema)  # from the training pipeline itself
+    torch.testing.assert_close(
+        unet_output(GeoWizardPipeline.from_pretrained(direct).unet), expected_ema, rtol=1e-4, atol=1e-5
+    )
+    assert resumed.unet.peft_config  # the training model keeps its adapters
 
     # Export the raw weights: the merged plain UNet computes what the adapted one does.
     expected = unet_output(straight.unet)
