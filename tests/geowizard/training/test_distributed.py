@@ -16,7 +16,8 @@ from tests.geowizard.training.test_folder import write_folder
 
 ROOT = Path(__file__).resolve().parents[3]
 
-# Trains the run file argv[1] for 3 steps; the main process saves the weights and the losses to argv[2].
+# Trains the run file argv[1] up to step argv[3] (resuming its latest checkpoint when argv[4] is "resume");
+# the main process saves the weights and the losses to argv[2].
 SCRIPT = textwrap.dedent(
     """
     import sys, torch
@@ -25,7 +26,9 @@ SCRIPT = textwrap.dedent(
     from geowizard.training.trainer import Trainer
     config = load_config(sys.argv[1])
     trainer = Trainer(config, FolderDataset(config.datasets[0]))
-    trainer.train(3)
+    if sys.argv[4] == "resume":
+        trainer.resume("latest")
+    trainer.train(int(sys.argv[3]))
     if trainer.accelerator.is_main_process:
         torch.save({"unet": trainer.unet.state_dict(), "losses": trainer.losses,
                     "processes": trainer.accelerator.num_processes,
@@ -40,15 +43,19 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def _train(tmp_path: Path, config, name: str, launcher: list[str]) -> dict:
-    config = dataclasses.replace(config, output_dir=str(tmp_path / name))
+def _train(tmp_path: Path, config, name: str, launcher: list[str], *, steps=3, resume=False, run=None) -> dict:
+    config = dataclasses.replace(config, output_dir=str(tmp_path / (run or name)))
     run_file = save_config(config, tmp_path / f"{name}.yaml")
-    script = tmp_path / "train3.py"
+    script = tmp_path / "train.py"
     script.write_text(SCRIPT)
     out = tmp_path / f"{name}.pt"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}
     done = subprocess.run(
-        [*launcher, str(script), str(run_file), str(out)], capture_output=True, text=True, cwd=ROOT, env=env
+        [*launcher, str(script), str(run_file), str(out), str(steps), "resume" if resume else "new"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     return torch.load(out, weights_only=True)
@@ -79,3 +86,29 @@ def test_two_processes_train_as_one_process_accumulating_two_micro_batches(tiny_
         assert difference <= 1e-6 * weight.norm() + 1e-12, name
     moved = sum(float((one["unet"][n] - start["unet"][n]).norm()) for n in one["unet"])
     assert moved > 1e-3  # three steps at lr 1e-3 changed the weights, so the agreement above is not vacuous
+
+
+@pytest.mark.slow
+def test_a_run_resumes_on_two_processes_where_one_left_off(tiny_config, tmp_path):
+    """Spec R6: the world size may change when the global batch stays (here 1 x 2 accumulation, then 2 x 1)."""
+    write_folder(tmp_path / "data")
+    config = dataclasses.replace(
+        tiny_config,
+        datasets=(str(tmp_path / "data"),),
+        resolution=(32, 48),
+        train_batch_size=1,
+        learning_rate=1e-3,
+        gradient_checkpointing=False,
+        report_to="none",
+        checkpointing_steps=1,
+    )
+    one_process = dataclasses.replace(config, gradient_accumulation_steps=2)
+    straight = _train(tmp_path, one_process, "straight", [sys.executable])
+    _train(tmp_path, one_process, "first", [sys.executable], steps=2, run="switched")
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
+    torchrun += ["--master-addr", "127.0.0.1", "--master-port", str(_free_port())]
+    two_processes = dataclasses.replace(config, gradient_accumulation_steps=1)
+    switched = _train(tmp_path, two_processes, "second", torchrun, resume=True, run="switched")
+    assert switched["processes"] == 2 and switched["losses"] == pytest.approx(straight["losses"], rel=1e-6)
+    for name, weight in straight["unet"].items():
+        assert (switched["unet"][name] - weight).norm() <= 1e-6 * weight.norm() + 1e-12, name
