@@ -46,7 +46,7 @@ from recon.batch.state import RunLock
 from recon.errors import InputError, one_line
 from recon.outputs import atomic_folder, make_folder
 
-__all__ = ["Trainer", "config_hash", "make_accelerator"]
+__all__ = ["Trainer", "config_hash", "make_accelerator", "settings_differences", "weight_settings"]
 
 #: Settings that do not change the weights a step makes: a run may resume with other values.
 _NOT_HASHED = {
@@ -64,10 +64,25 @@ _NOT_HASHED = {
 }
 
 
+def weight_settings(config: TrainConfig) -> dict:
+    """The settings that decide the weights (where and how long to train, and how to log, left out), as JSON values."""
+    return json.loads(json.dumps({k: v for k, v in asdict(config).items() if k not in _NOT_HASHED}, default=list))
+
+
 def config_hash(config: TrainConfig) -> str:
-    """A digest of the settings that decide the weights (where and how long to train, and how to log, excluded)."""
-    values = {k: v for k, v in asdict(config).items() if k not in _NOT_HASHED}
-    return hashlib.sha256(json.dumps(values, sort_keys=True, default=list).encode()).hexdigest()[:16]
+    """A digest of :func:`weight_settings`, recorded in checkpoints and exports."""
+    return hashlib.sha256(json.dumps(weight_settings(config), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def settings_differences(recorded: dict, config: TrainConfig) -> list[str]:
+    """``"name: <recorded> there, <config's> here"`` for each weight setting that differs. A setting the record
+    lacks (added by a later version of the toolkit) differs only when ``config`` does not hold its default."""
+    ours, defaults = weight_settings(config), weight_settings(TrainConfig())
+    return [
+        f"{name}: {recorded.get(name, defaults[name])!r} there, {value!r} here"
+        for name, value in ours.items()
+        if recorded.get(name, defaults[name]) != value
+    ]
 
 
 def make_accelerator(config: TrainConfig):
@@ -314,6 +329,7 @@ class Trainer:
             "global_batch": self.global_batch,
             "seed": self.config.seed,
             "config_hash": config_hash(self.config),
+            "settings": weight_settings(self.config),
             "best_score": self.best_score,
             "losses": self.losses,
         }
@@ -333,8 +349,14 @@ class Trainer:
         path = make_folder(self.run) / "config.yaml"
         if not path.exists():
             save_config(self.config, path)
-        elif config_hash(load_config(path)) != config_hash(self.config):  # more steps, other logging: the same run
-            raise InputError("this run folder holds the config.yaml of other settings: choose another output_dir", path)
+        else:  # more steps or other logging: the same run
+            differences = settings_differences(weight_settings(load_config(path)), self.config)
+            if differences:
+                raise InputError(
+                    f"this run folder holds the config.yaml of other settings ({'; '.join(differences[:3])}): "
+                    "choose another output_dir",
+                    path,
+                )
 
     def resume(self, checkpoint: "str | os.PathLike[str]" = "latest") -> Path:
         """Load a checkpoint of this run (``"latest"``: the newest complete one) and continue from it exactly."""
@@ -344,8 +366,11 @@ class Trainer:
             state = json.loads(state_path.read_text())
         except (OSError, ValueError) as error:
             raise InputError(f"not a complete checkpoint ({one_line(error)})", path) from None
-        if state.get("config_hash") != config_hash(self.config):
-            raise InputError("this checkpoint was made with other settings (its config hash differs)", state_path)
+        recorded = state.get("settings")
+        differences = settings_differences(recorded, self.config) if isinstance(recorded, dict) else []
+        if differences or (recorded is None and state.get("config_hash") != config_hash(self.config)):
+            shown = "; ".join(differences[:3]) or "its config hash differs"
+            raise InputError(f"this checkpoint was made with other settings ({shown})", state_path)
         if state.get("global_batch", self.global_batch) != self.global_batch:
             warnings.warn(
                 f"{state_path}: the run was trained with {state['global_batch']} samples per step, it goes on with "

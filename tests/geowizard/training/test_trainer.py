@@ -61,7 +61,7 @@ def test_checkpoints_are_complete_pruned_and_refuse_another_config(run_config):
         "trainer_state.json",
     }
     other = Trainer(dataclasses.replace(run_config, learning_rate=2e-3), FolderDataset(run_config.datasets[0]))
-    with pytest.raises(InputError, match="made with other settings"):
+    with pytest.raises(InputError, match=r"made with other settings \(learning_rate: 0\.001 there, 0\.002 here\)"):
         other.resume("latest")
 
 
@@ -116,7 +116,7 @@ def test_the_run_file_may_live_in_the_run_folder_and_is_never_rewritten(run_conf
     Trainer(load_config(own), FolderDataset(run_config.datasets[0])).train(2)
     assert own.read_bytes() == written  # the user's file, as it was
     other = dataclasses.replace(run_config, learning_rate=2e-3)
-    with pytest.raises(InputError, match=r"holds the config\.yaml of other settings"):
+    with pytest.raises(InputError, match=r"holds the config\.yaml of other settings \(learning_rate: 0\.001 there"):
         Trainer(other, FolderDataset(run_config.datasets[0])).train(2)
     assert own.read_bytes() == written
 
@@ -213,3 +213,19 @@ def test_keep_best_keeps_the_checkpoint_of_the_lowest_validation_abs_rel(run_con
     assert state["global_step"] == records[int(np.argmin(means))]["step"] and state["best_score"] == min(means)
     assert best not in complete_checkpoints(trainer.checkpoints)  # never pruned, never "latest"
     assert weights_to_export(trainer.unet, best) == "ema"
+
+
+def test_a_checkpoint_from_before_a_setting_existed_resumes_while_the_setting_holds_its_default(run_config):
+    import json
+
+    config = dataclasses.replace(run_config, report_to="none")
+    trainer = Trainer(config, FolderDataset(config.datasets[0]))
+    trainer.train(2)
+    state_path = complete_checkpoints(trainer.checkpoints)[-1] / "trainer_state.json"
+    state = json.loads(state_path.read_text())
+    del state["settings"]["lora_rank"], state["settings"]["invalid_policy"]  # as an older version wrote it
+    state_path.write_text(json.dumps(state))
+    Trainer(config, FolderDataset(config.datasets[0])).resume("latest")
+    masked = dataclasses.replace(config, invalid_policy="mask")
+    with pytest.raises(InputError, match=r"invalid_policy: 'fill' there, 'mask' here"):
+        Trainer(masked, FolderDataset(config.datasets[0])).resume("latest")
