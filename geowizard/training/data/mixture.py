@@ -139,4 +139,6 @@ class MixtureDataset(Sequence):
 
 @functools.lru_cache(maxsize=16)
 def _pass_order(seed: int, dataset: int, repeat: int, size: int) -> np.ndarray:
-    return np.random.default_rng([seed, dataset, repeat]).permutation(size)
+    order = np.random.default_rng([seed, dataset, repeat]).permutation(size)
+    order.flags.writeable = False  # shared by every caller of the cache
+    return order

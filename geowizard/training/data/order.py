@@ -10,6 +10,7 @@ matter.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator, Sequence
 from dataclasses import replace
 
@@ -19,7 +20,7 @@ import torch
 from geowizard.training.data.sample import Sample
 from geowizard.training.data.transforms import PHOTOMETRIC, flip, photometric, random_crop
 
-__all__ = ["FLIP_PROBABILITY", "MicroBatches", "micro_batch_index"]
+__all__ = ["FLIP_PROBABILITY", "MicroBatches", "epoch_order", "micro_batch_index"]
 
 #: Probability of a horizontal flip (the reference's 0.4).
 FLIP_PROBABILITY = 0.4
@@ -58,7 +59,7 @@ class MicroBatches(torch.utils.data.Dataset):
     def sample(self, i: int) -> Sample:
         """Sample ``i`` of the run, cropped, flipped and recoloured by its own draws."""
         epoch, position = divmod(i, len(self.dataset))
-        order = np.random.default_rng([self.seed, epoch]).permutation(len(self.dataset))
+        order = epoch_order(self.seed, epoch, len(self.dataset))
         rng = np.random.default_rng([self.seed, epoch, position])
         sample = random_crop(self.dataset[int(order[position])], *self.resolution, rng)
         sample = flip(sample) if rng.random() < FLIP_PROBABILITY else sample
@@ -73,6 +74,15 @@ class MicroBatches(torch.utils.data.Dataset):
                 self, sampler=indices, batch_size=None, num_workers=num_workers, collate_fn=_keep, prefetch_factor=2
             )
         )
+
+
+@functools.lru_cache(maxsize=4)
+def epoch_order(seed: int, epoch: int, count: int) -> np.ndarray:
+    """The data order of ``epoch``: a permutation of ``count`` drawn from (seed, epoch). Cached, because every
+    sample of the epoch looks into it (drawing it costs about 0.1 s per million samples)."""
+    order = np.random.default_rng([seed, epoch]).permutation(count)
+    order.flags.writeable = False
+    return order
 
 
 def _keep(samples: list[Sample]) -> list[Sample]:
