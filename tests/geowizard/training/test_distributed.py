@@ -61,10 +61,16 @@ def _train(tmp_path: Path, config, name: str, launcher: list[str], *, steps=3, r
     return torch.load(out, weights_only=True)
 
 
-@pytest.mark.slow
-def test_two_processes_train_as_one_process_accumulating_two_micro_batches(tiny_config, tmp_path):
+def _torchrun() -> list[str]:
+    """Two processes on this machine (gloo on the CPU)."""
+    port = ["--master-addr", "127.0.0.1", "--master-port", str(_free_port())]
+    return [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", *port]
+
+
+def _one_sample_config(tiny_config, tmp_path: Path, **settings):
+    """One sample per micro-batch from a two-scene folder, lr 1e-3, no logging."""
     write_folder(tmp_path / "data")
-    config = dataclasses.replace(
+    return dataclasses.replace(
         tiny_config,
         datasets=(str(tmp_path / "data"),),
         resolution=(32, 48),
@@ -72,11 +78,15 @@ def test_two_processes_train_as_one_process_accumulating_two_micro_batches(tiny_
         learning_rate=1e-3,
         gradient_checkpointing=False,
         report_to="none",
+        **settings,
     )
+
+
+@pytest.mark.slow
+def test_two_processes_train_as_one_process_accumulating_two_micro_batches(tiny_config, tmp_path):
+    config = _one_sample_config(tiny_config, tmp_path)
     one = _train(tmp_path, dataclasses.replace(config, gradient_accumulation_steps=2), "one", [sys.executable])
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
-    torchrun += ["--master-addr", "127.0.0.1", "--master-port", str(_free_port())]
-    two = _train(tmp_path, dataclasses.replace(config, gradient_accumulation_steps=1), "two", torchrun)
+    two = _train(tmp_path, dataclasses.replace(config, gradient_accumulation_steps=1), "two", _torchrun())
     assert (one["processes"], two["processes"]) == (1, 2)
     assert two["backend"] == "gloo"
     assert one["losses"] == pytest.approx(two["losses"], rel=1e-6)
@@ -91,24 +101,12 @@ def test_two_processes_train_as_one_process_accumulating_two_micro_batches(tiny_
 @pytest.mark.slow
 def test_a_run_resumes_on_two_processes_where_one_left_off(tiny_config, tmp_path):
     """Spec R6: the world size may change when the global batch stays (here 1 x 2 accumulation, then 2 x 1)."""
-    write_folder(tmp_path / "data")
-    config = dataclasses.replace(
-        tiny_config,
-        datasets=(str(tmp_path / "data"),),
-        resolution=(32, 48),
-        train_batch_size=1,
-        learning_rate=1e-3,
-        gradient_checkpointing=False,
-        report_to="none",
-        checkpointing_steps=1,
-    )
+    config = _one_sample_config(tiny_config, tmp_path, checkpointing_steps=1)
     one_process = dataclasses.replace(config, gradient_accumulation_steps=2)
     straight = _train(tmp_path, one_process, "straight", [sys.executable])
     _train(tmp_path, one_process, "first", [sys.executable], steps=2, run="switched")
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
-    torchrun += ["--master-addr", "127.0.0.1", "--master-port", str(_free_port())]
     two_processes = dataclasses.replace(config, gradient_accumulation_steps=1)
-    switched = _train(tmp_path, two_processes, "second", torchrun, resume=True, run="switched")
+    switched = _train(tmp_path, two_processes, "second", _torchrun(), resume=True, run="switched")
     assert switched["processes"] == 2 and switched["losses"] == pytest.approx(straight["losses"], rel=1e-6)
     for name, weight in straight["unet"].items():
         assert (switched["unet"][name] - weight).norm() <= 1e-6 * weight.norm() + 1e-12, name
