@@ -207,10 +207,12 @@ class FolderDataset(Sequence):
         return normal, fitted
 
     def _facing_camera(self, stem: str, normal, valid, rays) -> np.ndarray:
-        """The normals turned to face the camera where they face away (n · ray > 0), counted in :attr:`flipped`."""
-        away = valid & (np.einsum("hwc,hwc->hw", normal, rays) > 0)
+        """The normals turned to face the camera where they face away, counted in :attr:`flipped`."""
+        from geowizard.training.data.transforms import turned_to_camera
+
+        normal, away = turned_to_camera(normal, valid, rays)
         self.flipped[stem] = int(away.sum())
-        return np.where(away[..., None], -normal, normal)
+        return normal
 
     def __repr__(self) -> str:
         return f"FolderDataset({str(self.root)!r}, {len(self)} samples, {self.manifest.domain})"

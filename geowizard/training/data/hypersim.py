@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from geowizard.training.data.sample import Sample
+from geowizard.training.data.transforms import turned_to_camera
 from recon.errors import InputError, one_line
 
 __all__ = ["HypersimDataset", "hypersim_intrinsics", "read_hdf5"]
@@ -150,9 +151,8 @@ class HypersimDataset:
             length = np.linalg.norm(normal, axis=2)
             valid &= length > 0.5
             normal = normal / np.where(valid, length, 1.0)[..., None]  # unit length again after float16 storage
-        away = valid & (np.einsum("hwc,hwc->hw", normal, rays) > 0)
+        normal, away = turned_to_camera(normal, valid, rays)
         self.flipped[name] = int(away.sum())
-        normal = np.where(away[..., None], -normal, normal).astype(np.float32)
         return Sample(rgb, np.where(valid, depth, 0.0).astype(np.float32), normal, valid, "indoor", name, K)
 
     def __repr__(self) -> str:

@@ -160,13 +160,14 @@ class ReferenceDataset(Sequence):
     def _facing_camera(self, sample: Sample) -> Sample:
         from dataclasses import replace
 
+        from geowizard.training.data.transforms import turned_to_camera
         from recon.camera import pixel_rays
 
-        away = sample.valid & (np.einsum("hwc,hwc->hw", sample.normal, pixel_rays(sample.intrinsics)) > 0)
+        normal, away = turned_to_camera(sample.normal, sample.valid, pixel_rays(sample.intrinsics))
         if sample.valid.any() and away.sum() > 0.5 * sample.valid.sum():
             raise InputError("most normals face away from the camera: not the frame this dataset assumes", sample.name)
         self.flipped[sample.name] = int(away.sum())
-        return replace(sample, normal=np.where(away[..., None], -sample.normal, sample.normal).astype(np.float32))
+        return replace(sample, normal=normal)
 
     def __repr__(self) -> str:
         return f"ReferenceDataset({str(self.root)!r}, {self.kind!r}, {len(self)} samples)"

@@ -68,6 +68,13 @@ def _mirrored(K):
     return replace(K, cx=K.width - 1 - K.cx)
 
 
+def turned_to_camera(normal: np.ndarray, valid: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``normal`` (H, W, 3, OpenCV frame) negated where a valid one faces away from the camera (n · ray > 0);
+    returns the normals (float32) and the (H, W) mask of those turned, which the datasets count."""
+    away = valid & (np.einsum("hwc,hwc->hw", normal, rays) > 0)
+    return np.where(away[..., None], -normal, normal).astype(np.float32), away
+
+
 def nearest_resize(array: np.ndarray, height: int, width: int) -> np.ndarray:
     """(height, width, ...) nearest-neighbour resampling, pixel edges to pixel edges (maps keep their values)."""
     rows = ((np.arange(height) + 0.5) * array.shape[0] / height).astype(int)
