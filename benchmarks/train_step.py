@@ -102,13 +102,10 @@ def measure(config, samples, repeats: int, precision: str) -> tuple[float, float
 
 
 def _measure(config, samples, repeats: int, precision: str) -> tuple[float, float]:
-    import diffusers.utils.logging
-    import transformers.utils.logging
-
+    from geowizard.loading import disable_loading_bars
     from geowizard.training.trainer import Trainer
 
-    diffusers.utils.logging.disable_progress_bar()
-    transformers.utils.logging.disable_progress_bar()
+    disable_loading_bars()
 
     trainer = Trainer(config, samples)
     device = "cuda" if torch.cuda.is_available() else "cpu"

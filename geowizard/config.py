@@ -125,11 +125,9 @@ class PredictorConfig:
         from geowizard.pipeline import GeoWizardPipeline
 
         if not progress:
-            import diffusers.utils.logging
-            import transformers.utils.logging
+            from geowizard.loading import disable_loading_bars
 
-            diffusers.utils.logging.disable_progress_bar()
-            transformers.utils.logging.disable_progress_bar()
+            disable_loading_bars()
         return GeoWizardPipeline.from_pretrained(
             self.checkpoint,
             version=self.model_version,

@@ -60,6 +60,15 @@ def locate_release(
     raise ValueError(f"version must be 'v1' or 'v2', got {version!r}")
 
 
+def disable_loading_bars() -> None:
+    """No per-file weight loading and saving bars from diffusers and transformers (a command shows its own)."""
+    import diffusers.utils.logging
+    import transformers.utils.logging
+
+    diffusers.utils.logging.disable_progress_bar()
+    transformers.utils.logging.disable_progress_bar()
+
+
 def resolve_checkpoint(
     path_or_repo_id: "str | os.PathLike[str]",
     folders: Sequence[str],

@@ -17,7 +17,7 @@ import torch
 
 from recon.errors import InputError, one_line
 
-__all__ = ["complete_checkpoints", "is_lora", "load_weights", "save_weights", "weights_to_export"]
+__all__ = ["complete_checkpoints", "is_lora", "latest_checkpoint", "load_weights", "save_weights", "weights_to_export"]
 
 _STEP_FOLDER = re.compile(r"^step-(\d{8})$")
 
@@ -27,6 +27,14 @@ def complete_checkpoints(folder: Path) -> list[Path]:
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.iterdir() if _STEP_FOLDER.match(p.name) and (p / "trainer_state.json").is_file())
+
+
+def latest_checkpoint(folder: Path, *, purpose: str = "to resume from") -> Path:
+    """The newest complete checkpoint in ``folder`` (a run's ``checkpoints/``); none is an :class:`InputError`."""
+    found = complete_checkpoints(folder)
+    if not found:
+        raise InputError(f"no complete checkpoint {purpose}", folder)
+    return found[-1]
 
 
 def is_lora(unet) -> bool:

@@ -18,6 +18,7 @@ import math
 import time
 from pathlib import Path
 
+from geowizard.loading import disable_loading_bars
 from recon.cli_common import positive_float
 from recon.errors import InputError, one_line
 
@@ -64,7 +65,7 @@ def train(args: argparse.Namespace) -> int:
     from geowizard.training.trainer import Trainer
 
     config = load_config(args.config)
-    _quiet_libraries()
+    disable_loading_bars()
     if not config.datasets:
         raise InputError("the run file names no datasets (datasets: [folder, ...])", args.config)
     opened = [open_dataset(spec, source=args.config) for spec in config.datasets]
@@ -113,7 +114,7 @@ def train(args: argparse.Namespace) -> int:
 def export(args: argparse.Namespace) -> int:
     import torch
 
-    from geowizard.training.checkpoint import complete_checkpoints, weights_to_export
+    from geowizard.training.checkpoint import latest_checkpoint, weights_to_export
     from geowizard.training.config import load_config
     from geowizard.training.export import export_release
     from geowizard.training.step import training_pipeline
@@ -121,13 +122,10 @@ def export(args: argparse.Namespace) -> int:
 
     if args.out.exists():  # before any model is loaded
         raise InputError("the export folder exists already (choose another)", args.out)
-    _quiet_libraries()
+    disable_loading_bars()
     checkpoint = args.checkpoint
     if (checkpoint / "checkpoints").is_dir():
-        found = complete_checkpoints(checkpoint / "checkpoints")
-        if not found:
-            raise InputError("the run has no complete checkpoint", checkpoint)
-        checkpoint = found[-1]
+        checkpoint = latest_checkpoint(checkpoint / "checkpoints", purpose="to export")
     if not (checkpoint / "trainer_state.json").is_file():
         raise InputError("not a training run folder nor one of its checkpoints", checkpoint)
     run = checkpoint.parent.parent
@@ -153,15 +151,6 @@ def export(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"wrote {out} ({info['weights']} weights of step {step}); use it with --checkpoint {out}")
     return 0
-
-
-def _quiet_libraries() -> None:
-    """No per-file loading and saving bars from diffusers and transformers: the command shows its own progress."""
-    import diffusers.utils.logging
-    import transformers.utils.logging
-
-    diffusers.utils.logging.disable_progress_bar()
-    transformers.utils.logging.disable_progress_bar()
 
 
 def make_manifest(args: argparse.Namespace) -> int:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geowizard.training.checkpoint import complete_checkpoints, load_weights, save_weights
+from geowizard.training.checkpoint import complete_checkpoints, latest_checkpoint, load_weights, save_weights
 from geowizard.training.config import TrainConfig, save_config
 from geowizard.training.data.order import MicroBatches, micro_batch_index
 from geowizard.training.data.sample import Sample
@@ -390,12 +390,7 @@ class Trainer:
         return path
 
     def _checkpoint(self, checkpoint) -> Path:
-        if checkpoint != "latest":
-            return Path(checkpoint)
-        found = complete_checkpoints(self.checkpoints)
-        if not found:
-            raise InputError("no complete checkpoint to resume from", self.checkpoints)
-        return found[-1]
+        return latest_checkpoint(self.checkpoints) if checkpoint == "latest" else Path(checkpoint)
 
 
 def _flat(config: TrainConfig) -> dict:
