@@ -42,7 +42,7 @@ class Benchmark:
     make_reader : callable
         DataRoot → :class:`~recon.evaluation.datasets.Reader`.
     split_url : str or None
-        Where the published split file lives (None: every sample of the root).
+        Where the published split file lives (None: ``list_root`` lists the samples).
     split_sha256 : str or None
         Prefix of the published split's sha256.
     min_depth, max_depth : float
@@ -57,6 +57,8 @@ class Benchmark:
         Split lines to keep (KITTI drops the lines without ground truth).
     paper : mapping
         Method → metric → published value (×100 where the tables are).
+    list_root : callable or None
+        DataRoot → split lines of every sample, for benchmarks without a published split.
     """
 
     id: str
@@ -71,6 +73,7 @@ class Benchmark:
     decimals: int | None = None
     keep_line: Callable[[str], bool] | None = field(default=None, repr=False)
     paper: Mapping[str, Mapping[str, float]] = field(default_factory=dict, repr=False)
+    list_root: Callable[[DataRoot], list[str]] | None = field(default=None, repr=False)
 
 
 def _depth_paper(geowizard: tuple[float, float], marigold: tuple[float, float]) -> dict:
@@ -90,10 +93,11 @@ def _normal_paper(geowizard: tuple[float, float], dsine: tuple[float, float]) ->
 def _registry() -> dict[str, Benchmark]:
     from recon.evaluation.datasets.diode import Diode, path_domain
     from recon.evaluation.datasets.eth3d import Eth3d
-    from recon.evaluation.datasets.folder import Folder
+    from recon.evaluation.datasets.folder import Folder, list_samples
     from recon.evaluation.datasets.kitti import Kitti, has_ground_truth
     from recon.evaluation.datasets.normals import DsineNormals, MarigoldNormals
     from recon.evaluation.datasets.nyuv2 import NyuFolder
+    from recon.evaluation.datasets.omniobject3d import OmniObject3D, list_views
     from recon.evaluation.datasets.scannet import ScanNet
 
     outdoor_only = lambda line: path_domain(line.split()[0]) == "outdoor"
@@ -237,8 +241,22 @@ def _registry() -> dict[str, Benchmark]:
             keep_line=outdoor_only,
             paper=_normal_paper((20.6, 38.9), (19.3, 44.1)),
         ),
-        Benchmark("folder-depth", "depth", Folder),
-        Benchmark("folder-normal", "normal", Folder),
+        Benchmark(
+            "omniobject3d-depth",
+            "depth",
+            OmniObject3D,
+            paper=_depth_paper((1.7, 99.9), (3.0, 99.8)),
+            list_root=list_views,
+        ),
+        Benchmark(
+            "omniobject3d-normal",
+            "normal",
+            lambda root: OmniObject3D(root, normals=True),
+            paper=_normal_paper((20.8, 47.8), (21.7, 45.1)),
+            list_root=list_views,
+        ),
+        Benchmark("folder-depth", "depth", Folder, list_root=list_samples),
+        Benchmark("folder-normal", "normal", Folder, list_root=list_samples),
     ]
     return {b.id: b for b in benchmarks}
 
@@ -278,16 +296,14 @@ def load_split(
     ----------
     split_file : path-like, optional
         A local copy; without one the published file is fetched once into :func:`split_cache`.
-        Benchmarks without a published split (``folder-*``) list the root instead.
+        Benchmarks without a published split (``folder-*``, ``omniobject3d-*``) list the root instead.
     custom : bool
         Accept a split whose checksum differs from the published one (results are labelled not comparable).
     """
     if split_file is None and benchmark.split_url is None:
-        from recon.evaluation.datasets.folder import list_samples
-
-        lines = list_samples(root)
+        lines = benchmark.list_root(root)
         if not lines:
-            raise InputError("no image with a _depth.npy or _normal.npy beside it", root.path)
+            raise InputError(f"no sample of the {benchmark.id} layout in the dataset root", root.path)
         digest = hashlib.sha256("\n".join(lines).encode()).hexdigest()
         return Split(tuple(lines), digest, f"listing of {root.path}", published=False)
     path = Path(split_file) if split_file is not None else _fetch_split(benchmark)

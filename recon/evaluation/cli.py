@@ -72,7 +72,13 @@ def build_parser() -> ArgumentParser:
     where.add_argument("--predictions", type=Path, help="a folder of predictions (with predictions.json)")
     where.add_argument("--predictor", metavar="MODULE:FUNCTION", help="a Python function rgb -> {depth, normal}")
     where.add_argument("--geowizard", action="store_true", help="predict with GeoWizard now (options below)")
-    run.add_argument("--split-file", type=Path, help="the benchmark's split file (default: fetched once, verified)")
+    run.add_argument(
+        "--split-file",
+        "--sample-list",
+        type=Path,
+        help="the benchmark's split file (default: fetched once, verified); for benchmarks without a published "
+        "split (omniobject3d-*, folder-*), the samples to score, one RGB path per line",
+    )
     run.add_argument("--custom-split", action="store_true", help="accept a split that is not the published one")
     run.add_argument("--alignment", choices=ALIGNMENTS, help="override the alignment of the depth kind")
     run.add_argument(

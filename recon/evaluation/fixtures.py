@@ -2,8 +2,7 @@
 
 Each writer builds a tiny copy of a benchmark in its real layout and
 encodings, and returns a :class:`Fixture`: the root, the split file and the
-frames' encoded "truth", so that tests (and ``recon-eval selftest``) can check
-a reader end to end:
+frames' encoded "truth", so that tests can check a reader end to end:
 
 * **layout**: the RGB stores (row mod 256, col mod 256, 0) of the *original*
   frame, so a crop, transpose or offset error shows up as a wrong value;
@@ -221,6 +220,88 @@ def write_marigold_normals(base: Path) -> Fixture:
     normal[:2] = 0
     np.save(root / "test/000000_normal.npy", normal.astype(np.float32))
     return Fixture(root, _lines(base / "marigold_nyuv2.txt", ["test/000000_img.png"]), {"frame": (30, 40)})
+
+
+def sphere_view(shape: tuple[int, int], focal: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A sphere of radius 1.2 centred at (0.15, -0.1, 4) in an OpenCV camera: planar depth, normals, coverage.
+
+    Returns (H, W) depth (inf off the sphere), (H, W, 3) unit normals facing the camera, (H, W) bool.
+    """
+    height, width = shape
+    centre, radius = np.array([0.15, -0.1, 4.0]), 1.2
+    rows, cols = np.mgrid[0:height, 0:width]
+    rays = np.stack([(cols - (width - 1) / 2) / focal, (rows - (height - 1) / 2) / focal, np.ones(shape)], axis=-1)
+    # |t·ray − c|² = r²: the nearer root; ray_z = 1, so t is the z-depth
+    a, b = np.einsum("hwc,hwc->hw", rays, rays), rays @ centre
+    disc = b**2 - a * (centre @ centre - radius**2)
+    hit = disc > 0
+    depth = np.where(hit, (b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.inf)
+    normals = (np.where(hit, depth, 0.0)[..., None] * rays - centre) / radius
+    return depth, np.where(hit[..., None], normals, 0.0), hit
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random (3, 3) rotation (determinant +1)."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def write_omniobject3d(
+    base: Path, *, normals: str = "png", shape: tuple[int, int] = (36, 48), seed: int = 0
+) -> Fixture:
+    """One OmniObject3D object, ``toy/toy_001/render/``, two views of a sphere.
+
+    Renders RGBA (alpha 0 off the sphere, the RGB the (row, col) code),
+    half-float depth EXRs (background 65504), world-axis normals
+    (``normals``: ``png`` 8-bit (n + 1) / 2, ``exr`` float, or the hostile
+    ``clipped`` (raw n clipped to [0, 1]) and ``camera`` (camera axes)), and
+    a ``transforms.json`` with random Blender camera-to-world matrices.
+    View 0 has the release's names (``r_0_depth.exr``); view 1 Blender's
+    frame-numbered ones (``r_1_depth0001.exr``) and a full ``file_path``.
+    """
+    import json
+
+    import OpenEXR
+
+    from recon.conventions import convert_normals
+
+    rng = np.random.default_rng(seed)
+    render = base / "blender_renders/toy/toy_001/render"
+    height, width = shape
+    focal = 60.0
+    depth, normals_cv, hit = sphere_view(shape, focal)
+    frames = []
+    for view, frame in ((0, ""), (1, "0001")):
+        name = f"r_{view}"
+        rgba = np.concatenate([encoded_rgb(height, width), np.where(hit, 255, 0)[..., None].astype(np.uint8)], axis=-1)
+        _png(render / f"images/{name}.png", rgba)
+        stored_depth = np.where(hit, depth, 65504.0).astype(np.float16)
+        (render / "depths").mkdir(parents=True, exist_ok=True)
+        channels = dict.fromkeys("RGB", stored_depth) | {"A": np.ones(shape, dtype=np.float16)}
+        OpenEXR.File({"type": OpenEXR.scanlineimage}, channels).write(str(render / f"depths/{name}_depth{frame}.exr"))
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = random_rotation(rng), rng.normal(size=3)
+        normal_gl = convert_normals(normals_cv, "opencv", "opengl")
+        world = normal_gl if normals == "camera" else normal_gl @ c2w[:3, :3].T
+        world = np.where(hit[..., None], world, 0.0)
+        (render / "normals").mkdir(parents=True, exist_ok=True)
+        if normals == "exr":
+            target = str(render / f"normals/{name}_normal{frame}.exr")
+            OpenEXR.File({"type": OpenEXR.scanlineimage}, {"RGB": world.astype(np.float32)}).write(target)
+        else:
+            codes = np.clip(world, 0, 1) if normals == "clipped" else (world + 1) / 2
+            alpha = np.where(hit, 255, 0)[..., None]
+            _png(
+                render / f"normals/{name}_normal{frame}.png",
+                np.concatenate([np.rint(codes * 255), alpha], -1).astype(np.uint8),
+            )
+        file_path = name if view == 0 else f"/renders/toy/toy_001/render/{name}"
+        frames.append({"file_path": file_path, "rotation": 0.0628, "transform_matrix": c2w.tolist(), "scale": 0.5})
+    angle_x = 2 * np.arctan(0.5 * max(shape) / focal)
+    (render / "transforms.json").write_text(json.dumps({"camera_angle_x": angle_x, "frames": frames}, indent=4))
+    lines = [f"toy/toy_001/render/images/r_{view}.png" for view in (0, 1)]
+    return Fixture(base / "blender_renders", _lines(base / "omniobject3d.txt", lines), {"frame": shape})
 
 
 def open_fixture(benchmark_id: str, fixture: Fixture):

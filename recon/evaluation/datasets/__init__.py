@@ -17,6 +17,7 @@ reader             layout                                                 module
 ``diode``          ``_depth.npy`` + ``_depth_mask.npy`` (+ ``_normal.npy``) :mod:`.diode`
 ``dsine``          DSINE's normal sets (PNG or iBims EXR, ``_intrins``)   :mod:`.normals`
 ``marigold``       Marigold's copy of them (HWC ``_normal.npy``)          :mod:`.normals`
+``omniobject3d``   Blender renders: RGBA, depth EXR, world normals        :mod:`.omniobject3d`
 ``folder``         any folder of RGB + ``_depth.npy`` / ``_normal.npy``   :mod:`.folder`
 =================  =====================================================  =================
 """

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -223,3 +224,82 @@ def test_a_tar_root_read_from_many_threads_gives_each_member_its_own_bytes(tmp_p
     with ThreadPoolExecutor(8) as pool:  # one archive, one file position: reads must not interleave
         read = list(pool.map(root.read, names))
     assert all(data == members[name] for name, data in zip(names, read))
+
+
+@pytest.mark.parametrize("encoding", ["png", "exr"])
+def test_omniobject3d_layout_camera_and_planted_garbage(tmp_path, encoding):
+    fixture = fixtures.write_omniobject3d(tmp_path, normals=encoding)
+    depth, normals_cv, hit = fixtures.sphere_view((36, 48), focal=60.0)
+    benchmark, reader, split, samples = fixtures.open_fixture("omniobject3d-depth", fixture)
+    assert split.lines == fixtures.open_fixture("omniobject3d-normal", fixture)[2].lines  # the root's listing
+    assert [s.id for s in samples] == ["toy/toy_001/render/images/r_0", "toy/toy_001/render/images/r_1"]
+    for sample in samples:  # view 1: Blender's frame-numbered files and a full file_path
+        assert sample.domain == "object"
+        assert_rgb_origin(sample)
+        np.testing.assert_array_equal(sample.depth_valid, hit)  # alpha and the 65504 background
+        np.testing.assert_allclose(sample.depth_gt[hit], depth[hit], rtol=2**-11)  # half-float z-depth
+        assert (sample.intrinsics.fx, sample.intrinsics.cx, sample.intrinsics.cy) == pytest.approx((60.0, 23.5, 17.5))
+    assert_perfect_depth(planted_score(tmp_path / "depth", benchmark, reader, split, samples))
+
+    benchmark, reader, split, samples = fixtures.open_fixture("omniobject3d-normal", fixture)
+    tolerance = 1e-6 if encoding == "exr" else 1 / 255 * 1.8  # 8-bit codes, then a rotation
+    for sample in samples:  # each view's world normals, rotated by its own camera
+        np.testing.assert_array_equal(sample.normal_valid, hit)
+        np.testing.assert_allclose(sample.normal_gt[hit], normals_cv[hit], atol=tolerance)
+    summary = planted_score(tmp_path / "normal", benchmark, reader, split, samples)
+    assert summary["metrics"]["mean"] < 1e-5 and summary["metrics"]["a5"] == 100.0
+
+
+def test_omniobject3d_focal_spans_the_longer_side(tmp_path):
+    fixture = fixtures.write_omniobject3d(tmp_path, shape=(48, 36))  # portrait: Blender's 'auto' sensor fit
+    sample = fixtures.open_fixture("omniobject3d-normal", fixture)[3][0]
+    assert (sample.intrinsics.fx, sample.intrinsics.cx, sample.intrinsics.cy) == pytest.approx((60.0, 17.5, 23.5))
+    _, normals_cv, hit = fixtures.sphere_view((48, 36), focal=60.0)
+    np.testing.assert_allclose(sample.normal_gt[hit], normals_cv[hit], atol=1 / 255 * 1.8)
+
+
+@pytest.mark.parametrize(
+    ("encoding", "message"),
+    [
+        ("clipped", r"median \d+\.\d° .* a component at code 0.* cannot be scored"),
+        ("camera", r"it agrees \(\d\.\d°\) if stored in camera \(OpenGL\) axes"),
+    ],
+)
+def test_omniobject3d_normals_that_disagree_with_the_depth_are_refused(tmp_path, encoding, message):
+    fixture = fixtures.write_omniobject3d(tmp_path, normals=encoding)
+    split = fixtures.open_fixture("omniobject3d-depth", fixture)[2]  # the depth reads fine
+    reader = get_benchmark("omniobject3d-normal").make_reader(DataRoot(fixture.root))
+    with pytest.raises(InputError, match=message) as error:
+        reader.load(split.lines[0])
+    assert str(error.value).endswith("normals/r_0_normal.png")
+
+
+@pytest.mark.parametrize(
+    ("damage", "message", "names"),
+    [
+        (lambda r: (r / "transforms.json").write_text("{"), "not a Blender transforms.json", "transforms.json"),
+        (
+            lambda r: (r / "transforms.json").write_text('{"camera_angle_x": 0.7, "frames": []}'),
+            "no frame 'r_0'",
+            "transforms.json",
+        ),
+        (lambda r: (r / "depths/r_0_depth.exr").unlink(), "missing from the dataset", "r_0_depth.exr"),
+        (
+            lambda r: (r / "depths/r_0_depth.exr").write_bytes(b"\x76\x2f\x31\x01" + b"\0" * 40),
+            "not a readable EXR",
+            "r_0_depth.exr",
+        ),
+        (
+            lambda r: fixtures._png(r / "images/r_0.png", np.zeros((5, 5, 4), np.uint8)),
+            "depth is (36, 48), the render (5, 5)",
+            "r_0_depth.exr",
+        ),
+    ],
+)
+def test_omniobject3d_bad_files_name_themselves(tmp_path, damage, message, names):
+    fixture = fixtures.write_omniobject3d(tmp_path)
+    damage(fixture.root / "toy/toy_001/render")
+    reader = get_benchmark("omniobject3d-depth").make_reader(DataRoot(fixture.root))
+    with pytest.raises(InputError, match=re.escape(message)) as error:
+        reader.load("toy/toy_001/render/images/r_0.png")
+    assert str(error.value).endswith(names)

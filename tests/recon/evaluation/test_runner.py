@@ -539,3 +539,21 @@ def test_live_geowizard_on_ray_scores_the_same_as_the_local_loop(local_ray, tmp_
     np.testing.assert_array_equal(on_ray, local)
     manifest = json.loads((tmp_path / "ray" / "predictions" / ".batch" / "manifest.json").read_text())
     assert manifest["engine"]["name"] == "ray" and manifest["counts"]["done"] == manifest["counts"]["inputs"]
+
+
+def test_omniobject3d_scores_a_sample_list_and_refuses_a_wrong_line(tmp_path, capsys):
+    fixture = fixtures.write_omniobject3d(tmp_path)
+    samples = fixtures.open_fixture("omniobject3d-normal", fixture)[3]
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    views = tmp_path / "views.txt"
+    views.write_text("toy/toy_001/render/images/r_1.png\n")
+    common = ["run", "--benchmark", "omniobject3d-normal", "--data", str(fixture.root), "--predictions", str(pred)]
+    assert main([*common, "--sample-list", str(views), "--out", str(tmp_path / "one"), "--quiet"]) == 0
+    summary = json.loads((tmp_path / "one/summary.json").read_text())
+    assert summary["n"] == 1 and summary["metrics"]["mean"] < 1e-5 and not summary["comparable"]
+    capsys.readouterr()
+    views.write_text("toy/toy_001/render/r_1.png\n")
+    assert main([*common, "--sample-list", str(views), "--out", str(tmp_path / "bad"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("recon-eval: error: expected <category>/<object>/render/images/r_<i>.png")
+    assert err.count("\n") == 1 and str(fixture.root) in err
