@@ -32,7 +32,7 @@ import io
 import math
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -75,6 +75,25 @@ def write_json_atomic(path: "str | os.PathLike[str]", data, *, default=None) -> 
     with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
         json.dump(data, f, indent=2, default=default)
         f.write("\n")
+    return Path(path)
+
+
+def write_json_streamed(path: "str | os.PathLike[str]", head: dict, key: str, items: Iterable) -> Path:
+    """``{**head, key: list(items)}`` as :func:`write_json_atomic` writes it, each item encoded as it comes.
+
+    ``items`` may be a generator that writes other files as it goes (a frame's images, then its entry), so
+    a scene's frame list is never held, as objects or as text. ``key`` must not be in ``head``.
+    """
+    import json
+
+    with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        opening = json.dumps(head, indent=2)[:-1].rstrip()  # "{" and head's members, without the "}"
+        f.write(f"{opening}{',' if head else ''}\n  {json.dumps(key)}: [")
+        empty = True
+        for item in items:
+            f.write(("\n    " if empty else ",\n    ") + json.dumps(item, indent=2).replace("\n", "\n    "))
+            empty = False
+        f.write("]\n}\n" if empty else "\n  ]\n}\n")
     return Path(path)
 
 

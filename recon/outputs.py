@@ -11,7 +11,9 @@ folder, sweeps its outputs' temporaries (:func:`sweep_temporaries`).
 
 Inside :func:`output_set`, completed temporaries are kept until the block
 ends and then renamed together, so a command's files (a mesh with its
-material and texture, a folder of cues) appear as a set or not at all.
+material and texture, a folder of cues) appear as a set or not at all. The
+list of what waits is kept in an anonymous temporary file, not in memory, so
+a set of a million files costs what a set of ten does.
 
 :func:`check_outputs` is the rule every command applies before computing
 anything: no output may be one of its inputs, two outputs may not be the
@@ -22,16 +24,18 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import io
 import os
 import re
 import tempfile
-from collections.abc import Iterable, Iterator
+from array import array
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from recon.errors import InputError
 
-# (temporary, target) pairs of the innermost output_set, or None outside one.
-_STAGED: contextvars.ContextVar[list | None] = contextvars.ContextVar("recon_staged_outputs", default=None)
+# The (temporary, target) pairs waiting in the current output_set, or None outside one.
+_STAGED: contextvars.ContextVar["_StagedFiles | None"] = contextvars.ContextVar("recon_staged_outputs", default=None)
 # Folders created inside the current output_set (removed again, when empty, if it fails).
 _CREATED_DIRS: contextvars.ContextVar[list | None] = contextvars.ContextVar("recon_created_dirs", default=None)
 
@@ -62,7 +66,7 @@ def atomic_output(path: "str | os.PathLike[str]") -> Iterator[Path]:
         if staged is None:
             os.replace(tmp_path, path)
         else:
-            staged.append((tmp_path, path))
+            staged.add(tmp_path, path)
         done = True
     finally:
         if not done:
@@ -104,23 +108,59 @@ def output_set() -> Iterator[None]:
     if _STAGED.get() is not None:
         yield
         return
-    staged: list = []
     created: list = []
-    tokens = _STAGED.set(staged), _CREATED_DIRS.set(created)
-    try:
-        yield
-        for tmp, target in staged:  # a target written twice: the last version wins
-            os.replace(tmp, target)
-        staged.clear()
-        created.clear()
-    finally:
-        _STAGED.reset(tokens[0])
-        _CREATED_DIRS.reset(tokens[1])
-        for tmp, _ in staged:
-            tmp.unlink(missing_ok=True)
-        for folder in reversed(created):
-            with contextlib.suppress(OSError):
-                folder.rmdir()  # only when empty
+    with _StagedFiles() as staged:
+        tokens = _STAGED.set(staged), _CREATED_DIRS.set(created)
+        try:
+            yield
+            for tmp, target in staged:  # a target written twice: the last version wins
+                os.replace(tmp, target)
+            staged.clear()
+            created.clear()
+        finally:
+            _STAGED.reset(tokens[0])
+            _CREATED_DIRS.reset(tokens[1])
+            for tmp, _ in staged:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
+            for folder in reversed(created):
+                with contextlib.suppress(OSError):
+                    folder.rmdir()  # only when empty
+
+
+class _StagedFiles:
+    """(temporary, target) path pairs appended to an anonymous temporary file and read back in order."""
+
+    def __enter__(self) -> "_StagedFiles":
+        try:
+            self._file = tempfile.TemporaryFile()  # gone with the process, however it ends
+        except OSError:  # no writable temporary folder: the same bytes in memory
+            self._file = io.BytesIO()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._file.close()
+
+    def add(self, tmp: Path, target: Path) -> None:
+        # NUL cannot occur in a path, so it separates them; fsencode keeps undecodable names exact.
+        self._file.seek(0, os.SEEK_END)
+        self._file.write(os.fsencode(tmp) + b"\0" + os.fsencode(target) + b"\0")
+
+    def __iter__(self) -> Iterator[tuple[bytes, bytes]]:
+        self._file.seek(0)
+        pending, tmp = b"", None
+        while block := self._file.read(1 << 16):
+            *fields, pending = (pending + block).split(b"\0")
+            for field in fields:
+                if tmp is None:
+                    tmp = field
+                else:
+                    yield tmp, field
+                    tmp = None
+
+    def clear(self) -> None:
+        self._file.seek(0)
+        self._file.truncate()
 
 
 def make_folder(path: "str | os.PathLike[str]") -> Path:
@@ -261,6 +301,20 @@ def write_manifest(folder: "str | os.PathLike[str]", name: str, files: Iterable[
 # --------------------------------------------------------------------------- outputs against inputs
 
 
+class FileWalk:
+    """Paths made afresh by ``make()`` on each walk: a plan :func:`check_outputs` can walk twice, never held.
+
+    A generator can be walked once; a list holds every path. A long video's plan (three files a frame)
+    is passed as ``FileWalk(lambda: planned_files(...))``.
+    """
+
+    def __init__(self, make: "Callable[[], Iterable[str | os.PathLike[str]]]") -> None:
+        self.make = make
+
+    def __iter__(self) -> Iterator["str | os.PathLike[str]"]:
+        return iter(self.make())
+
+
 def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable["str | os.PathLike[str]"]) -> None:
     """Refuse a plan of outputs that would destroy an input, collide, or cannot be written.
 
@@ -271,33 +325,61 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
     inputs : iterable of paths
         Every file the command reads.
 
+    Each is walked once holding 8 bytes per file (its keys' hashes); a
+    clash is confirmed, and the other file named, by walking again. A
+    generator is listed first, so pass a :class:`FileWalk` to keep a long
+    plan out of memory.
+
     Raises
     ------
     InputError
         Naming the first output that is (or, through a link, would
-        overwrite) an input, is planned twice, is an existing folder, or
-        lies in a folder that cannot be created or written.
+        overwrite) an input, is an existing folder, lies in a folder that
+        cannot be created or written, or is planned twice.
     """
-    # Keyed by the keys' hashes, each hit confirmed against the real keys: a plan of a scene's every frame
-    # holds one small integer per file instead of its resolved path.
-    input_keys: dict[int, Path] = {}
-    for item in inputs:
-        item = item if isinstance(item, Path) else Path(item)
-        for key in _file_keys(item):
-            input_keys.setdefault(hash(key), item)
-    seen: dict[int, Path] = {}
-    for item in outputs:
+    import numpy as np
+
+    outputs, inputs = (list(files) if iter(files) is files else files for files in (outputs, inputs))
+    input_hashes = np.unique(np.fromiter((hash(k) for item in inputs for k in _file_keys(Path(item))), np.int64))
+    output_hashes, owners = array("q"), array("q")  # each output key's hash and the output it belongs to
+    for index, item in enumerate(outputs):
         path = Path(item)
         for key in _file_keys(path):
             digest = hash(key)
-            if digest in input_keys and key in _file_keys(input_keys[digest]):
-                raise InputError(f"refusing to overwrite the input {input_keys[digest]}", path)
-            if digest in seen and key in _file_keys(seen[digest]):
-                raise InputError(f"two outputs would be the same file ({seen[digest]} and {path})", path)
-            seen[digest] = path
+            at = np.searchsorted(input_hashes, digest)
+            if at < len(input_hashes) and input_hashes[at] == digest:
+                other = _first_with_key(inputs, key)
+                if other is not None:
+                    raise InputError(f"refusing to overwrite the input {other}", path)
+            output_hashes.append(digest)
+            owners.append(index)
         if path.is_dir():
             raise InputError("the output is an existing folder, not a file", path)
         _check_writable_folder(path.parent, path)
+    _refuse_twice_planned(outputs, np.frombuffer(output_hashes, np.int64), owners)
+
+
+def _refuse_twice_planned(outputs: Iterable, hashes, owners: array) -> None:
+    """Refuse two outputs with a key in common, naming both (the earliest such pair by its later output)."""
+    import numpy as np
+
+    order = np.argsort(hashes, kind="stable")
+    repeats = np.flatnonzero(hashes[order][1:] == hashes[order][:-1])
+    pairs = sorted(
+        (owners[order[k + 1]], owners[order[k]]) for k in repeats if owners[order[k]] != owners[order[k + 1]]
+    )
+    for later, earlier in pairs:
+        paths = {i: Path(item) for i, item in enumerate(outputs) if i in (earlier, later)}
+        if set(_file_keys(paths[earlier])) & set(_file_keys(paths[later])):  # not a 64-bit hash collision
+            raise InputError(f"two outputs would be the same file ({paths[earlier]} and {paths[later]})", paths[later])
+
+
+def _first_with_key(files: Iterable, key: tuple) -> str | None:
+    """The first of ``files`` that ``key`` identifies, or None (a hash collision)."""
+    for item in files:
+        if key in _file_keys(Path(item)):
+            return os.fspath(item)
+    return None
 
 
 def _file_keys(path: Path) -> list:

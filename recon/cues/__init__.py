@@ -7,6 +7,7 @@ conventions and converts at the boundary (``../shared/specs/cue-formats.md``).
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from recon.cues.monosdf import planned_monosdf, write_monosdf
 from recon.cues.nerfstudio import planned_nerfstudio, write_dnsplatter, write_nerfstudio
 from recon.cues.sdfstudio import planned_sdfstudio, write_sdfstudio
 
-#: Writers by format name: each returns (files written, the consumer's next command).
+#: Writers by format name: each returns (the files written, a sequence of paths; the consumer's next command).
 WRITERS = {
     "monosdf": write_monosdf,
     "sdfstudio": write_sdfstudio,
@@ -34,7 +35,7 @@ PLANNERS = {
 __all__ = ["PLANNERS", "WRITERS", "CueFrame", "CueScene", "export_cues", "planned_files"]
 
 
-def export_cues(scene: CueScene, out: "str | Path", format: str, **options) -> tuple[list[Path], str]:
+def export_cues(scene: CueScene, out: "str | Path", format: str, **options) -> tuple[Sequence[Path], str]:
     """Write ``scene`` to ``out`` in ``format`` (a key of :data:`WRITERS`); options go to the writer."""
     if format not in WRITERS:
         raise ValueError(f"format must be one of {', '.join(WRITERS)}, got {format!r}")
@@ -44,8 +45,8 @@ def export_cues(scene: CueScene, out: "str | Path", format: str, **options) -> t
         return WRITERS[format](scene, out, **options)
 
 
-def planned_files(format: str, out: "str | Path", n_frames: int, **options) -> list[Path]:
-    """Every file :func:`export_cues` may write for ``n_frames`` frames, to check against the inputs first."""
+def planned_files(format: str, out: "str | Path", n_frames: int, **options) -> Iterator[Path]:
+    """Every file :func:`export_cues` may write for ``n_frames`` frames (made one at a time), to check first."""
     if format not in PLANNERS:
         raise ValueError(f"format must be one of {', '.join(PLANNERS)}, got {format!r}")
     return PLANNERS[format](out, n_frames, **options)

@@ -8,8 +8,10 @@ and ``rigB/view_a.png`` are different images.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -17,6 +19,7 @@ import numpy as np
 
 from recon.camera import Intrinsics
 from recon.colmap import read_colmap_model
+from recon.cues.frames import FrameView, ViewTable
 from recon.cues.nerfstudio import opengl_c2w
 from recon.errors import InputError
 
@@ -30,11 +33,39 @@ class CameraView:
     points: np.ndarray | None = None
 
 
+class CameraTable(Mapping):
+    """Views without observed points by image path, kept compact in a :class:`~recon.cues.frames.ViewTable`.
+
+    A transforms.json of a 10,000-frame video is held in a third of the memory its view objects take.
+    """
+
+    def __init__(self) -> None:
+        self._rows: dict[str, int] = {}
+        self._table = ViewTable()
+
+    def add(self, name: str, view: CameraView) -> None:
+        self._rows[name] = len(self._table)
+        self._table.append(FrameView(name, view.intrinsics, view.c2w, has_mask=False))
+
+    def __getitem__(self, name: str) -> CameraView:
+        view = self._table[self._rows[name]]
+        return CameraView(view.intrinsics, view.c2w)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._rows)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __repr__(self) -> str:
+        return f"CameraTable({len(self)} views)"
+
+
 @dataclass(frozen=True)
 class CameraSource:
     """Views by relative image path, and the scene's world points with their colours (or None)."""
 
-    views: dict[str, CameraView]
+    views: Mapping[str, CameraView]
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
 
@@ -76,7 +107,7 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
     frames = meta.get("frames")
     if not isinstance(frames, list) or not frames:
         raise InputError("no 'frames' list", path)
-    views: dict[str, CameraView] = {}
+    views = CameraTable()
     for index, frame in enumerate(frames):
         if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
             raise InputError(f"frame {index} has no 'file_path'", path)
@@ -109,7 +140,7 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
             raise InputError(f"{where} needs a finite rigid 4x4 'transform_matrix'", path)
         if name in views:
             raise InputError(f"{where} appears twice", path)
-        views[name] = CameraView(K, opengl_c2w(c2w))
+        views.add(name, CameraView(K, opengl_c2w(c2w)))
     return CameraSource(views)
 
 
@@ -123,7 +154,7 @@ def _load_json(path: Path) -> dict:
     if path.stat().st_size > MAX_JSON_BYTES:
         raise InputError(f"{path.stat().st_size} bytes is too large for a transforms.json", path)
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
+        meta = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_compact_matrices)
     except (OSError, UnicodeDecodeError, ValueError, RecursionError) as error:
         raise InputError(
             f"not a readable JSON file ({type(error).__name__}: {' '.join(str(error).split())[:120]})", path
@@ -131,6 +162,16 @@ def _load_json(path: Path) -> dict:
     if not isinstance(meta, dict):
         raise InputError("expected a JSON object", path)
     return meta
+
+
+def _compact_matrices(pairs: list[tuple[str, object]]) -> dict:
+    """A JSON object, its ``transform_matrix`` as an array when it is one: 240 bytes instead of 800 per frame."""
+    members = dict(pairs)
+    matrix = members.get("transform_matrix")
+    if isinstance(matrix, list):
+        with contextlib.suppress(TypeError, ValueError):  # malformed: left as it is, for the check to name
+            members["transform_matrix"] = np.array(matrix, dtype=np.float64)
+    return members
 
 
 def _relative_name(target: Path, images: Path, path: Path, raw: str) -> str:

@@ -19,8 +19,11 @@ Exit status: 0 done, 1 failed, 2 bad input or options, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
+import os
 import sys
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -101,21 +104,56 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------- inputs
 
 
-def list_images(folder: Path, ours: set[Path]) -> dict[str, Path]:
+class ImageFolder(Mapping):
+    """Images by relative path ('/' separators), in folder order; each path is made when asked.
+
+    A video's folder of 10,000 frames costs its names, not 10,000 path objects.
+    """
+
+    def __init__(self, folder: Path, names: list[str]) -> None:
+        self.folder = folder
+        self.names = tuple(sorted(names, key=_folder_order))
+
+    def __getitem__(self, name: str) -> Path:
+        at = bisect.bisect_left(self.names, _folder_order(name), key=_folder_order)
+        if at == len(self.names) or self.names[at] != name:
+            raise KeyError(name)
+        return self.folder / name
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __repr__(self) -> str:
+        return f"ImageFolder({str(self.folder)!r}, {len(self)} images)"
+
+
+def _folder_order(name: str) -> list[str]:
+    """Sort key of a relative path: by its parts, as paths sort (``a/b`` before ``a-b``)."""
+    return name.split("/")
+
+
+def list_images(folder: Path, ours: set[Path]) -> ImageFolder:
     """Images under ``folder`` by relative path ('/' separators), skipping hidden entries and ``ours``."""
     if not folder.is_dir():
         raise InputError("no such image folder", folder)
-    images = {}
-    for path in sorted(folder.rglob("*")):
-        relative = path.relative_to(folder)
-        if any(part.startswith(".") for part in relative.parts) or not path.is_file():
-            continue
-        if path.suffix.lower() not in IMAGE_SUFFIXES or path.resolve() in ours:
-            continue
-        images[relative.as_posix()] = path
-    if not images:
+    names = []
+    # os.walk gives names, not a path object per file: a folder of 10,000 frames is listed in little memory.
+    for top, folders, files in os.walk(folder):
+        folders[:] = [name for name in folders if not name.startswith(".")]
+        prefix = Path(top).relative_to(folder).as_posix()
+        for name in files:
+            if name.startswith(".") or os.path.splitext(name)[1].lower() not in IMAGE_SUFFIXES:
+                continue
+            path = os.path.join(top, name)
+            if not os.path.isfile(path) or (ours and Path(path).resolve() in ours):
+                continue
+            names.append(name if prefix == "." else f"{prefix}/{name}")
+    if not names:
         raise InputError("no images in the folder", folder)
-    return images
+    return ImageFolder(folder, names)
 
 
 def earlier_outputs(args) -> set[Path]:
@@ -139,7 +177,7 @@ def earlier_outputs(args) -> set[Path]:
     return set()
 
 
-def camera_source(args, images: dict[str, Path]):
+def camera_source(args, images: ImageFolder):
     """Views by relative path and the scene points (a CameraSource), or None without cameras."""
     from recon.cues.cameras import cameras_from_colmap, cameras_from_transforms
 
@@ -162,37 +200,58 @@ def camera_source(args, images: dict[str, Path]):
     return source
 
 
-def cue_files(args, images: dict[str, Path]) -> dict[str, dict[str, Path]]:
-    """The --depth-dir/--normal-dir file of each image; two images that would share one are refused."""
-    files: dict[str, dict[str, Path]] = {name: {} for name in images}
-    for label, folder in (("depth", args.depth_dir), ("normal", args.normal_dir)):
-        if folder is None:
-            continue
+@dataclass(frozen=True)
+class CueFolders:
+    """The ``--depth-dir``/``--normal-dir`` folders (None: predicted); a frame's cue file is named from its image."""
+
+    depth: Path | None = None
+    normal: Path | None = None
+
+    def of(self, name: str) -> dict[str, Path]:
+        """The cue files of the image ``name``: ``<folder>/<relative path without suffix>.npy``, by label."""
+        relative = PurePosixPath(name).with_suffix(".npy")
+        folders = (("depth", self.depth), ("normal", self.normal))
+        return {label: folder / relative for label, folder in folders if folder is not None}
+
+
+def cue_folders(args, images: ImageFolder) -> CueFolders:
+    """The cue folders, checked: each exists, and no two images would read one cue file."""
+    folders = CueFolders(args.depth_dir, args.normal_dir)
+    labelled = [(label, folder) for label, folder in (("depth", folders.depth), ("normal", folders.normal)) if folder]
+    for label, folder in labelled:
         if not folder.is_dir():
             raise InputError(f"no such {label} folder", folder)
-        owners: dict[Path, str] = {}
+    if labelled:
+        label, folder = labelled[0]
+        owners: dict[str, str] = {}
         for name in images:
-            path = folder / PurePosixPath(name).with_suffix(".npy")
-            if path in owners:
+            cue = PurePosixPath(name).with_suffix(".npy").as_posix()
+            if cue in owners:
                 raise InputError(
-                    f"{owners[path]} and {name} would both read the {label} cue {path.name}: rename one of the images",
-                    path,
+                    f"{owners[cue]} and {name} would both read the {label} cue "
+                    f"{PurePosixPath(cue).name}: rename one of the images",
+                    folder / cue,
                 )
-            owners[path] = name
-            files[name][label] = path
-    return files
+            owners[cue] = name
+    return folders
 
 
-def check_plan(args, images: dict[str, Path], cues: dict) -> None:
+def check_plan(args, images: ImageFolder, cues: CueFolders) -> None:
     """Every file the export may write, checked against every input before any work."""
     from recon.cues import planned_files
-    from recon.outputs import check_outputs
+    from recon.outputs import FileWalk, check_outputs
 
-    inputs = list(images.values()) + [p for entry in cues.values() for p in entry.values()]
-    for model in (args.colmap, args.transforms):
-        if model is not None:
-            inputs += [model] if model.is_file() else [p for p in model.glob("*") if p.is_file()]
-    check_outputs(planned_files(args.format, args.out, len(images), **writer_options(args)), inputs)
+    def inputs() -> Iterator[Path]:
+        for name, path in images.items():
+            yield path
+            yield from cues.of(name).values()
+        for model in (args.colmap, args.transforms):
+            if model is not None:
+                yield from [model] if model.is_file() else [p for p in model.glob("*") if p.is_file()]
+
+    options = writer_options(args)
+    plan = FileWalk(lambda: planned_files(args.format, args.out, len(images), **options))
+    check_outputs(plan, FileWalk(inputs))  # walked as made: a long video's paths are never all held
 
 
 def writer_options(args) -> dict:
@@ -292,7 +351,7 @@ class CacheFillTask:
         return run
 
 
-def fill_cache(args, images: dict[str, Path], predict: Predictor) -> None:
+def fill_cache(args, images: ImageFolder, predict: Predictor) -> None:
     """Predict every image not in the cache yet (``--ray``: on Ray); failed images are listed, then refused."""
     from recon.batch import BatchItem, BatchOptions, run_batch
 
@@ -372,7 +431,7 @@ def frame_camera(args, name: str, path: Path, image, depth, normal, mask, source
     return fit.intrinsics, np.eye(4), None
 
 
-def build_frames(args, images: dict[str, Path], source, cues: dict):
+def build_frames(args, images: ImageFolder, source, cues: CueFolders):
     """The scene's frames as a :class:`~recon.cues.frames.FrameStore` (on disk), and the kind of their depth.
 
     One pass reads every frame once, to fit its camera (without cameras)
@@ -382,16 +441,16 @@ def build_frames(args, images: dict[str, Path], source, cues: dict):
     from tqdm import tqdm
 
     from recon.cues.align import align_depth_to_points
-    from recon.cues.frames import CueFrame, FrameStore, FrameView
+    from recon.cues.frames import CueFrame, FrameStore, FrameView, ViewTable
 
     needs_prediction = args.depth_dir is None or args.normal_dir is None
     predict = Predictor(args) if needs_prediction else None
     if predict is not None:
         fill_cache(args, images, predict)
     depth_kind = args.depth_kind if args.depth_dir else "affine"
-    views, alignments = [], []
+    views, alignments = ViewTable(), []
     for name, path in tqdm(images.items(), desc=PROG, disable=args.quiet):
-        image, depth, normal, mask = read_frame_arrays(args, name, path, cues[name], predict, check=True)
+        image, depth, normal, mask = read_frame_arrays(args, name, path, cues.of(name), predict, check=True)
         intrinsics, c2w, observed = frame_camera(args, name, path, image, depth, normal, mask, source)
         frame = CueFrame(name, image, depth, normal, intrinsics, c2w, mask)
         views.append(FrameView.of(frame))
@@ -406,7 +465,7 @@ def build_frames(args, images: dict[str, Path], source, cues: dict):
 
     def load(view: FrameView) -> CueFrame:
         path = images[view.name]
-        image, depth, normal, mask = read_frame_arrays(args, view.name, path, cues[view.name], predict, check=False)
+        image, depth, normal, mask = read_frame_arrays(args, view.name, path, cues.of(view.name), predict, check=False)
         if view.name in fits:
             scale, shift = fits[view.name]
             depth = (scale * depth + shift).astype(np.float32)
@@ -424,7 +483,7 @@ def run(args) -> int:
 
     images = list_images(args.images, earlier_outputs(args))
     source = camera_source(args, images)
-    cues = cue_files(args, images)
+    cues = cue_folders(args, images)
     options = writer_options(args)
     check_plan(args, images, cues)
     with RunLock(state_folder(args.out)):  # one run owns OUT: its cache, its export
@@ -435,11 +494,14 @@ def run(args) -> int:
             return failed.exit_status
         points = source.points if source is not None else None
         colors = source.point_colors if source is not None else None
+        # The frames hold their cameras now; each per-frame table goes before the export.
+        del source
         scene = CueScene.create(frames, depth_kind, points, colors)
+        del frames
         written, next_step = export_cues(scene, args.out, args.format, **options)
     if not args.quiet:
         print(
-            f"wrote {len(written)} files for {len(frames)} frames to {args.out} "
+            f"wrote {len(written)} files for {len(scene.frames)} frames to {args.out} "
             f"(depth: {depth_kind}{', aligned to COLMAP points' if depth_kind == 'metric' and args.colmap else ''})"
         )
         print(f"next: {next_step}")

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Callable, Sequence
+from array import array
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -58,11 +59,11 @@ class CueFrame:
 
     def __post_init__(self) -> None:
         size = check_shape(self.image, "H W 3", name=f"{self.name}: image")
-        for label, array, layout in (("depth", self.depth, "H W"), ("normals", self.normals, "H W 3")):
-            check_shape(array, layout, name=f"{self.name}: {label}")
-            if array.shape[:2] != (size["H"], size["W"]):
+        for label, values, layout in (("depth", self.depth, "H W"), ("normals", self.normals, "H W 3")):
+            check_shape(values, layout, name=f"{self.name}: {label}")
+            if values.shape[:2] != (size["H"], size["W"]):
                 raise ShapeError(
-                    f"{self.name}: {label} is {array.shape[1]}x{array.shape[0]} but the image is "
+                    f"{self.name}: {label} is {values.shape[1]}x{values.shape[0]} but the image is "
                     f"{size['W']}x{size['H']}"
                 )
         check_intrinsics(self.intrinsics, (size["H"], size["W"]), name=f"{self.name}: the image")
@@ -91,6 +92,52 @@ class FrameView:
         return cls(frame.name, frame.intrinsics, frame.c2w, frame.mask is not None)
 
 
+class ViewTable(Sequence):
+    """Frame views stored column-wise: per frame a name and 23 float64 numbers, not three Python objects.
+
+    A :class:`FrameView` costs some 700 bytes as objects and 250 here; a long
+    video's scene holds one per frame for the whole export.
+    """
+
+    _WIDTH = 23  # fx fy cx cy width height has_mask, then c2w's 16
+
+    def __init__(self, views: Iterable[FrameView] = ()) -> None:
+        self.names: list[str] = []
+        self._numbers = array("d")
+        for view in views:
+            self.append(view)
+
+    def append(self, view: FrameView) -> None:
+        K = view.intrinsics
+        self.names.append(view.name)
+        self._numbers.extend((K.fx, K.fy, K.cx, K.cy, K.width, K.height, view.has_mask))
+        self._numbers.extend(np.asarray(view.c2w, dtype=np.float64).ravel())
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __getitem__(self, index: int) -> FrameView:
+        if not isinstance(index, int):
+            raise TypeError("a ViewTable is indexed by frame number")
+        index = index + len(self) if index < 0 else index
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        row = np.frombuffer(self._numbers, dtype=np.float64)[index * self._WIDTH : (index + 1) * self._WIDTH]
+        fx, fy, cx, cy, width, height, has_mask = row[:7].tolist()
+        intrinsics = Intrinsics(fx, fy, cx, cy, int(width), int(height))
+        return FrameView(self.names[index], intrinsics, row[7:].reshape(4, 4).copy(), bool(has_mask))
+
+    def reordered(self, order: Sequence[int]) -> "ViewTable":
+        table = ViewTable()
+        table.names = [self.names[i] for i in order]
+        rows = np.frombuffer(self._numbers, dtype=np.float64).reshape(-1, self._WIDTH)
+        table._numbers = array("d", rows[list(order)].tobytes())
+        return table
+
+    def __repr__(self) -> str:
+        return f"ViewTable({len(self)} views)"
+
+
 class FrameStore(Sequence):
     """Frames kept on disk: ``store[i]`` loads frame ``i`` when asked, so a scene of any length fits in memory.
 
@@ -100,13 +147,13 @@ class FrameStore(Sequence):
     Parameters
     ----------
     views : sequence of FrameView
-        One per frame, in the store's order.
+        One per frame, in the store's order (kept as a :class:`ViewTable`).
     load : callable
         ``load(view) -> CueFrame``, the frame of a view (its name, camera and mask agreeing with the view).
     """
 
-    def __init__(self, views: Sequence[FrameView], load: Callable[[FrameView], CueFrame]) -> None:
-        self.views = tuple(views)
+    def __init__(self, views: Iterable[FrameView], load: Callable[[FrameView], CueFrame]) -> None:
+        self.views = views if isinstance(views, ViewTable) else ViewTable(views)
         self.load = load
 
     def __len__(self) -> int:
@@ -118,13 +165,13 @@ class FrameStore(Sequence):
         return self.load(self.views[index])
 
     def reordered(self, order: Sequence[int]) -> "FrameStore":
-        return FrameStore([self.views[i] for i in order], self.load)
+        return FrameStore(self.views.reordered(order), self.load)
 
     def __repr__(self) -> str:
         return f"FrameStore({len(self)} frames)"
 
 
-def frame_views(frames: Sequence[CueFrame]) -> tuple[FrameView, ...]:
+def frame_views(frames: Sequence[CueFrame]) -> Sequence[FrameView]:
     """The views of ``frames``: a :class:`FrameStore`'s own, else read off the frames."""
     return frames.views if isinstance(frames, FrameStore) else tuple(FrameView.of(f) for f in frames)
 
@@ -173,12 +220,13 @@ class CueScene:
             raise ValueError("frame names must be unique")
         if points is not None and point_colors is not None and len(points) != len(point_colors):
             raise ValueError(f"{len(points)} points but {len(point_colors)} colours")
-        order = sorted(range(len(names)), key=lambda i: natural_key(names[i]))
+        keys = [natural_key(name) for name in names]
+        order = sorted(range(len(names)), key=keys.__getitem__)
         ordered = frames.reordered(order) if isinstance(frames, FrameStore) else tuple(frames[i] for i in order)
         return cls(ordered, depth_kind, points, point_colors)
 
     @property
-    def views(self) -> tuple[FrameView, ...]:
+    def views(self) -> Sequence[FrameView]:
         """Each frame's name, camera and mask flag, without loading a frame of a :class:`FrameStore`."""
         return frame_views(self.frames)
 
@@ -187,25 +235,35 @@ class CueScene:
         return f"CueScene({len(self.frames)} frames, {self.depth_kind} depth{points})"
 
 
-def natural_key(name: str) -> list:
+def natural_key(name: str) -> str:
     """Sort key that orders the digits in a name by their value: view_2 < view_10 < view_10b.
+
+    The key is one string (a scene of 10,000 names sorts without 10,000 lists of tuples): each run of
+    digits becomes ``\\x01``, its length as a character and its value's digits, so fewer digits sort
+    first; each other run becomes ``\\x02``, its lower-case text and ``\\x00``, so digits sort before
+    text and a shorter text before a longer one.
 
     Examples
     --------
-    >>> sorted(["view_10", "view_2", "View_10b", "view_1"], key=natural_key)
-    ['view_1', 'view_2', 'view_10', 'View_10b']
+    >>> sorted(["view_10", "view_2", "View_10b", "view_1", "view_"], key=natural_key)
+    ['view_', 'view_1', 'view_2', 'view_10', 'View_10b']
     """
-    return [(0, int(part), "") if part.isdigit() else (1, 0, part.lower()) for part in re.split(r"(\d+)", name) if part]
+    parts = []
+    for part in re.split(r"(\d+)", name):
+        if part.isdecimal():
+            digits = str(int(part))
+            parts.append(f"\x01{chr(len(digits))}{digits}")
+        elif part:
+            parts.append(f"\x02{part.lower()}\x00")
+    return "".join(parts)
 
 
-def write_frame_names(folder: "str | os.PathLike[str]", scene: CueScene, stems: Sequence[str]) -> Path:
-    """``frames.json``: each written frame's stem with the name it came from (the user's image)."""
-    from recon.io import write_json_atomic
+def write_frame_names(folder: "str | os.PathLike[str]", scene: CueScene, stem: Callable[[int], str]) -> Path:
+    """``frames.json``: each written frame's stem (``stem(index)``) with the name it came from (the user's image)."""
+    from recon.io import write_json_streamed
 
-    entries = [
-        {"index": i, "frame": stem, "source": view.name} for i, (stem, view) in enumerate(zip(stems, scene.views))
-    ]
-    return write_json_atomic(Path(folder) / FRAME_NAMES_FILE, {"frames": entries})
+    entries = ({"index": i, "frame": stem(i), "source": view.name} for i, view in enumerate(scene.views))
+    return write_json_streamed(Path(folder) / FRAME_NAMES_FILE, {}, "frames", entries)
 
 
 #: The file, in every export, that maps the toolkit's frame names back to the user's names.

@@ -16,11 +16,12 @@ written for the final image size, hence ``center_crop_type = no_crop``.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from recon.cues._io import write_npy, write_npz, write_text
+from recon.cues._io import FileList, npz_writer, write_npy, write_text
 from recon.cues.frames import (
     FRAME_NAMES_FILE,
     MONOSDF_STYLE_TAILS,
@@ -39,7 +40,7 @@ DEFAULT_SIZE = (384, 384)
 
 def write_monosdf(
     scene: CueScene, out: "str | Path", *, scan_id: int = 1, size: tuple[int, int] | None = DEFAULT_SIZE
-) -> tuple[list[Path], str]:
+) -> tuple[Sequence[Path], str]:
     """Write ``out/scan<scan_id>/``; ``size`` = (width, height) of the centre crop (None: native).
 
     Returns the files written and what to run next.
@@ -48,21 +49,22 @@ def write_monosdf(
     prepared = normalised_frames(scene, size, "MonoSDF")
     frames, width, height = prepared.frames, prepared.width, prepared.height
     scale_mat = normalisation_matrix(prepared.centre, prepared.radius)
-    cameras, written = {}, []
-    for i, frame in enumerate(frames):
-        stem = frame_stem(i)
-        written += write_monosdf_style_cues(folder, stem, frame, prepared.depth_unit)
-        if frame.mask is not None:
-            written.append(write_npy(folder / f"{stem}_mask.npy", frame.mask.astype(np.float32)))
-        K4 = np.eye(4)
-        K4[:3, :3] = frame.intrinsics.matrix
-        cameras[f"world_mat_{i}"] = K4 @ frame.w2c
-        cameras[f"scale_mat_{i}"] = scale_mat
-    written.append(write_npz(folder / "cameras.npz", cameras))
+    written = FileList()
+    with npz_writer(folder / "cameras.npz") as add_camera:
+        for i, frame in enumerate(frames):
+            stem = frame_stem(i)
+            written += write_monosdf_style_cues(folder, stem, frame, prepared.depth_unit)
+            if frame.mask is not None:
+                written.append(write_npy(folder / f"{stem}_mask.npy", frame.mask.astype(np.float32)))
+            K4 = np.eye(4)
+            K4[:3, :3] = frame.intrinsics.matrix
+            add_camera(f"world_mat_{i}", K4 @ frame.w2c)
+            add_camera(f"scale_mat_{i}", scale_mat)
+    written.append(folder / "cameras.npz")
     use_mask = any(view.has_mask for view in scene.views)
     config = monosdf_config(Path(out).name, scan_id, width, height, use_mask)
     written.append(write_text(folder / "monosdf_dataset.conf", config))
-    written.append(write_frame_names(folder, scene, [frame_stem(i) for i in range(len(frames))]))
+    written.append(write_frame_names(folder, scene, frame_stem))
     next_step = (
         f"copy {Path(out)} to <monosdf>/data/{Path(out).name}, merge {folder / 'monosdf_dataset.conf'} into "
         f"a MonoSDF config (e.g. confs/replica_mlp.conf), then from <monosdf>/code run "
@@ -71,13 +73,12 @@ def write_monosdf(
     return written, next_step
 
 
-def planned_monosdf(out: "str | Path", n_frames: int, *, scan_id: int = 1, **_) -> list[Path]:
+def planned_monosdf(out: "str | Path", n_frames: int, *, scan_id: int = 1, **_) -> Iterator[Path]:
     """Every file :func:`write_monosdf` may write for ``n_frames`` frames."""
     folder = Path(out) / f"scan{scan_id}"
-    files = [folder / name for name in ("cameras.npz", "monosdf_dataset.conf", FRAME_NAMES_FILE)]
+    yield from (folder / name for name in ("cameras.npz", "monosdf_dataset.conf", FRAME_NAMES_FILE))
     for i in range(n_frames):
-        files += [folder / f"{frame_stem(i)}{tail}" for tail in MONOSDF_STYLE_TAILS + ("_mask.npy",)]
-    return files
+        yield from (folder / f"{frame_stem(i)}{tail}" for tail in MONOSDF_STYLE_TAILS + ("_mask.npy",))
 
 
 def monosdf_config(data_dir: str, scan_id: int, width: int, height: int, use_mask: bool) -> str:

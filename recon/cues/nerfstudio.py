@@ -22,14 +22,15 @@ diag(1, -1, -1)·n (``--normal-format dsine``).
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
-from recon.cues._io import write_npy
+from recon.cues._io import FileList, write_npy
 from recon.cues.frames import FRAME_NAMES_FILE, CueScene, encode_unit, frame_stem, write_frame_names
-from recon.io import write_bytes_atomic, write_json_atomic, write_png_atomic
+from recon.io import write_bytes_atomic, write_json_streamed, write_png_atomic
 from recon.outputs import make_folder
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])
@@ -47,7 +48,7 @@ def nerfstudio_stem(index: int) -> str:
     return f"frame_{frame_stem(index)}"
 
 
-def write_nerfstudio(scene: CueScene, out: "str | Path") -> tuple[list[Path], str]:
+def write_nerfstudio(scene: CueScene, out: "str | Path") -> tuple[Sequence[Path], str]:
     """Write ``transforms.json``, ``images/``, ``depths/`` and the points; returns the files and the next command."""
     written, scale_factor = _write_transforms(scene, Path(out))
     loss = "" if scene.depth_kind == "metric" else " --pipeline.model.depth-loss-type SPARSENERF_RANKING"
@@ -59,7 +60,7 @@ def write_nerfstudio(scene: CueScene, out: "str | Path") -> tuple[list[Path], st
 
 def write_dnsplatter(
     scene: CueScene, out: "str | Path", *, normal_encoding: Literal["omnidata", "opengl"] = "omnidata"
-) -> tuple[list[Path], str]:
+) -> tuple[Sequence[Path], str]:
     """nerfstudio layout plus ``normals_from_pretrain/<stem>.png`` for dn-splatter's normal-nerfstudio parser."""
     folder = Path(out)
     written, scale_factor = _write_transforms(scene, folder)
@@ -79,20 +80,19 @@ def write_dnsplatter(
     return written, next_step
 
 
-def planned_nerfstudio(out: "str | Path", n_frames: int, *, dn_splatter: bool = False, **_) -> list[Path]:
+def planned_nerfstudio(out: "str | Path", n_frames: int, *, dn_splatter: bool = False, **_) -> Iterator[Path]:
     """Every file :func:`write_nerfstudio` (or :func:`write_dnsplatter`) may write for ``n_frames`` frames."""
     folder = Path(out)
-    files = [folder / "transforms.json", folder / POINTS_FILE, folder / FRAME_NAMES_FILE]
+    yield from (folder / "transforms.json", folder / POINTS_FILE, folder / FRAME_NAMES_FILE)
     for i in range(n_frames):
         stem = nerfstudio_stem(i)
-        files += [
+        yield from (
             folder / "images" / f"{stem}.png",
             folder / "depths" / f"{stem}.png",
             folder / "depths" / f"{stem}.npy",
-        ]
+        )
         if dn_splatter:
-            files.append(folder / "normals_from_pretrain" / f"{stem}.png")
-    return files
+            yield folder / "normals_from_pretrain" / f"{stem}.png"
 
 
 #: The COLMAP points, in the poses' world, for splatting to start from (``ply_file_path``).
@@ -103,30 +103,44 @@ def _has_points(scene: CueScene) -> bool:
     return scene.points is not None and len(scene.points) > 0
 
 
-def _write_transforms(scene: CueScene, folder: Path) -> tuple[list[Path], float]:
+def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], float]:
     """Images, depths, points and transforms.json; returns the files and the depth unit factor nerfstudio needs."""
     for sub in ("images", "depths"):
         make_folder(folder / sub)
     max_depth = max(float(np.nanmax(f.depth)) for f in scene.frames)
     millimetres = scene.depth_kind == "metric" and max_depth * 1000 <= 65535
-    written, entries = [], []
-    for i, frame in enumerate(scene.frames):
-        stem = nerfstudio_stem(i)
-        written.append(write_png_atomic(folder / "images" / f"{stem}.png", frame.image))
-        valid = np.isfinite(frame.depth) & (frame.depth > 0)
-        if frame.mask is not None:
-            valid &= frame.mask
-        if millimetres:
-            stored = np.where(valid, np.rint(frame.depth * 1000), 0).astype(np.uint16)
-            depth_file = write_png_atomic(folder / "depths" / f"{stem}.png", stored)
-        else:
-            depth_file = write_npy(
-                folder / "depths" / f"{stem}.npy", np.where(valid, frame.depth, 0).astype(np.float32)
-            )
-        written.append(depth_file)
-        K = frame.intrinsics.to_half_pixel()
-        entries.append(
-            {
+    meta = {
+        "camera_model": "OPENCV",
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "depth_unit": "millimetres (uint16 PNG, 0 = unknown)"
+        if millimetres
+        else ("metres (float32 .npy)" if scene.depth_kind == "metric" else "affine-invariant, no unit (float32 .npy)"),
+    }
+    written = FileList()
+    if _has_points(scene):
+        write_bytes_atomic(folder / POINTS_FILE, _points_ply(scene))
+        written.append(folder / POINTS_FILE)
+        meta["ply_file_path"] = POINTS_FILE
+
+    def entries():  # each frame's image and depth, then its entry in transforms.json
+        for i, frame in enumerate(scene.frames):
+            stem = nerfstudio_stem(i)
+            written.append(write_png_atomic(folder / "images" / f"{stem}.png", frame.image))
+            valid = np.isfinite(frame.depth) & (frame.depth > 0)
+            if frame.mask is not None:
+                valid &= frame.mask
+            if millimetres:
+                stored = np.where(valid, np.rint(frame.depth * 1000), 0).astype(np.uint16)
+                depth_file = write_png_atomic(folder / "depths" / f"{stem}.png", stored)
+            else:
+                stored = np.where(valid, frame.depth, 0).astype(np.float32)
+                depth_file = write_npy(folder / "depths" / f"{stem}.npy", stored)
+            written.append(depth_file)
+            K = frame.intrinsics.to_half_pixel()
+            yield {
                 "file_path": f"images/{stem}.png",
                 "depth_file_path": f"depths/{depth_file.name}",
                 "transform_matrix": opengl_c2w(frame.c2w).tolist(),
@@ -137,24 +151,9 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[list[Path], float]
                 "w": K.width,
                 "h": K.height,
             }
-        )
-    meta = {
-        "camera_model": "OPENCV",
-        "k1": 0.0,
-        "k2": 0.0,
-        "p1": 0.0,
-        "p2": 0.0,
-        "frames": entries,
-        "depth_unit": "millimetres (uint16 PNG, 0 = unknown)"
-        if millimetres
-        else ("metres (float32 .npy)" if scene.depth_kind == "metric" else "affine-invariant, no unit (float32 .npy)"),
-    }
-    if _has_points(scene):
-        write_bytes_atomic(folder / POINTS_FILE, _points_ply(scene))
-        written.append(folder / POINTS_FILE)
-        meta["ply_file_path"] = POINTS_FILE
-    written.append(write_json_atomic(folder / "transforms.json", meta))
-    written.append(write_frame_names(folder, scene, [nerfstudio_stem(i) for i in range(len(scene.frames))]))
+
+    written.append(write_json_streamed(folder / "transforms.json", meta, "frames", entries()))
+    written.append(write_frame_names(folder, scene, nerfstudio_stem))
     return written, 1e-3 if millimetres else 1.0
 
 

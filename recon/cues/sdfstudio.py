@@ -12,11 +12,13 @@ written with cx + 0.5, cy + 0.5 (the same rays as the toolkit's K).
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
+from recon.cues._io import FileList
 from recon.cues.frames import (
     FRAME_NAMES_FILE,
     MONOSDF_STYLE_TAILS,
@@ -28,7 +30,7 @@ from recon.cues.frames import (
     write_frame_names,
     write_monosdf_style_cues,
 )
-from recon.io import write_json_atomic, write_png_atomic
+from recon.io import write_json_streamed, write_png_atomic
 from recon.outputs import make_folder
 
 SceneType = Literal["indoor", "object"]
@@ -36,29 +38,13 @@ SceneType = Literal["indoor", "object"]
 
 def write_sdfstudio(
     scene: CueScene, out: "str | Path", *, scene_type: SceneType = "indoor", size: tuple[int, int] | None = None
-) -> tuple[list[Path], str]:
+) -> tuple[Sequence[Path], str]:
     """Write an sdfstudio-data folder; ``size`` = (width, height) centre crop (None: native)."""
     folder = make_folder(out)
     prepared = normalised_frames(scene, size, "sdfstudio-data")
     frames, width, height = prepared.frames, prepared.width, prepared.height
     centre, radius, depth_unit = prepared.centre, prepared.radius, prepared.depth_unit
-    written, entries = [], []
     has_mask = all(view.has_mask for view in scene.views)
-    for i, frame in enumerate(frames):
-        stem = frame_stem(i)
-        written += write_monosdf_style_cues(folder, stem, frame, depth_unit)
-        K = frame.intrinsics.to_half_pixel()
-        entry = {
-            "rgb_path": f"{stem}_rgb.png",
-            "camtoworld": normalised_c2w(frame.c2w, centre, radius).tolist(),
-            "intrinsics": [[K.fx, 0.0, K.cx, 0.0], [0.0, K.fy, K.cy, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
-            "mono_depth_path": f"{stem}_depth.npy",
-            "mono_normal_path": f"{stem}_normal.npy",
-        }
-        if has_mask:
-            written.append(write_png_atomic(folder / f"{stem}_foreground_mask.png", frame.mask.astype(np.uint8) * 255))
-            entry["foreground_mask"] = f"{stem}_foreground_mask.png"
-        entries.append(entry)
     box = {"aabb": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], "near": 0.05, "radius": 1.0}
     box.update(
         {"far": 2.5, "collider_type": "box"} if scene_type == "indoor" else {"far": 2.0, "collider_type": "near_far"}
@@ -74,10 +60,34 @@ def write_sdfstudio(
         "pairs": None,
         "worldtogt": normalisation_matrix(centre, radius).tolist(),
         "scene_box": box,
-        "frames": entries,
     }
-    written.append(write_json_atomic(folder / "meta_data.json", meta))
-    written.append(write_frame_names(folder, scene, [frame_stem(i) for i in range(len(frames))]))
+    written = FileList()
+
+    def entries():  # each frame's files, then its entry in meta_data.json
+        for i, frame in enumerate(frames):
+            stem = frame_stem(i)
+            written.extend(write_monosdf_style_cues(folder, stem, frame, depth_unit))
+            K = frame.intrinsics.to_half_pixel()
+            entry = {
+                "rgb_path": f"{stem}_rgb.png",
+                "camtoworld": normalised_c2w(frame.c2w, centre, radius).tolist(),
+                "intrinsics": [
+                    [K.fx, 0.0, K.cx, 0.0],
+                    [0.0, K.fy, K.cy, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ],
+                "mono_depth_path": f"{stem}_depth.npy",
+                "mono_normal_path": f"{stem}_normal.npy",
+            }
+            if has_mask:
+                mask = frame.mask.astype(np.uint8) * 255
+                written.append(write_png_atomic(folder / f"{stem}_foreground_mask.png", mask))
+                entry["foreground_mask"] = f"{stem}_foreground_mask.png"
+            yield entry
+
+    written.append(write_json_streamed(folder / "meta_data.json", meta, "frames", entries()))
+    written.append(write_frame_names(folder, scene, frame_stem))
     inside = "True" if scene_type == "indoor" else "False"
     next_step = (
         f"ns-train monosdf --pipeline.model.sdf-field.inside-outside {inside} "
@@ -87,10 +97,9 @@ def write_sdfstudio(
     return written, next_step
 
 
-def planned_sdfstudio(out: "str | Path", n_frames: int, **_) -> list[Path]:
+def planned_sdfstudio(out: "str | Path", n_frames: int, **_) -> Iterator[Path]:
     """Every file :func:`write_sdfstudio` may write for ``n_frames`` frames."""
     folder = Path(out)
-    files = [folder / "meta_data.json", folder / FRAME_NAMES_FILE]
+    yield from (folder / "meta_data.json", folder / FRAME_NAMES_FILE)
     for i in range(n_frames):
-        files += [folder / f"{frame_stem(i)}{tail}" for tail in MONOSDF_STYLE_TAILS + ("_foreground_mask.png",)]
-    return files
+        yield from (folder / f"{frame_stem(i)}{tail}" for tail in MONOSDF_STYLE_TAILS + ("_foreground_mask.png",))

@@ -617,3 +617,65 @@ def test_a_scene_kept_on_disk_writes_the_same_bytes_and_holds_one_frame_at_a_tim
 
     assert export(on_disk, "disk") == export(reference, "memory")
     assert set(loaded) == set(by_name) and len(alive) <= 2  # loaded pass by pass, never all held at once
+
+
+def test_the_one_string_natural_key_orders_as_the_tuple_key():
+    import random
+    import re
+
+    from recon.cues.frames import natural_key
+
+    def tuple_key(name):  # the plain definition: digit runs by value before text, text case-blind
+        parts = re.split(r"(\d+)", name)
+        return [(0, int(p), "") if p.isdecimal() else (1, 0, p.lower()) for p in parts if p]
+
+    rng = random.Random(0)
+    names = ["".join(rng.choice("ab_B1029.x/-") for _ in range(rng.randint(0, 9))) for _ in range(5000)]
+    names += ["view_10", "view_010", "view_2", "View_10b", "view_", "٣x"]  # leading zeros, Arabic-Indic digits
+    assert sorted(names, key=natural_key) == sorted(names, key=tuple_key)
+
+
+def test_compact_view_and_camera_tables_give_back_what_they_were_given():
+    from recon.cues.cameras import CameraTable, CameraView
+    from recon.cues.frames import FrameView, ViewTable
+
+    rng = np.random.default_rng(3)
+    views = []
+    for i in range(5):
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = Rotation.random(random_state=i).as_matrix(), rng.normal(size=3)
+        K = Intrinsics(100.0 + i, 101.5, 31.5 + i / 3, 23.25, 64 + i, 48)
+        views.append(FrameView(f"f{i}.png", K, c2w, has_mask=bool(i % 2)))
+    table = ViewTable(views)
+    for got, given in zip(table, views):  # iterates by index until IndexError
+        assert (got.name, got.intrinsics, got.has_mask) == (given.name, given.intrinsics, given.has_mask)
+        np.testing.assert_array_equal(got.c2w, given.c2w)
+    assert len(table) == 5 and table[-1].name == "f4.png"
+    with pytest.raises(IndexError):
+        table[5]
+    assert [v.name for v in table.reordered([4, 0, 2])] == ["f4.png", "f0.png", "f2.png"]
+    np.testing.assert_array_equal(table.reordered([4, 0])[0].c2w, views[4].c2w)
+    cameras = CameraTable()
+    for view in views:
+        cameras.add(view.name, CameraView(view.intrinsics, view.c2w))
+    assert list(cameras) == [v.name for v in views] and "f9.png" not in cameras
+    assert cameras["f3.png"].intrinsics == views[3].intrinsics
+    np.testing.assert_array_equal(cameras["f3.png"].c2w, views[3].c2w)
+
+
+def test_the_streamed_npz_and_the_file_list(tmp_path):
+    from recon.cues._io import FileList, npz_writer
+
+    arrays = {f"world_mat_{i}": np.random.default_rng(i).normal(size=(4, 4)) for i in range(3)}
+    with npz_writer(tmp_path / "cameras.npz") as add:
+        for name, array in arrays.items():
+            add(name, array)
+    with np.load(tmp_path / "cameras.npz") as loaded:  # read as MonoSDF reads np.savez's files
+        assert sorted(loaded.files) == sorted(arrays)
+        for name, array in arrays.items():
+            np.testing.assert_array_equal(loaded[name], array)
+    files = FileList()
+    files.append(tmp_path / "a.png")
+    files += [tmp_path / "b.npy", str(tmp_path / "ünïcode.png")]
+    assert list(files) == [tmp_path / "a.png", tmp_path / "b.npy", tmp_path / "ünïcode.png"]
+    assert files[-1] == tmp_path / "ünïcode.png" and len(files) == 3

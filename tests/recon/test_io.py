@@ -233,3 +233,29 @@ def test_images_are_read_upright_by_their_exif_orientation(tmp_path):
     assert rgb[0, -1, 0] > 200 and rgb[0, 0, 0] < 50  # the stored top-left is now top-right
     assert image_size(tmp_path / "portrait.jpg") == (30, 40)
     assert image_size(tmp_path / "portrait.jpg", upright=False) == (40, 30)
+
+
+@pytest.mark.parametrize(
+    ("head", "items"),
+    [
+        ({"camera_model": "OPENCV", "k1": 0.0, "box": {"aabb": [[-1, -1], [1, 1]], "none": None}}, [{"a": [[1.5]]}]),
+        ({}, []),
+        ({"a": 1}, []),
+        ({}, [1, "two", [], {}, {"n": {"m": []}}]),
+    ],
+)
+def test_a_streamed_json_is_what_json_dumps_writes(tmp_path, head, items):
+    import json
+
+    from recon.io import write_json_streamed
+
+    consumed = []
+
+    def generated():  # the items are encoded as they come, not gathered first
+        for item in items:
+            consumed.append(item)
+            yield item
+
+    path = write_json_streamed(tmp_path / "meta.json", head, "frames", generated())
+    assert consumed == items
+    assert path.read_text() == json.dumps({**head, "frames": items}, indent=2) + "\n"

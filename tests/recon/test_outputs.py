@@ -94,3 +94,44 @@ def test_an_atomic_folder_appears_whole_or_not_at_all(tmp_path):
     with atomic_folder(target, replace=True) as staging:
         (staging / "other.bin").write_bytes(b"new")
     assert sorted(p.name for p in target.iterdir()) == ["other.bin"]
+
+
+def test_a_large_output_set_appears_whole_or_not_at_all(tmp_path):
+    # the waiting list lives in a temporary file: enough files to need several reads of it
+    names = [f"frame_{i:05d}_{'x' * 40}.npy" for i in range(3000)]
+    with output_set():
+        for name in names:
+            write_bytes_atomic(tmp_path / name, name.encode())
+        assert not any((tmp_path / name).exists() for name in names)
+    assert all((tmp_path / name).read_bytes() == name.encode() for name in names)
+    failed = tmp_path / "failed"
+    failed.mkdir()
+    with pytest.raises(RuntimeError), output_set():
+        for name in names:
+            write_bytes_atomic(failed / name, b"x")
+        raise RuntimeError("stop")
+    assert list(failed.iterdir()) == []  # no target and no temporary
+
+
+def test_a_file_walk_plan_names_both_files_of_a_clash(tmp_path):
+    from recon.outputs import FileWalk
+
+    photo = tmp_path / "photo.png"
+    photo.write_bytes(b"png")
+    (tmp_path / "link.png").symlink_to(photo)
+    walks = []
+
+    def inputs():
+        walks.append(1)
+        yield from [tmp_path / "other.png", photo]
+
+    with pytest.raises(InputError, match=f"refusing to overwrite the input {photo}, .*link.png$"):
+        check_outputs(FileWalk(lambda: [tmp_path / "a.ply", tmp_path / "link.png"]), FileWalk(inputs))
+    assert len(walks) == 2  # once for the hashes, once to name the input
+    plan = FileWalk(lambda: (tmp_path / name for name in ("a.ply", "b.ply", "sub/../a.ply")))
+    with pytest.raises(InputError, match=r"two outputs would be the same file \(.*/a\.ply and .*/sub/\.\./a\.ply\)"):
+        check_outputs(plan, [])
+    gen = (p for p in [tmp_path / "c.ply", tmp_path / "c.ply"])  # a generator is listed, so it is named too
+    with pytest.raises(InputError, match=r"\(.*/c\.ply and .*/c\.ply\)"):
+        check_outputs(gen, (p for p in [photo]))
+    check_outputs(FileWalk(lambda: [tmp_path / "d.ply"]), FileWalk(inputs))  # no clash: nothing raised
