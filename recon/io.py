@@ -504,17 +504,30 @@ def read_exr_channels(
 
     The pixel count is checked against ``max_pixels`` from the header, before any pixel is read.
     """
-    OpenEXR = _import_openexr()
     path = _existing_file(Path(path), what)
+    return _exr_channels(lambda: str(path), path, what, max_pixels)
+
+
+def decode_exr_channels(
+    data: bytes, where: "str | os.PathLike[str]", *, what: str = "image", max_pixels: int = DEFAULT_MAX_PIXELS
+) -> dict[str, np.ndarray]:
+    """:func:`read_exr_channels` of an EXR file's bytes (a member of an archive), named ``where`` in errors."""
+    return _exr_channels(lambda: io.BytesIO(data), where, what, max_pixels)
+
+
+def _exr_channels(source, where, what: str, max_pixels: int) -> dict[str, np.ndarray]:
+    """The channels of the EXR that ``source()`` opens (a path or a fresh stream), its header checked first."""
+    OpenEXR = _import_openexr()
     try:
-        (xmin, ymin), (xmax, ymax) = OpenEXR.File(str(path), header_only=True).header()["dataWindow"]
-        check_pixel_count(int(xmax) - int(xmin) + 1, int(ymax) - int(ymin) + 1, max_pixels, path)
-        with OpenEXR.File(str(path), separate_channels=True) as exr:
+        with OpenEXR.File(source(), header_only=True) as exr:
+            (xmin, ymin), (xmax, ymax) = exr.header()["dataWindow"]
+        check_pixel_count(int(xmax) - int(xmin) + 1, int(ymax) - int(ymin) + 1, max_pixels, where)
+        with OpenEXR.File(source(), separate_channels=True) as exr:
             return {name: np.asarray(channel.pixels) for name, channel in exr.channels().items()}
     except InputError:
         raise
     except Exception as error:  # OpenEXR raises RuntimeError/ValueError/KeyError for damaged files
-        raise InputError(f"not a readable EXR {what} ({_reason(error, path)})", path) from None
+        raise InputError(f"not a readable EXR {what} ({_reason(error, Path(where))})", where) from None
 
 
 # --------------------------------------------------------------------------- BiNI-style folders

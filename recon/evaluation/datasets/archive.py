@@ -172,26 +172,11 @@ def decode_float32_raw(data: bytes, where: str, shape: tuple[int, int]) -> np.nd
     return np.frombuffer(data, dtype="<f4").reshape(shape).astype(np.float64)
 
 
-def decode_exr_channels(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> dict[str, np.ndarray]:
-    """Every channel of an EXR file by name (``"R"``, ``"A"``, ``"Z"``, ...), each (H, W), pixel count checked first."""
-    from recon.io import _import_openexr
+def decode_exr_rgb(data: bytes, where: str, *, what: str = "image", max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """(H, W, 3) float64 of an EXR's R, G, B channels (:func:`recon.io.decode_exr_channels`)."""
+    from recon.io import decode_exr_channels
 
-    openexr = _import_openexr()
-    try:
-        with openexr.File(io.BytesIO(data), header_only=True) as exr:
-            (xmin, ymin), (xmax, ymax) = exr.header()["dataWindow"]
-        check_pixel_count(int(xmax) - int(xmin) + 1, int(ymax) - int(ymin) + 1, max_pixels, where)
-        with openexr.File(io.BytesIO(data), separate_channels=True) as exr:
-            return {name: np.asarray(channel.pixels) for name, channel in exr.channels().items()}
-    except InputError:
-        raise
-    except Exception as error:  # OpenEXR raises RuntimeError, ValueError for damaged files
-        raise InputError(f"not a readable EXR ({one_line(error)})", where) from None
-
-
-def decode_exr_rgb(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    """(H, W, 3) float64 of an EXR's R, G, B channels."""
-    channels = decode_exr_channels(data, where, max_pixels=max_pixels)
+    channels = decode_exr_channels(data, where, what=what, max_pixels=max_pixels)
     if not all(c in channels for c in "RGB"):
         raise InputError(f"not an RGB EXR: its channels are {', '.join(sorted(channels))}", where)
     return np.stack([channels[c].astype(np.float64) for c in "RGB"], axis=-1)

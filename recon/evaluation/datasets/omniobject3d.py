@@ -40,8 +40,9 @@ from recon.camera import Intrinsics
 from recon.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader
-from recon.evaluation.datasets.archive import DataRoot, decode_exr_channels, decode_image
+from recon.evaluation.datasets.archive import DataRoot, decode_image
 from recon.evaluation.samples import Sample
+from recon.io import decode_exr_channels
 
 #: Half-float's largest value: what the Depth pass holds where no surface is.
 BACKGROUND_DEPTH = 65504.0
@@ -152,7 +153,9 @@ class OmniObject3D(RootReader):
 
     def _read_depth(self, relative: str, shape: tuple[int, int]) -> np.ndarray:
         where = self.root.where(relative)
-        channels = decode_exr_channels(self.root.read(relative), where, max_pixels=self.root.max_pixels)
+        channels = decode_exr_channels(
+            self.root.read(relative), where, what="depth map", max_pixels=self.root.max_pixels
+        )
         name = next((c for c in ("R", "Y", "V", "Z") if c in channels), None)
         if name is None:
             raise InputError(f"no depth channel (R, Y, V or Z) among {sorted(channels)}", where)
@@ -165,7 +168,9 @@ class OmniObject3D(RootReader):
         """(H, W, 3) stored world normals and where the file holds one."""
         where = self.root.where(relative)
         if relative.endswith(".exr"):
-            channels = decode_exr_channels(self.root.read(relative), where, max_pixels=self.root.max_pixels)
+            channels = decode_exr_channels(
+                self.root.read(relative), where, what="normal map", max_pixels=self.root.max_pixels
+            )
             if not all(c in channels for c in "RGB"):
                 raise InputError(f"expected R, G, B channels, got {sorted(channels)}", where)
             stored = np.stack([channels[c].astype(np.float64) for c in "RGB"], axis=-1)
