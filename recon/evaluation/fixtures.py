@@ -223,28 +223,14 @@ def write_marigold_normals(base: Path) -> Fixture:
 
 
 def sphere_view(shape: tuple[int, int], focal: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A sphere of radius 1.2 centred at (0.15, -0.1, 4) in an OpenCV camera: planar depth, normals, coverage.
+    """A sphere of radius 1.2 centred at (0.15, -0.1, 4) in an OpenCV camera (:func:`recon.synthetic.render`).
 
-    Returns (H, W) depth (inf off the sphere), (H, W, 3) unit normals facing the camera, (H, W) bool.
+    Returns (H, W) planar depth (NaN off the sphere), (H, W, 3) unit normals facing the camera, (H, W) bool.
     """
-    height, width = shape
-    centre, radius = np.array([0.15, -0.1, 4.0]), 1.2
-    rows, cols = np.mgrid[0:height, 0:width]
-    rays = np.stack([(cols - (width - 1) / 2) / focal, (rows - (height - 1) / 2) / focal, np.ones(shape)], axis=-1)
-    # |t·ray − c|² = r²: the nearer root; ray_z = 1, so t is the z-depth
-    a, b = np.einsum("hwc,hwc->hw", rays, rays), rays @ centre
-    disc = b**2 - a * (centre @ centre - radius**2)
-    hit = disc > 0
-    depth = np.where(hit, (b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.inf)
-    normals = (np.where(hit, depth, 0.0)[..., None] * rays - centre) / radius
-    return depth, np.where(hit[..., None], normals, 0.0), hit
+    from recon.camera import Intrinsics
+    from recon.synthetic import Sphere, render
 
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """A uniformly random (3, 3) rotation (determinant +1)."""
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
+    return render(Intrinsics.from_focal(shape[1], shape[0], focal), (Sphere((0.15, -0.1, 4.0), 1.2),))
 
 
 def write_omniobject3d(
@@ -263,6 +249,7 @@ def write_omniobject3d(
     import json
 
     import OpenEXR
+    from scipy.spatial.transform import Rotation
 
     from recon.conventions import convert_normals
 
@@ -281,7 +268,7 @@ def write_omniobject3d(
         channels = dict.fromkeys("RGB", stored_depth) | {"A": np.ones(shape, dtype=np.float16)}
         OpenEXR.File({"type": OpenEXR.scanlineimage}, channels).write(str(render / f"depths/{name}_depth{frame}.exr"))
         c2w = np.eye(4)
-        c2w[:3, :3], c2w[:3, 3] = random_rotation(rng), rng.normal(size=3)
+        c2w[:3, :3], c2w[:3, 3] = Rotation.random(random_state=rng).as_matrix(), rng.normal(size=3)
         normal_gl = convert_normals(normals_cv, "opencv", "opengl")
         world = normal_gl if normals == "camera" else normal_gl @ c2w[:3, :3].T
         world = np.where(hit[..., None], world, 0.0)
