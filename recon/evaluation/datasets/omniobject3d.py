@@ -117,12 +117,18 @@ class OmniObject3D(RootReader):
         return match
 
     def _find(self, stem: str, suffixes: tuple[str, ...]) -> str:
-        """The first of ``stem{suffix}`` and Blender's frame-numbered ``stem0001{suffix}`` that exists."""
+        """The one of ``stem{suffix}`` and Blender's frame-numbered ``stem0001{suffix}`` that exists.
+
+        Two of them for one view are refused: which one the renders mean cannot be told.
+        """
         candidates = [f"{stem}{frame}{suffix}" for suffix in suffixes for frame in ("", "0001")]
-        for candidate in candidates:
-            if self.root.exists(candidate):
-                return candidate
-        raise InputError("missing from the dataset", self.root.where(candidates[0]))
+        present = [candidate for candidate in candidates if self.root.exists(candidate)]
+        if not present:
+            raise InputError("missing from the dataset", self.root.where(candidates[0]))
+        if len(present) > 1:
+            names = " and ".join(PurePosixPath(name).name for name in present)
+            raise InputError(f"two files for one view ({names}): remove one", self.root.where(present[0]))
+        return present[0]
 
     def _read_rgba(self, relative: str) -> np.ndarray:
         image = self.root.read_image(relative)

@@ -290,6 +290,11 @@ def test_omniobject3d_normals_that_disagree_with_the_depth_are_refused(tmp_path,
             "r_0_depth.exr",
         ),
         (
+            lambda r: (r / "depths/r_0_depth0001.exr").write_bytes((r / "depths/r_0_depth.exr").read_bytes()),
+            "two files for one view (r_0_depth.exr and r_0_depth0001.exr)",
+            "r_0_depth.exr",
+        ),
+        (
             lambda r: fixtures._png(r / "images/r_0.png", np.zeros((5, 5, 4), np.uint8)),
             "depth is (36, 48), the render (5, 5)",
             "r_0_depth.exr",
