@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-import io
 import os
 import re
 import tempfile
@@ -33,6 +32,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from recon.errors import InputError
+from recon.spill import SpilledRecords
 
 # The (temporary, target) pairs waiting in the current output_set, or None outside one.
 _STAGED: contextvars.ContextVar["_StagedFiles | None"] = contextvars.ContextVar("recon_staged_outputs", default=None)
@@ -113,14 +113,14 @@ def output_set() -> Iterator[None]:
         tokens = _STAGED.set(staged), _CREATED_DIRS.set(created)
         try:
             yield
-            for tmp, target in staged:  # a target written twice: the last version wins
+            for tmp, target in staged.pairs():  # a target written twice: the last version wins
                 os.replace(tmp, target)
             staged.clear()
             created.clear()
         finally:
             _STAGED.reset(tokens[0])
             _CREATED_DIRS.reset(tokens[1])
-            for tmp, _ in staged:
+            for tmp, _ in staged.pairs():
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(tmp)
             for folder in reversed(created):
@@ -128,39 +128,17 @@ def output_set() -> Iterator[None]:
                     folder.rmdir()  # only when empty
 
 
-class _StagedFiles:
-    """(temporary, target) path pairs appended to an anonymous temporary file and read back in order."""
-
-    def __enter__(self) -> "_StagedFiles":
-        try:
-            self._file = tempfile.TemporaryFile()  # gone with the process, however it ends
-        except OSError:  # no writable temporary folder: the same bytes in memory
-            self._file = io.BytesIO()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._file.close()
+class _StagedFiles(SpilledRecords):
+    """(temporary, target) path pairs, kept on disk: a 10,000-frame export stages 40,000 files."""
 
     def add(self, tmp: Path, target: Path) -> None:
         # NUL cannot occur in a path, so it separates them; fsencode keeps undecodable names exact.
-        self._file.seek(0, os.SEEK_END)
-        self._file.write(os.fsencode(tmp) + b"\0" + os.fsencode(target) + b"\0")
+        self.append(os.fsencode(tmp) + b"\0" + os.fsencode(target))
 
-    def __iter__(self) -> Iterator[tuple[bytes, bytes]]:
-        self._file.seek(0)
-        pending, tmp = b"", None
-        while block := self._file.read(1 << 16):
-            *fields, pending = (pending + block).split(b"\0")
-            for field in fields:
-                if tmp is None:
-                    tmp = field
-                else:
-                    yield tmp, field
-                    tmp = None
-
-    def clear(self) -> None:
-        self._file.seek(0)
-        self._file.truncate()
+    def pairs(self) -> Iterator[tuple[bytes, bytes]]:
+        for record in self:
+            tmp, target = record.split(b"\0")
+            yield tmp, target
 
 
 def make_folder(path: "str | os.PathLike[str]") -> Path:
@@ -340,9 +318,10 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
     import numpy as np
 
     outputs, inputs = (list(files) if iter(files) is files else files for files in (outputs, inputs))
-    input_hashes = np.unique(np.fromiter((hash(k) for item in inputs for k in _file_keys(Path(item))), np.int64))
-    output_hashes, owners = array("q"), array("q")  # each output key's hash and the output it belongs to
-    for index, item in enumerate(outputs):
+    input_hashes = np.fromiter((hash(k) for item in inputs for k in _file_keys(Path(item))), np.int64)
+    input_hashes.sort()
+    output_hashes = array("q")
+    for item in outputs:
         path = Path(item)
         for key in _file_keys(path):
             digest = hash(key)
@@ -352,26 +331,31 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
                 if other is not None:
                     raise InputError(f"refusing to overwrite the input {other}", path)
             output_hashes.append(digest)
-            owners.append(index)
         if path.is_dir():
             raise InputError("the output is an existing folder, not a file", path)
         _check_writable_folder(path.parent, path)
-    _refuse_twice_planned(outputs, np.frombuffer(output_hashes, np.int64), owners)
+    _refuse_twice_planned(outputs, np.frombuffer(output_hashes, np.int64))
 
 
-def _refuse_twice_planned(outputs: Iterable, hashes, owners: array) -> None:
-    """Refuse two outputs with a key in common, naming both (the earliest such pair by its later output)."""
-    import numpy as np
+def _refuse_twice_planned(outputs: Iterable, hashes) -> None:
+    """Refuse two outputs with a key in common, naming both (the first such pair by its later output).
 
-    order = np.argsort(hashes, kind="stable")
-    repeats = np.flatnonzero(hashes[order][1:] == hashes[order][:-1])
-    pairs = sorted(
-        (owners[order[k + 1]], owners[order[k]]) for k in repeats if owners[order[k]] != owners[order[k + 1]]
-    )
-    for later, earlier in pairs:
-        paths = {i: Path(item) for i, item in enumerate(outputs) if i in (earlier, later)}
-        if set(_file_keys(paths[earlier])) & set(_file_keys(paths[later])):  # not a 64-bit hash collision
-            raise InputError(f"two outputs would be the same file ({paths[earlier]} and {paths[later]})", paths[later])
+    ``hashes`` (every output key's hash) are sorted in place; only when two agree are the outputs
+    walked again, keeping the keys of those hashes.
+    """
+    hashes.sort()
+    repeated = set(hashes[1:][hashes[1:] == hashes[:-1]].tolist())
+    if not repeated:
+        return
+    earlier: dict = {}  # key -> the first output with it
+    for item in outputs:
+        path = Path(item)
+        for key in _file_keys(path):
+            if hash(key) not in repeated:
+                continue
+            if key in earlier:  # not a 64-bit hash collision
+                raise InputError(f"two outputs would be the same file ({earlier[key]} and {path})", path)
+            earlier[key] = path
 
 
 def _first_with_key(files: Iterable, key: tuple) -> str | None:

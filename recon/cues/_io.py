@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import os
 import zipfile
-from array import array
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import numpy as np
 
 from recon.io import save_npy_atomic, write_bytes_atomic
 from recon.outputs import atomic_output
+from recon.spill import SpilledRecords
 
 
 def write_npy(path: Path, array: np.ndarray) -> Path:
@@ -42,19 +42,16 @@ def npz_writer(path: Path) -> Iterator[Callable[[str, np.ndarray], None]]:
 
 
 class FileList(Sequence):
-    """The files an export wrote: a sequence of paths kept as one byte string and the offsets of its ends.
+    """The files an export wrote: a sequence of paths kept on disk (:class:`~recon.spill.SpilledRecords`).
 
-    A path object costs some 400 bytes and its string 100; here a path costs its length. A 10,000-frame
-    export writes 30,000 files.
+    A 10,000-frame export writes 40,000 files; here each costs 8 bytes of memory.
     """
 
     def __init__(self) -> None:
-        self._blob = bytearray()
-        self._ends = array("Q")
+        self._paths = SpilledRecords()
 
     def append(self, path: "str | os.PathLike[str]") -> None:
-        self._blob += os.fsencode(path)
-        self._ends.append(len(self._blob))
+        self._paths.append(os.fsencode(path))
 
     def extend(self, paths: Iterable["str | os.PathLike[str]"]) -> None:
         for path in paths:
@@ -65,14 +62,10 @@ class FileList(Sequence):
         return self
 
     def __getitem__(self, index: int) -> Path:
-        index = index + len(self) if index < 0 else index
-        if not 0 <= index < len(self):
-            raise IndexError(index)
-        start = self._ends[index - 1] if index else 0
-        return Path(os.fsdecode(bytes(self._blob[start : self._ends[index]])))
+        return Path(os.fsdecode(self._paths[index]))
 
     def __len__(self) -> int:
-        return len(self._ends)
+        return len(self._paths)
 
     def __repr__(self) -> str:
         return f"FileList({len(self)} files)"

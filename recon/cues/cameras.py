@@ -9,8 +9,8 @@ and ``rigB/view_a.png`` are different images.
 from __future__ import annotations
 
 import contextlib
-import json
 import math
+from array import array
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -22,6 +22,7 @@ from recon.colmap import read_colmap_model
 from recon.cues.frames import FrameView, ViewTable
 from recon.cues.nerfstudio import opengl_c2w
 from recon.errors import InputError
+from recon.streamed_json import iter_json_items, read_json_members
 
 
 @dataclass(frozen=True)
@@ -34,28 +35,56 @@ class CameraView:
 
 
 class CameraTable(Mapping):
-    """Views without observed points by image path, kept compact in a :class:`~recon.cues.frames.ViewTable`.
+    """Views without observed points by image path, kept on disk in a :class:`~recon.cues.frames.ViewTable`.
 
-    A transforms.json of a 10,000-frame video is held in a third of the memory its view objects take.
+    In memory a view costs its name's hash and its row (16 bytes): the names are looked up through
+    the sorted hashes, each match confirmed against the stored name.
     """
 
     def __init__(self) -> None:
-        self._rows: dict[str, int] = {}
         self._table = ViewTable()
+        self._hashes = array("q")
+        self._index: tuple[np.ndarray, np.ndarray] | None = None  # sorted hashes and their rows
 
     def add(self, name: str, view: CameraView) -> None:
-        self._rows[name] = len(self._table)
         self._table.append(FrameView(name, view.intrinsics, view.c2w, has_mask=False))
+        self._hashes.append(hash(name))
+        self._index = None
 
     def __getitem__(self, name: str) -> CameraView:
-        view = self._table[self._rows[name]]
-        return CameraView(view.intrinsics, view.c2w)
+        for row in self._rows_hashed_as(name):
+            view = self._table[row]
+            if view.name == name:
+                return CameraView(view.intrinsics, view.c2w)
+        raise KeyError(name)
+
+    def repeated(self) -> str | None:
+        """The name added twice whose second addition comes first, or None."""
+        hashes, rows = self._sorted()
+        later = sorted(rows[1:][hashes[1:] == hashes[:-1]].tolist())  # rows with an earlier row of their hash
+        for row in later:
+            name = self._table[row].name
+            if any(self._table[other].name == name for other in self._rows_hashed_as(name) if other < row):
+                return name
+        return None
+
+    def _rows_hashed_as(self, name: str) -> np.ndarray:
+        hashes, rows = self._sorted()
+        digest = hash(name)
+        return rows[np.searchsorted(hashes, digest, "left") : np.searchsorted(hashes, digest, "right")]
+
+    def _sorted(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._index is None:
+            hashes = np.frombuffer(self._hashes, np.int64)
+            rows = np.argsort(hashes, kind="stable")
+            self._index = hashes[rows], rows
+        return self._index
 
     def __iter__(self) -> Iterator[str]:
-        return iter(self._rows)
+        return (view.name for view in self._table)
 
     def __len__(self) -> int:
-        return len(self._rows)
+        return len(self._table)
 
     def __repr__(self) -> str:
         return f"CameraTable({len(self)} views)"
@@ -97,18 +126,17 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
     path = Path(path)
     base = path.parent.resolve()
     images = Path(images).resolve() if images is not None else base
-    meta = _load_json(path)
+    meta, n_frames = _read_transforms(path)
     model = meta.get("camera_model", "OPENCV")
     distortion = [meta.get(k, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2")]
     if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE") or any(distortion):
         raise InputError(
             f"camera model {model} with distortion {distortion} is not supported; undistort the images first", path
         )
-    frames = meta.get("frames")
-    if not isinstance(frames, list) or not frames:
+    if not n_frames:
         raise InputError("no 'frames' list", path)
     views = CameraTable()
-    for index, frame in enumerate(frames):
+    for index, frame in enumerate(_frames(path)):
         if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
             raise InputError(f"frame {index} has no 'file_path'", path)
         name = _relative_name(base / frame["file_path"], images, path, frame["file_path"])
@@ -138,9 +166,10 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
             c2w = np.zeros(0)
         if c2w.shape != (4, 4) or not np.all(np.isfinite(c2w)) or not _is_rigid(c2w):
             raise InputError(f"{where} needs a finite rigid 4x4 'transform_matrix'", path)
-        if name in views:
-            raise InputError(f"{where} appears twice", path)
         views.add(name, CameraView(K, opengl_c2w(c2w)))
+    repeated = views.repeated()
+    if repeated is not None:
+        raise InputError(f"two frames are the image {repeated!r}", path)
     return CameraSource(views)
 
 
@@ -148,30 +177,30 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
 MAX_JSON_BYTES = 1 << 30
 
 
-def _load_json(path: Path) -> dict:
+def _read_transforms(path: Path) -> tuple[dict, int | None]:
+    """The members of a transforms.json but its frames, and how many frames it lists (one pass)."""
     if not path.is_file():
         raise InputError("no such transforms.json" if not path.exists() else "not a regular file", path)
     if path.stat().st_size > MAX_JSON_BYTES:
         raise InputError(f"{path.stat().st_size} bytes is too large for a transforms.json", path)
+    with _refused_unless_json(path):
+        return read_json_members(path, "frames")
+
+
+def _frames(path: Path) -> Iterator:
+    """The frames of a transforms.json, parsed one at a time (a second pass): a long video's are never all held."""
+    with _refused_unless_json(path):
+        yield from iter_json_items(path, "frames")
+
+
+@contextlib.contextmanager
+def _refused_unless_json(path: Path) -> Iterator[None]:
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_compact_matrices)
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as error:
+        yield
+    except (OSError, ValueError, RecursionError) as error:  # UnicodeDecodeError is a ValueError
         raise InputError(
             f"not a readable JSON file ({type(error).__name__}: {' '.join(str(error).split())[:120]})", path
         ) from None
-    if not isinstance(meta, dict):
-        raise InputError("expected a JSON object", path)
-    return meta
-
-
-def _compact_matrices(pairs: list[tuple[str, object]]) -> dict:
-    """A JSON object, its ``transform_matrix`` as an array when it is one: 240 bytes instead of 800 per frame."""
-    members = dict(pairs)
-    matrix = members.get("transform_matrix")
-    if isinstance(matrix, list):
-        with contextlib.suppress(TypeError, ValueError):  # malformed: left as it is, for the check to name
-            members["transform_matrix"] = np.array(matrix, dtype=np.float64)
-    return members
 
 
 def _relative_name(target: Path, images: Path, path: Path, raw: str) -> str:

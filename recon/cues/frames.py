@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import re
-from array import array
+import struct
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -22,6 +22,7 @@ from PIL import Image
 
 from recon.camera import Intrinsics, backproject
 from recon.checks import ShapeError, check_intrinsics, check_shape
+from recon.spill import SpilledRecords
 
 DepthKind = Literal["affine", "metric"]
 
@@ -93,45 +94,39 @@ class FrameView:
 
 
 class ViewTable(Sequence):
-    """Frame views stored column-wise: per frame a name and 23 float64 numbers, not three Python objects.
+    """Frame views kept on disk (:class:`~recon.spill.SpilledRecords`): 8 bytes of memory a frame.
 
-    A :class:`FrameView` costs some 700 bytes as objects and 250 here; a long
-    video's scene holds one per frame for the whole export.
+    A scene holds one view per frame for the whole export; as :class:`FrameView` objects a long
+    video's would cost some 700 bytes each. A record is 23 float64 (fx fy cx cy width height
+    has_mask, then c2w's 16) and the name's UTF-8 (lone surrogates kept, as ``surrogatepass``).
     """
 
-    _WIDTH = 23  # fx fy cx cy width height has_mask, then c2w's 16
+    _NUMBERS = struct.Struct("<23d")
 
     def __init__(self, views: Iterable[FrameView] = ()) -> None:
-        self.names: list[str] = []
-        self._numbers = array("d")
+        self._records = SpilledRecords()
         for view in views:
             self.append(view)
 
     def append(self, view: FrameView) -> None:
         K = view.intrinsics
-        self.names.append(view.name)
-        self._numbers.extend((K.fx, K.fy, K.cx, K.cy, K.width, K.height, view.has_mask))
-        self._numbers.extend(np.asarray(view.c2w, dtype=np.float64).ravel())
+        c2w = np.asarray(view.c2w, dtype=np.float64).ravel().tolist()
+        numbers = self._NUMBERS.pack(K.fx, K.fy, K.cx, K.cy, K.width, K.height, view.has_mask, *c2w)
+        self._records.append(numbers + view.name.encode("utf-8", "surrogatepass"))
 
     def __len__(self) -> int:
-        return len(self.names)
+        return len(self._records)
 
     def __getitem__(self, index: int) -> FrameView:
-        if not isinstance(index, int):
-            raise TypeError("a ViewTable is indexed by frame number")
-        index = index + len(self) if index < 0 else index
-        if not 0 <= index < len(self):
-            raise IndexError(index)
-        row = np.frombuffer(self._numbers, dtype=np.float64)[index * self._WIDTH : (index + 1) * self._WIDTH]
-        fx, fy, cx, cy, width, height, has_mask = row[:7].tolist()
+        record = self._records[index]
+        fx, fy, cx, cy, width, height, has_mask, *c2w = self._NUMBERS.unpack_from(record)
+        name = record[self._NUMBERS.size :].decode("utf-8", "surrogatepass")
         intrinsics = Intrinsics(fx, fy, cx, cy, int(width), int(height))
-        return FrameView(self.names[index], intrinsics, row[7:].reshape(4, 4).copy(), bool(has_mask))
+        return FrameView(name, intrinsics, np.array(c2w).reshape(4, 4), bool(has_mask))
 
-    def reordered(self, order: Sequence[int]) -> "ViewTable":
+    def reordered(self, order: Iterable[int]) -> "ViewTable":
         table = ViewTable()
-        table.names = [self.names[i] for i in order]
-        rows = np.frombuffer(self._numbers, dtype=np.float64).reshape(-1, self._WIDTH)
-        table._numbers = array("d", rows[list(order)].tobytes())
+        table._records.extend(self._records[i] for i in order)
         return table
 
     def __repr__(self) -> str:
@@ -215,13 +210,16 @@ class CueScene:
             raise ValueError(f"depth_kind must be 'affine' or 'metric', got {depth_kind!r}")
         if not len(frames):
             raise ValueError("no frames to export")
-        names = [view.name for view in frame_views(frames)]
-        if len(set(names)) != len(names):
+        views = frame_views(frames)
+        # A hash per name, and the set of names only when two hashes agree: a long video's names are never
+        # all held as objects twice.
+        hashes = np.fromiter((hash(view.name) for view in views), np.int64, len(views))
+        if len(np.unique(hashes)) != len(hashes) and len({view.name for view in views}) != len(views):
             raise ValueError("frame names must be unique")
         if points is not None and point_colors is not None and len(points) != len(point_colors):
             raise ValueError(f"{len(points)} points but {len(point_colors)} colours")
-        keys = [natural_key(name) for name in names]
-        order = sorted(range(len(names)), key=keys.__getitem__)
+        keys = np.array([natural_key(view.name) for view in views], dtype=object)
+        order = np.argsort(keys, kind="stable")  # equal keys (View_1, view_1) keep their order
         ordered = frames.reordered(order) if isinstance(frames, FrameStore) else tuple(frames[i] for i in order)
         return cls(ordered, depth_kind, points, point_colors)
 
