@@ -32,7 +32,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from recon.errors import InputError
-from recon.spill import SpilledRecords
+from recon.spill import SpilledRecords, first_repeat
 
 # The (temporary, target) pairs waiting in the current output_set, or None outside one.
 _STAGED: contextvars.ContextVar["_StagedFiles | None"] = contextvars.ContextVar("recon_staged_outputs", default=None)
@@ -334,28 +334,10 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
         if path.is_dir():
             raise InputError("the output is an existing folder, not a file", path)
         _check_writable_folder(path.parent, path)
-    _refuse_twice_planned(outputs, np.frombuffer(output_hashes, np.int64))
-
-
-def _refuse_twice_planned(outputs: Iterable, hashes) -> None:
-    """Refuse two outputs with a key in common, naming both (the first such pair by its later output).
-
-    ``hashes`` (every output key's hash) are sorted in place; only when two agree are the outputs
-    walked again, keeping the keys of those hashes.
-    """
-    hashes.sort()
-    repeated = set(hashes[1:][hashes[1:] == hashes[:-1]].tolist())
-    if not repeated:
-        return
-    earlier: dict = {}  # key -> the first output with it
-    for item in outputs:
-        path = Path(item)
-        for key in _file_keys(path):
-            if hash(key) not in repeated:
-                continue
-            if key in earlier:  # not a 64-bit hash collision
-                raise InputError(f"two outputs would be the same file ({earlier[key]} and {path})", path)
-            earlier[key] = path
+    keyed = lambda: ((key, item) for item in outputs for key in _file_keys(Path(item)))
+    twice = first_repeat(np.frombuffer(output_hashes, np.int64), keyed)
+    if twice is not None:
+        raise InputError(f"two outputs would be the same file ({twice[0]} and {twice[1]})", twice[1])
 
 
 def _first_with_key(files: Iterable, key: tuple) -> str | None:

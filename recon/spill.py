@@ -13,7 +13,7 @@ import io
 import operator
 import tempfile
 from array import array
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
 
 
 class SpilledRecords(Sequence):
@@ -81,3 +81,29 @@ class SpilledRecords(Sequence):
 
     def __repr__(self) -> str:
         return f"SpilledRecords({len(self)} records)"
+
+
+def first_repeat(hashes, entries: "Callable[[], Iterable[tuple[Hashable, object]]]") -> tuple | None:
+    """The first two items whose keys are equal, as (earlier, later), or None.
+
+    Parameters
+    ----------
+    hashes : (N,) int64 ndarray
+        ``hash(key)`` of every entry; sorted in place.
+    entries : callable
+        ``entries()`` walks the (key, item) pairs afresh; it is walked only when two hashes agree,
+        keeping just the keys of those hashes. "First" is by the later item.
+
+    A long video's names or paths are checked holding 8 bytes each, not a set of them.
+    """
+    hashes.sort()
+    repeated = set(hashes[1:][hashes[1:] == hashes[:-1]].tolist())
+    if not repeated:
+        return None
+    earlier: dict = {}  # key -> the first item with it
+    for key, item in entries():
+        if hash(key) in repeated:
+            if key in earlier:  # not a 64-bit hash collision
+                return earlier[key], item
+            earlier[key] = item
+    return None

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
-import zipfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -13,6 +13,7 @@ import numpy as np
 from recon.io import save_npy_atomic, write_bytes_atomic
 from recon.outputs import atomic_output
 from recon.spill import SpilledRecords
+from recon.stored_zip import StoredZipWriter
 
 
 def write_npy(path: Path, array: np.ndarray) -> Path:
@@ -30,13 +31,15 @@ def npz_writer(path: Path) -> Iterator[Callable[[str, np.ndarray], None]]:
     """Yield ``add(name, array)``: an ``.npz`` written atomically one array at a time.
 
     The archive is laid out as ``np.savez`` lays it out (stored ``<name>.npy`` members), but each array
-    goes to disk when added, so a scene's per-frame matrices are never held together.
+    goes to disk when added, and the zip directory waits in a temporary file
+    (:class:`~recon.stored_zip.StoredZipWriter`), so a scene's per-frame matrices are never held together.
     """
-    with atomic_output(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
+    with atomic_output(path) as tmp, open(tmp, "wb") as file, StoredZipWriter(file) as archive:
 
         def add(name: str, array: np.ndarray) -> None:
-            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            archive.add(f"{name}.npy", member.getvalue())
 
         yield add
 

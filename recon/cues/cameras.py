@@ -22,6 +22,7 @@ from recon.colmap import read_colmap_model
 from recon.cues.frames import FrameView, ViewTable
 from recon.cues.nerfstudio import opengl_c2w
 from recon.errors import InputError
+from recon.spill import first_repeat
 from recon.streamed_json import iter_json_items, read_json_members
 
 
@@ -59,14 +60,9 @@ class CameraTable(Mapping):
         raise KeyError(name)
 
     def repeated(self) -> str | None:
-        """The name added twice whose second addition comes first, or None."""
-        hashes, rows = self._sorted()
-        later = sorted(rows[1:][hashes[1:] == hashes[:-1]].tolist())  # rows with an earlier row of their hash
-        for row in later:
-            name = self._table[row].name
-            if any(self._table[other].name == name for other in self._rows_hashed_as(name) if other < row):
-                return name
-        return None
+        """A name added twice (the one whose second addition comes first), or None."""
+        twice = first_repeat(np.array(self._hashes, np.int64), lambda: ((name, name) for name in self))
+        return None if twice is None else twice[0]
 
     def _rows_hashed_as(self, name: str) -> np.ndarray:
         hashes, rows = self._sorted()

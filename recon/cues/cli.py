@@ -40,6 +40,7 @@ from recon.cli_common import (
     run_cli,
 )
 from recon.errors import InputError
+from recon.spill import SpilledRecords, first_repeat
 
 PROG = "recon-cues"
 CACHE_FOLDER = ".cue_cache"
@@ -107,39 +108,48 @@ def build_parser() -> argparse.ArgumentParser:
 class ImageFolder(Mapping):
     """Images by relative path ('/' separators), in folder order; each path is made when asked.
 
-    A video's folder of 10,000 frames costs its names, not 10,000 path objects.
+    The names are kept on disk (:class:`~recon.spill.SpilledRecords`): a video's folder of 10,000
+    frames costs 8 bytes a frame of memory, not 10,000 path objects.
     """
 
     def __init__(self, folder: Path, names: list[str]) -> None:
         self.folder = folder
-        self.names = tuple(sorted(names, key=_folder_order))
+        names.sort(key=_folder_order)
+        self._names = SpilledRecords(name.encode("utf-8", "surrogatepass") for name in names)
+
+    def _name(self, index: int) -> str:
+        return self._names[index].decode("utf-8", "surrogatepass")
 
     def __getitem__(self, name: str) -> Path:
-        at = bisect.bisect_left(self.names, _folder_order(name), key=_folder_order)
-        if at == len(self.names) or self.names[at] != name:
+        at = bisect.bisect_left(range(len(self)), _folder_order(name), key=lambda i: _folder_order(self._name(i)))
+        if at == len(self) or self._name(at) != name:
             raise KeyError(name)
         return self.folder / name
 
     def __iter__(self) -> Iterator[str]:
-        return iter(self.names)
+        return (record.decode("utf-8", "surrogatepass") for record in self._names)
 
     def __len__(self) -> int:
-        return len(self.names)
+        return len(self._names)
 
     def __repr__(self) -> str:
         return f"ImageFolder({str(self.folder)!r}, {len(self)} images)"
 
 
-def _folder_order(name: str) -> list[str]:
-    """Sort key of a relative path: by its parts, as paths sort (``a/b`` before ``a-b``)."""
-    return name.split("/")
+def _folder_order(name: str) -> str:
+    """Sort key of a relative path: by its parts, as paths sort (``a/b`` before ``a-b``).
+
+    NUL, which no name holds, sorts before every character, so comparing the names with '/' read
+    as NUL compares their parts one by one; a string key costs less than a list of parts.
+    """
+    return name.replace("/", "\0")
 
 
 def list_images(folder: Path, ours: set[Path]) -> ImageFolder:
     """Images under ``folder`` by relative path ('/' separators), skipping hidden entries and ``ours``."""
     if not folder.is_dir():
         raise InputError("no such image folder", folder)
-    names = []
+    names: list[str] = []  # held only until sorted and stored
     # os.walk gives names, not a path object per file: a folder of 10,000 frames is listed in little memory.
     for top, folders, files in os.walk(folder):
         folders[:] = [name for name in folders if not name.startswith(".")]
@@ -223,16 +233,15 @@ def cue_folders(args, images: ImageFolder) -> CueFolders:
             raise InputError(f"no such {label} folder", folder)
     if labelled:
         label, folder = labelled[0]
-        owners: dict[str, str] = {}
-        for name in images:
-            cue = PurePosixPath(name).with_suffix(".npy").as_posix()
-            if cue in owners:
-                raise InputError(
-                    f"{owners[cue]} and {name} would both read the {label} cue "
-                    f"{PurePosixPath(cue).name}: rename one of the images",
-                    folder / cue,
-                )
-            owners[cue] = name
+        cue = lambda name: PurePosixPath(name).with_suffix(".npy").as_posix()
+        hashes = np.fromiter((hash(cue(name)) for name in images), np.int64, len(images))
+        twice = first_repeat(hashes, lambda: ((cue(name), name) for name in images))
+        if twice is not None:
+            raise InputError(
+                f"{twice[0]} and {twice[1]} would both read the {label} cue "
+                f"{PurePosixPath(cue(twice[1])).name}: rename one of the images",
+                folder / cue(twice[1]),
+            )
     return folders
 
 

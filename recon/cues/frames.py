@@ -342,7 +342,8 @@ def scene_normalisation(scene: CueScene, *, margin: float = 1.1) -> tuple[np.nda
     """
 
     def parts():  # one frame's points at a time: a FrameStore is read twice, never held
-        yield np.array([view.c2w[:3, 3] for view in scene.views])
+        views = scene.views
+        yield np.fromiter((view.c2w[:3, 3] for view in views), np.dtype((np.float64, 3)), len(views))
         if scene.depth_kind == "metric":
             yield from (world_points(f) for f in scene.frames)
         elif scene.points is not None and len(scene.points):

@@ -107,6 +107,10 @@ def test_images_in_sub_folders_match_colmap_names_by_path(workspace, capsys):
         (lambda meta: meta["frames"][0].update(file_path="../../etc/passwd"), "outside the image folder"),
         (lambda meta: meta.update(fl_y="wide"), "no usable 'fl_y'"),
         (lambda meta: meta.update(frames=[]), "no 'frames' list"),
+        (
+            lambda meta: meta["frames"][2].update(file_path="./images/view_a.png"),
+            "two frames are the image 'view_a.png'",
+        ),
     ],
 )
 def test_bad_transforms_json(workspace, capsys, edit, message):
@@ -132,6 +136,10 @@ def test_bad_transforms_json(workspace, capsys, edit, message):
     (workspace / "transforms.json").write_text("{not json")
     assert recon_cues(argv) == 2
     one_error_line(capsys, "not a readable JSON file")
+    text = json.dumps(meta)  # json.loads would keep the second list silently
+    (workspace / "transforms.json").write_text(text[:-1] + ', "frames": []}')
+    assert recon_cues(argv) == 2
+    one_error_line(capsys, "the key 'frames' appears twice")
 
 
 # --------------------------------------------------------------------------- inputs are sacred
