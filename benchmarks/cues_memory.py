@@ -6,10 +6,10 @@ cue folders rendered from a sphere before a wall, a nerfstudio
 fresh process, once per format in ``--formats``; the child reports its peak
 resident memory (``ru_maxrss``). ``--source PATH`` runs another checkout of
 the toolkit (e.g. the commit before streaming) as the baseline, in the same
-run.
+run. Each run is repeated ``--repeats`` times (outputs removed between runs); the table gives the medians.
 
     python benchmarks/cues_memory.py [--counts 500 2000] [--formats monosdf nerfstudio] [--source PATH]
-        [--frame-size 64 48]
+        [--frame-size 64 48] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -75,6 +77,7 @@ def write_scene(folder: Path, n_frames: int, width: int = WIDTH, height: int = H
 def peak_memory_mib(scene: Path, fmt: str, source: Path, size: tuple[int, int]) -> tuple[float, float]:
     """(peak RSS in MiB, seconds) of one recon-cues run on ``scene`` in a fresh process."""
     out = scene / f"out_{fmt}"
+    shutil.rmtree(out, ignore_errors=True)  # here, not in the measured process
     argv = [str(scene / "images"), str(out), "--format", fmt, "--transforms", str(scene / "transforms.json")]
     argv += ["--depth-dir", str(scene / "depth"), "--normal-dir", str(scene / "normal"), "--quiet"]
     argv += ["--size", *map(str, size)] if fmt in ("monosdf", "sdfstudio") else []
@@ -94,10 +97,12 @@ def main() -> None:
     parser.add_argument("--formats", nargs="+", default=["monosdf", "nerfstudio"])
     parser.add_argument("--source", type=Path, help="another checkout to measure as the baseline")
     parser.add_argument("--frame-size", type=int, nargs=2, default=[WIDTH, HEIGHT], metavar=("W", "H"))
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     size = tuple(args.frame_size)
     sources = [("this checkout", ROOT)] + ([("baseline", args.source.resolve())] if args.source else [])
     print(f"recon-cues peak memory, {size[0]}x{size[1]} frames with cue folders and transforms.json cameras")
+    print(f"medians of {args.repeats} runs")
     print("| code | format | frames | peak RSS (MiB) | time (s) |")
     print("|---|---|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,8 +111,9 @@ def main() -> None:
             write_scene(scene, count, *size)
             for label, source in sources:
                 for fmt in args.formats:
-                    mib, seconds = peak_memory_mib(scene, fmt, source, size)
-                    print(f"| {label} | {fmt} | {count} | {mib:.0f} | {seconds:.1f} |", flush=True)
+                    runs = [peak_memory_mib(scene, fmt, source, size) for _ in range(args.repeats)]
+                    mib, seconds = (statistics.median(values) for values in zip(*runs))
+                    print(f"| {label} | {fmt} | {count} | {mib:.1f} | {seconds:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ class CameraView:
 class CameraTable(Mapping):
     """Views without observed points by image path, kept on disk in a :class:`~recon.cues.frames.ViewTable`.
 
-    In memory a view costs its name's hash and its row (16 bytes): the names are looked up through
+    In memory a view costs 24 bytes (its name's hash, its row, its record's end): names are looked up through
     the sorted hashes, each match confirmed against the stored name.
     """
 

@@ -114,8 +114,8 @@ class ImageFolder(Mapping):
 
     def __init__(self, folder: Path, names: list[str]) -> None:
         self.folder = folder
-        names.sort(key=_folder_order)
-        self._names = SpilledRecords(name.encode("utf-8", "surrogatepass") for name in names)
+        ordered = sorted(names, key=_folder_order)
+        self._names = SpilledRecords(name.encode("utf-8", "surrogatepass") for name in ordered)
 
     def _name(self, index: int) -> str:
         return self._names[index].decode("utf-8", "surrogatepass")
@@ -149,7 +149,7 @@ def list_images(folder: Path, ours: set[Path]) -> ImageFolder:
     """Images under ``folder`` by relative path ('/' separators), skipping hidden entries and ``ours``."""
     if not folder.is_dir():
         raise InputError("no such image folder", folder)
-    names: list[str] = []  # held only until sorted and stored
+    names: list[str] = []  # held only until stored
     # os.walk gives names, not a path object per file: a folder of 10,000 frames is listed in little memory.
     for top, folders, files in os.walk(folder):
         folders[:] = [name for name in folders if not name.startswith(".")]
