@@ -4,11 +4,11 @@ Writes ``--counts`` scenes of 64×48 frames (random images, depth and normal
 cue folders rendered from a sphere before a wall, a nerfstudio
 ``transforms.json`` for the cameras) and runs ``recon-cues`` on each in a
 fresh process, once per format in ``--formats``; the child reports its peak
-resident memory (``ru_maxrss``). ``--source PATH`` runs another checkout of
-the toolkit (e.g. the commit before streaming) as the baseline, in the same
+resident memory (``VmHWM``). ``--source PATH ...`` runs other checkouts
+of the toolkit (e.g. the commit before streaming) as baselines, in the same
 run. Each run is repeated ``--repeats`` times (outputs removed between runs); the table gives the medians.
 
-    python benchmarks/cues_memory.py [--counts 500 2000] [--formats monosdf nerfstudio] [--source PATH]
+    python benchmarks/cues_memory.py [--counts 500 2000] [--formats monosdf nerfstudio] [--source PATH ...]
         [--frame-size 64 48] [--repeats 3]
 """
 
@@ -35,11 +35,14 @@ from recon.camera import Intrinsics  # noqa: E402
 from recon.synthetic import Plane, Sphere, render  # noqa: E402
 
 WIDTH, HEIGHT = 64, 48  # the default frame size (--frame-size)
+# The child reports VmHWM, its own address space's peak. ru_maxrss would not do: Linux carries the RSS of the
+# forked parent (this script, which has just written the scene) into it across exec.
 CHILD = """
-import resource, sys
+import sys
 from recon.cues.cli import main
 code = main(sys.argv[1:])
-print(code, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+peak = next(line.split()[1] for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(code, peak)
 """
 
 
@@ -95,12 +98,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--counts", type=int, nargs="+", default=[500, 2000])
     parser.add_argument("--formats", nargs="+", default=["monosdf", "nerfstudio"])
-    parser.add_argument("--source", type=Path, help="another checkout to measure as the baseline")
+    parser.add_argument("--source", type=Path, nargs="+", default=[], help="other checkouts to measure as baselines")
     parser.add_argument("--frame-size", type=int, nargs=2, default=[WIDTH, HEIGHT], metavar=("W", "H"))
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     size = tuple(args.frame_size)
-    sources = [("this checkout", ROOT)] + ([("baseline", args.source.resolve())] if args.source else [])
+    sources = [("this checkout", ROOT)] + [(f"baseline {path.name}", path.resolve()) for path in args.source]
     print(f"recon-cues peak memory, {size[0]}x{size[1]} frames with cue folders and transforms.json cameras")
     print(f"medians of {args.repeats} runs")
     print("| code | format | frames | peak RSS (MiB) | time (s) |")

@@ -22,7 +22,7 @@ from PIL import Image
 
 from recon.camera import Intrinsics, backproject
 from recon.checks import ShapeError, check_intrinsics, check_shape
-from recon.spill import SpilledRecords
+from recon.spill import SpilledRecords, first_repeat
 
 DepthKind = Literal["affine", "metric"]
 
@@ -211,11 +211,10 @@ class CueScene:
         if not len(frames):
             raise ValueError("no frames to export")
         views = frame_views(frames)
-        # A hash per name, and the set of names only when two hashes agree: a long video's names are never
-        # all held as objects twice.
         hashes = np.fromiter((hash(view.name) for view in views), np.int64, len(views))
-        if len(np.unique(hashes)) != len(hashes) and len({view.name for view in views}) != len(views):
-            raise ValueError("frame names must be unique")
+        twice = first_repeat(hashes, lambda: ((view.name, view.name) for view in views))
+        if twice is not None:
+            raise ValueError(f"frame names must be unique ({twice[0]!r} appears twice)")
         if points is not None and point_colors is not None and len(points) != len(point_colors):
             raise ValueError(f"{len(points)} points but {len(point_colors)} colours")
         keys = np.array([natural_key(view.name) for view in views], dtype=object)

@@ -661,6 +661,65 @@ def test_compact_view_and_camera_tables_give_back_what_they_were_given():
     assert list(cameras) == [v.name for v in views] and "f9.png" not in cameras
     assert cameras["f3.png"].intrinsics == views[3].intrinsics
     np.testing.assert_array_equal(cameras["f3.png"].c2w, views[3].c2w)
+    assert cameras.repeated() is None
+    cameras.add("f1.png", CameraView(views[0].intrinsics, views[0].c2w))
+    assert cameras.repeated() == "f1.png" and cameras["f1.png"].intrinsics == views[1].intrinsics  # the first kept
+    odd = FrameView("rig/\udcff-ünï.png", views[0].intrinsics, views[0].c2w, has_mask=False)  # undecodable byte
+    assert ViewTable([odd])[0].name == odd.name
+
+
+def test_the_image_folder_orders_by_path_parts_and_finds_each_name(tmp_path):
+    from recon.cues.cli import ImageFolder
+
+    names = ["a-b.png", "a/b.png", "b.png", "a/a/c.png", "A.png", "a.png", "\udcff.png"]
+    folder = ImageFolder(tmp_path, names)
+    expected = sorted(names, key=lambda name: name.split("/"))  # the order pathlib sorts relative paths in
+    assert list(folder) == expected and names[0] == "a-b.png"  # the caller's list is left as it was
+    for name in names:
+        assert folder[name] == tmp_path / name
+    for missing in ("a", "a/b", "c.png", "a/b.png/x"):
+        assert missing not in folder
+
+
+def test_per_frame_tables_hold_a_few_bytes_a_frame():
+    """Python's traced memory of each per-frame table of a 4,000-frame export, against its stated cost."""
+    import tracemalloc
+
+    from recon.cues._io import FileList
+    from recon.cues.cameras import CameraTable, CameraView
+    from recon.cues.cli import ImageFolder
+    from recon.cues.frames import FrameView, ViewTable
+
+    n = 4000
+    K = Intrinsics(100.0, 100.0, 31.5, 23.5, 64, 48)
+    names = [f"video/frame_{i:06d}.png" for i in range(n)]
+
+    def traced(build) -> float:  # bytes per frame the built table still holds
+        tracemalloc.start()
+        try:
+            table = build()
+            held = tracemalloc.get_traced_memory()[0]
+        finally:
+            tracemalloc.stop()
+        assert len(table) >= n
+        return held / n
+
+    def cameras():
+        table = CameraTable()
+        for name in names:
+            table.add(name, CameraView(K, np.eye(4)))
+        table["video/frame_000007.png"]  # the sorted index is built too
+        return table
+
+    def files():
+        written = FileList()
+        written.extend(f"/out/images/{i:06d}.png" for i in range(n))
+        return written
+
+    assert traced(lambda: ViewTable(FrameView(name, K, np.eye(4), False) for name in names)) < 12
+    assert traced(cameras) < 40
+    assert traced(files) < 12
+    assert traced(lambda: ImageFolder(Path("/x"), [f"video/frame_{i:06d}.png" for i in range(n)])) < 12
 
 
 def test_the_streamed_npz_and_the_file_list(tmp_path):
@@ -679,3 +738,15 @@ def test_the_streamed_npz_and_the_file_list(tmp_path):
     files += [tmp_path / "b.npy", str(tmp_path / "ünïcode.png")]
     assert list(files) == [tmp_path / "a.png", tmp_path / "b.npy", tmp_path / "ünïcode.png"]
     assert files[-1] == tmp_path / "ünïcode.png" and len(files) == 3
+
+
+def test_a_scene_orders_its_frames_naturally_and_refuses_a_name_twice(scene):
+    from dataclasses import replace
+
+    cue_scene, _ = scene
+    names = ["View_10", "view_2", "view_1b"]
+    frames = [replace(f, name=name) for f, name in zip(cue_scene.frames, names)]
+    assert [f.name for f in CueScene.create(frames, "metric").frames] == ["view_1b", "view_2", "View_10"]
+    twice = [replace(frames[0], name="view_2"), *frames[1:]]
+    with pytest.raises(ValueError, match="frame names must be unique \\('view_2' appears twice\\)"):
+        CueScene.create(twice, "metric")
