@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import operator
 import tempfile
+import weakref
 from array import array
 from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
 
@@ -32,6 +33,8 @@ class SpilledRecords(Sequence):
             self._file = tempfile.TemporaryFile()  # noqa: SIM115 (held open by the object; closed by close())
         except OSError:
             self._file = io.BytesIO()
+        # Closed with the object, whenever it goes: a file dropped unclosed would warn (ResourceWarning).
+        self._close = weakref.finalize(self, self._file.close)
         self._ends = array("Q")
         self._at_end = True  # the file position is at the end of the data (no seek before writing)
         self.extend(records)
@@ -71,13 +74,17 @@ class SpilledRecords(Sequence):
         self._at_end = True
 
     def close(self) -> None:
-        self._file.close()
+        self._close()
 
     def __enter__(self) -> "SpilledRecords":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def __reduce__(self):
+        # The file cannot travel; its records can (to a worker process, or with a pickled export's file list).
+        return type(self), (list(self),)
 
     def __repr__(self) -> str:
         return f"SpilledRecords({len(self)} records)"

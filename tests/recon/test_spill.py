@@ -34,6 +34,19 @@ def test_spilled_records_give_back_what_was_appended_in_any_order_of_reads_and_w
         assert list(records) == [b"again"]
 
 
+def test_spilled_tables_pickle_with_their_records():
+    import pickle
+
+    from recon.cues._io import FileList
+
+    files = FileList()
+    files += ["/out/a.png", "/out/ü.npy"]
+    copy = pickle.loads(pickle.dumps(files))
+    assert list(copy) == list(files) and isinstance(copy, FileList)
+    copy.append("/out/c.png")  # the copy has a file of its own
+    assert len(copy) == 3 and len(files) == 2
+
+
 def write_zip(members: dict[str, bytes]) -> bytes:
     buffer = io.BytesIO()
     with StoredZipWriter(buffer) as archive:
