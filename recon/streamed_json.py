@@ -68,7 +68,7 @@ def iter_json_items(path: "str | os.PathLike[str]", streamed: str) -> Iterator:
 def _top_level(path, streamed: str) -> Iterator[tuple[str, object, str]]:
     """(key, value, "member") for each top-level member; the list ``streamed`` comes as
     (key, None, "list"), then (key, item, "item") for each of its items."""
-    with open(path, encoding="utf-8") as stream:
+    with open(path, encoding="utf-8", newline="") as stream:  # the text as written: no newline translation
         text = _Text(stream)
         text.expect("{")
         seen: set[str] = set()
