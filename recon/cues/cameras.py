@@ -38,8 +38,8 @@ class CameraView:
 class CameraTable(Mapping):
     """Views without observed points by image path, kept on disk in a :class:`~recon.cues.frames.ViewTable`.
 
-    In memory a view costs 24 bytes (its name's hash, its row, its record's end): names are looked up through
-    the sorted hashes, each match confirmed against the stored name.
+    In memory a view costs some 32 bytes (its record's end, its name's hash, and the sorted index's hash and
+    row): names are looked up through the sorted hashes, each match confirmed against the stored name.
     """
 
     def __init__(self) -> None:
