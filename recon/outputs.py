@@ -335,7 +335,7 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
             raise InputError("the output is an existing folder, not a file", path)
         _check_writable_folder(path.parent, path)
     keyed = lambda: ((key, item) for item in outputs for key in _file_keys(Path(item)))
-    twice = first_repeat(np.frombuffer(output_hashes, np.int64), keyed)
+    twice = first_repeat(keyed, np.frombuffer(output_hashes, np.int64))
     if twice is not None:
         raise InputError(f"two outputs would be the same file ({twice[0]} and {twice[1]})", twice[1])
 

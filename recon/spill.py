@@ -90,19 +90,24 @@ class SpilledRecords(Sequence):
         return f"SpilledRecords({len(self)} records)"
 
 
-def first_repeat(hashes, entries: "Callable[[], Iterable[tuple[Hashable, object]]]") -> tuple | None:
+def first_repeat(entries: "Callable[[], Iterable[tuple[Hashable, object]]]", hashes=None) -> tuple | None:
     """The first two items whose keys are equal, as (earlier, later), or None.
 
     Parameters
     ----------
-    hashes : (N,) int64 ndarray
-        ``hash(key)`` of every entry; sorted in place.
     entries : callable
-        ``entries()`` walks the (key, item) pairs afresh; it is walked only when two hashes agree,
-        keeping just the keys of those hashes. "First" is by the later item.
+        ``entries()`` walks the (key, item) pairs afresh. "First" is by the later item.
+    hashes : (N,) int64 ndarray, optional
+        ``hash(key)`` of every entry, when the caller has them already (sorted in place); else one
+        walk computes them. The pairs are walked (again) only when two hashes agree, keeping just
+        the keys of those hashes.
 
     A long video's names or paths are checked holding 8 bytes each, not a set of them.
     """
+    import numpy as np
+
+    if hashes is None:
+        hashes = np.fromiter((hash(key) for key, _ in entries()), np.int64)
     hashes.sort()
     repeated = set(hashes[1:][hashes[1:] == hashes[:-1]].tolist())
     if not repeated:

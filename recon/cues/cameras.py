@@ -61,7 +61,7 @@ class CameraTable(Mapping):
 
     def repeated(self) -> str | None:
         """A name added twice (the one whose second addition comes first), or None."""
-        twice = first_repeat(np.array(self._hashes, np.int64), lambda: ((name, name) for name in self))
+        twice = first_repeat(lambda: ((name, name) for name in self), np.array(self._hashes, np.int64))
         return None if twice is None else twice[0]
 
     def _rows_hashed_as(self, name: str) -> np.ndarray:

@@ -211,8 +211,7 @@ class CueScene:
         if not len(frames):
             raise ValueError("no frames to export")
         views = frame_views(frames)
-        hashes = np.fromiter((hash(view.name) for view in views), np.int64, len(views))
-        twice = first_repeat(hashes, lambda: ((view.name, view.name) for view in views))
+        twice = first_repeat(lambda: ((view.name, view.name) for view in views))
         if twice is not None:
             raise ValueError(f"frame names must be unique ({twice[0]!r} appears twice)")
         if points is not None and point_colors is not None and len(points) != len(point_colors):

@@ -90,7 +90,8 @@ def test_first_repeat_names_the_earliest_later_item_and_ignores_hash_collisions(
     names = ["a", "b", "c", "b", "a", "d"]
     pairs = lambda: ((name, index) for index, name in enumerate(names))
     hashes = np.array([hash(name) for name in names], np.int64)
-    assert first_repeat(hashes.copy(), pairs) == (1, 3)  # "b" repeats at 3, before "a" at 4
-    assert first_repeat(np.array([hash(n) for n in "abcd"], np.int64), lambda: zip("abcd", range(4))) is None
+    assert first_repeat(pairs, hashes.copy()) == (1, 3)  # "b" repeats at 3, before "a" at 4
+    assert first_repeat(pairs) == (1, 3)  # the hashes computed from the pairs
+    assert first_repeat(lambda: zip("abcd", range(4))) is None
     colliding = np.zeros(4, np.int64)  # four equal hashes, four different keys: no repeat
-    assert first_repeat(colliding, lambda: zip("abcd", range(4))) is None
+    assert first_repeat(lambda: zip("abcd", range(4)), colliding) is None
