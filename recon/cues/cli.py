@@ -23,7 +23,7 @@ import bisect
 import json
 import os
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import ItemsView, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -124,7 +124,14 @@ class ImageFolder(Mapping):
         at = bisect.bisect_left(range(len(self)), _folder_order(name), key=lambda i: _folder_order(self._name(i)))
         if at == len(self) or self._name(at) != name:
             raise KeyError(name)
+        return self.path(name)
+
+    def path(self, name: str) -> Path:
+        """The path of ``name``, one of the folder's own names (not looked up)."""
         return self.folder / name
+
+    def items(self) -> ItemsView[str, Path]:
+        return _FolderItems(self)
 
     def __iter__(self) -> Iterator[str]:
         return (record.decode("utf-8", "surrogatepass") for record in self._names)
@@ -134,6 +141,13 @@ class ImageFolder(Mapping):
 
     def __repr__(self) -> str:
         return f"ImageFolder({str(self.folder)!r}, {len(self)} images)"
+
+
+class _FolderItems(ItemsView):
+    """(name, path) in folder order, each path made from its name: no lookup (a bisection) per image."""
+
+    def __iter__(self) -> Iterator[tuple[str, Path]]:
+        return ((name, self._mapping.path(name)) for name in self._mapping)
 
 
 def _folder_order(name: str) -> str:
@@ -218,10 +232,14 @@ class CueFolders:
     normal: Path | None = None
 
     def of(self, name: str) -> dict[str, Path]:
-        """The cue files of the image ``name``: ``<folder>/<relative path without suffix>.npy``, by label."""
-        relative = PurePosixPath(name).with_suffix(".npy")
+        """The cue files of the image ``name`` in each folder, by label."""
         folders = (("depth", self.depth), ("normal", self.normal))
-        return {label: folder / relative for label, folder in folders if folder is not None}
+        return {label: folder / self.cue_name(name) for label, folder in folders if folder is not None}
+
+    @staticmethod
+    def cue_name(name: str) -> str:
+        """The cue file of the image ``name`` relative to a cue folder: its relative path, ``.npy`` for its suffix."""
+        return PurePosixPath(name).with_suffix(".npy").as_posix()
 
 
 def cue_folders(args, images: ImageFolder) -> CueFolders:
@@ -233,14 +251,13 @@ def cue_folders(args, images: ImageFolder) -> CueFolders:
             raise InputError(f"no such {label} folder", folder)
     if labelled:
         label, folder = labelled[0]
-        cue = lambda name: PurePosixPath(name).with_suffix(".npy").as_posix()
-        hashes = np.fromiter((hash(cue(name)) for name in images), np.int64, len(images))
-        twice = first_repeat(hashes, lambda: ((cue(name), name) for name in images))
+        twice = first_repeat(lambda: ((folders.cue_name(name), name) for name in images))
         if twice is not None:
+            cue = folders.cue_name(twice[1])
             raise InputError(
                 f"{twice[0]} and {twice[1]} would both read the {label} cue "
-                f"{PurePosixPath(cue(twice[1])).name}: rename one of the images",
-                folder / cue(twice[1]),
+                f"{PurePosixPath(cue).name}: rename one of the images",
+                folder / cue,
             )
     return folders
 
@@ -473,7 +490,7 @@ def build_frames(args, images: ImageFolder, source, cues: CueFolders):
         fits, depth_kind = {view.name: fit for view, fit in zip(views, alignments)}, "metric"
 
     def load(view: FrameView) -> CueFrame:
-        path = images[view.name]
+        path = images.path(view.name)
         image, depth, normal, mask = read_frame_arrays(args, view.name, path, cues.of(view.name), predict, check=False)
         if view.name in fits:
             scale, shift = fits[view.name]
