@@ -176,7 +176,11 @@ def decode_exr_rgb(data: bytes, where: str, *, what: str = "image", max_pixels: 
     """(H, W, 3) float64 of an EXR's R, G, B channels (:func:`recon.io.decode_exr_channels`)."""
     from recon.io import decode_exr_channels
 
-    channels = decode_exr_channels(data, where, what=what, max_pixels=max_pixels)
+    return exr_rgb(decode_exr_channels(data, where, what=what, max_pixels=max_pixels), where)
+
+
+def exr_rgb(channels: dict[str, np.ndarray], where: str) -> np.ndarray:
+    """(H, W, 3) float64 of the R, G, B channels among an EXR's ``channels``; refused when one is missing."""
     if not all(c in channels for c in "RGB"):
         raise InputError(f"not an RGB EXR: its channels are {', '.join(sorted(channels))}", where)
     return np.stack([channels[c].astype(np.float64) for c in "RGB"], axis=-1)

@@ -40,7 +40,7 @@ from recon.camera import Intrinsics
 from recon.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader
-from recon.evaluation.datasets.archive import DataRoot, decode_image
+from recon.evaluation.datasets.archive import DataRoot, decode_image, exr_rgb
 from recon.evaluation.samples import Sample
 from recon.io import decode_exr_channels
 
@@ -177,9 +177,7 @@ class OmniObject3D(RootReader):
             channels = decode_exr_channels(
                 self.root.read(relative), where, what="normal map", max_pixels=self.root.max_pixels
             )
-            if not all(c in channels for c in "RGB"):
-                raise InputError(f"expected R, G, B channels, got {sorted(channels)}", where)
-            stored = np.stack([channels[c].astype(np.float64) for c in "RGB"], axis=-1)
+            stored = exr_rgb(channels, where)
             held = channels["A"] > 0 if "A" in channels else np.ones(stored.shape[:2], dtype=bool)
         else:
             image = decode_image(self.root.read(relative), where, max_pixels=self.root.max_pixels)
