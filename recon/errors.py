@@ -5,6 +5,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+#: The longest description an :class:`InputError` keeps whole.
+MAX_WHAT_CHARS = 400
+
 
 class InputError(ValueError):
     """A file or an option that cannot be used as given.
@@ -15,12 +18,16 @@ class InputError(ValueError):
     Parameters
     ----------
     what : str
-        What is wrong, in a few words.
+        What is wrong, in a few words. Longer than :data:`MAX_WHAT_CHARS` (a value quoted from a
+        hostile file: a 5 MB camera model name), its middle is cut, so the line stays readable.
     path : path-like, optional
-        The file (or folder) at fault.
+        The file (or folder) at fault, always given whole.
     """
 
     def __init__(self, what: str, path: "str | os.PathLike[str] | None" = None) -> None:
+        if len(what) > MAX_WHAT_CHARS:
+            keep = MAX_WHAT_CHARS // 2
+            what = f"{what[:keep]} [... {len(what) - 2 * keep} characters ...] {what[-keep:]}"
         self.what = what
         self.path = None if path is None else Path(path)
         super().__init__(what if path is None else f"{what}, {path}")

@@ -136,6 +136,10 @@ def test_bad_transforms_json(workspace, capsys, edit, message):
     (workspace / "transforms.json").write_text("{not json")
     assert recon_cues(argv) == 2
     one_error_line(capsys, "not a readable JSON file")
+    (workspace / "transforms.json").write_text(json.dumps({**meta, "camera_model": "x" * 5_000_000}))
+    assert recon_cues(argv) == 2  # a value quoted from a hostile file is cut, the file named whole
+    line = one_error_line(capsys, "camera model xxx", "transforms.json")
+    assert "characters ...]" in line and len(line) < 1000
     text = json.dumps(meta)  # json.loads would keep the second list silently
     (workspace / "transforms.json").write_text(text[:-1] + ', "frames": []}')
     assert recon_cues(argv) == 2
