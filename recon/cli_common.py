@@ -10,6 +10,7 @@ failure into one line on stderr and an exit status:
 2      bad input or options: ``<cli>: error: <what>, <which file>`` (a missing input
        file or checkpoint included)
 130    interrupted (Ctrl-C): nothing half-written, no traceback
+143    terminated (SIGTERM): handled as Ctrl-C is, so temporary files are removed
 =====  ==========================================================================
 """
 
@@ -17,8 +18,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import contextlib
 import math
+import signal
 import sys
+import threading
 import traceback
 import warnings
 from collections.abc import Callable
@@ -243,27 +247,65 @@ def _lowercase_level(record: logging.LogRecord) -> bool:
     return True
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the main thread is, so that it unwinds (``finally``, context managers) as Ctrl-C does."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """While inside, SIGTERM raises :class:`Terminated` in the main thread (elsewhere: nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_cli(prog: str, work: Callable[[], int], *, debug: bool = False) -> int:
     """Run ``work`` and map its outcome to an exit status, with at most one line of error on stderr."""
     try:
-        return work()
-    except KeyboardInterrupt:
-        return 130
-    except InputError as error:
-        return _fail(prog, str(error), 2, debug)
-    except ValueError as error:  # the library's argument checks: bad input reached the core
-        return _fail(prog, str(error), 2, debug)
-    except FileNotFoundError as error:  # a missing input (a checkpoint, a file named by an option)
-        return _fail(prog, str(error), 2, debug)
-    except SystemError as error:
-        # Ctrl-C inside a compiled (numba) kernel surfaces as a SystemError wrapping the interrupt.
-        if isinstance(error.__cause__ or error.__context__, KeyboardInterrupt):
-            return 130
-        return _fail(prog, f"unexpected {type(error).__name__}: {error} (--debug shows the traceback)", 1, debug)
-    except OSError as error:
-        return _fail(prog, str(error), 1, debug)
+        with sigterm_as_interrupt():
+            return work()
+    except KeyboardInterrupt as interrupt:
+        return _interrupted(interrupt)
     except Exception as error:
-        return _fail(prog, f"unexpected {type(error).__name__}: {error} (--debug shows the traceback)", 1, debug)
+        # An error raised because of an interrupt is the interrupt: Ctrl-C inside a compiled (numba) kernel
+        # surfaces as a SystemError wrapping it, perhaps several exceptions down (a cleanup failing on the way out).
+        interrupt = _interrupt_behind(error)
+        if interrupt is not None:
+            return _interrupted(interrupt)
+        return _fail(prog, *_status_of(error), debug)
+
+
+def _status_of(error: Exception) -> tuple[str, int]:
+    """The message and the exit status of an error that reached the top of a tool."""
+    if isinstance(error, (ValueError, FileNotFoundError)):  # bad input: InputError, the library's checks, a missing file
+        return str(error), 2
+    if isinstance(error, OSError):  # the machine refused: disk full, permissions
+        return str(error), 1
+    return f"unexpected {type(error).__name__}: {error} (--debug shows the traceback)", 1
+
+
+def _interrupt_behind(error: BaseException) -> KeyboardInterrupt | None:
+    """The interrupt among the causes and contexts of ``error``, if any."""
+    seen: set[int] = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, KeyboardInterrupt):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
+def _interrupted(interrupt: KeyboardInterrupt) -> int:
+    return 143 if isinstance(interrupt, Terminated) else 130
 
 
 def _fail(prog: str, message: str, status: int, debug: bool) -> int:

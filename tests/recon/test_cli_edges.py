@@ -4,6 +4,8 @@ Every case writes its own small fixture (a 96x72 synthetic scene and its cues).
 """
 
 import json
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,22 +120,73 @@ def test_the_outputs_appear_as_a_set_or_not_at_all(files, monkeypatch):
     assert snapshot(files) == before and not (files / "cues").exists()  # no mesh, no material, no cues
 
 
-@pytest.mark.parametrize("interrupt", [KeyboardInterrupt(), "numba"])
+def _numba_interrupt():
+    """How an interrupt inside a compiled kernel surfaces."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as error:
+        raise SystemError("<built-in function pcg> returned a result with an exception set") from error
+
+
+def _interrupt_during_cleanup():
+    """An interrupt in a kernel, then a cleanup on the way out that fails in turn."""
+    try:
+        _numba_interrupt()
+    except SystemError:
+        raise RuntimeError("could not release the worker") from None
+
+
+@pytest.mark.parametrize("interrupt", ["plain", "numba", "cleanup"])
 def test_ctrl_c_exits_130_quietly_with_nothing_written(files, capsys, monkeypatch, interrupt):
     import recon.bini
 
     def interrupted(*args, **kwargs):
-        if interrupt == "numba":  # how an interrupt inside a compiled kernel surfaces
-            try:
-                raise KeyboardInterrupt
-            except KeyboardInterrupt as error:
-                raise SystemError("<built-in function pcg> returned a result with an exception set") from error
-        raise interrupt
+        if interrupt == "numba":
+            _numba_interrupt()
+        elif interrupt == "cleanup":
+            _interrupt_during_cleanup()
+        raise KeyboardInterrupt
 
     monkeypatch.setattr(recon.bini, "_irls", interrupted)
     before = snapshot(files)
     assert main(args(files, files / "m.ply", "--save-cues", str(files / "cues"))) == 130
     assert capsys.readouterr().err == "" and snapshot(files) == before
+
+
+def test_ctrl_c_in_a_kernel_in_folder_mode_exits_130(files, tmp_path, capsys, monkeypatch):
+    import recon.bini
+
+    for kind, source in (("photos", "photo.png"), ("depths", "depth.npy"), ("normals", "normal.npy")):
+        (tmp_path / kind).mkdir()
+        for stem in ("a", "b"):
+            (tmp_path / kind / f"{stem}{Path(source).suffix}").write_bytes((files / source).read_bytes())
+    monkeypatch.setattr(recon.bini, "_irls", lambda *a, **k: _numba_interrupt())
+    cues = ["--depth-dir", str(tmp_path / "depths"), "--normal-dir", str(tmp_path / "normals")]
+    options = [*cues, "--normal-convention", "opencv", "--domain", "object", "--quiet"]
+    assert main([str(tmp_path / "photos"), str(tmp_path / "meshes"), *options]) == 130
+    assert capsys.readouterr().err == "" and not list(tmp_path.glob("meshes/*.ply"))
+
+
+def test_sigterm_unwinds_as_ctrl_c_does_and_exits_143(capsys):
+    import os
+    import signal
+
+    from recon.cli_common import run_cli
+
+    unwound = []
+
+    def work() -> int:
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(60)  # interrupted by the signal: the handler raises in this thread
+            return 0
+        finally:
+            unwound.append(True)
+
+    before = signal.getsignal(signal.SIGTERM)
+    assert run_cli("tool", work) == 143
+    assert unwound == [True] and capsys.readouterr().err == ""
+    assert signal.getsignal(signal.SIGTERM) is before  # restored for the caller
 
 
 def test_unexpected_errors_are_one_line_with_exit_1_and_debug_shows_the_traceback(files, capsys, monkeypatch):
