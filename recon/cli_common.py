@@ -17,8 +17,8 @@ failure into one line on stderr and an exit status:
 from __future__ import annotations
 
 import argparse
-import logging
 import contextlib
+import logging
 import math
 import signal
 import sys
@@ -26,8 +26,6 @@ import threading
 import traceback
 import warnings
 from collections.abc import Callable
-
-from recon.errors import InputError
 
 #: What the tools take for an image when they list a folder (compared in lower case).
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"})
@@ -286,7 +284,9 @@ def run_cli(prog: str, work: Callable[[], int], *, debug: bool = False) -> int:
 
 def _status_of(error: Exception) -> tuple[str, int]:
     """The message and the exit status of an error that reached the top of a tool."""
-    if isinstance(error, (ValueError, FileNotFoundError)):  # bad input: InputError, the library's checks, a missing file
+    if isinstance(
+        error, (ValueError, FileNotFoundError)
+    ):  # bad input: InputError, the library's checks, a missing file
         return str(error), 2
     if isinstance(error, OSError):  # the machine refused: disk full, permissions
         return str(error), 1

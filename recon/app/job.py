@@ -11,6 +11,8 @@ folders (zip files), and pictures of the depth and normal maps.
 from __future__ import annotations
 
 import logging
+import math
+import re
 import time
 import zipfile
 from collections.abc import Callable, Sequence
@@ -21,7 +23,7 @@ import numpy as np
 
 from recon.errors import InputError
 
-__all__ = ["CAMERA_MODES", "AppRequest", "AppResult", "run_request"]
+__all__ = ["CAMERA_MODES", "PAGE_LABELS", "AppRequest", "AppResult", "page_number", "run_request"]
 
 #: How the page gives the camera: the recon-mesh option each mode stands for (None: EXIF, else estimated).
 CAMERA_MODES = {
@@ -30,6 +32,29 @@ CAMERA_MODES = {
     "focal length (pixels)": "--focal",
     "35 mm equivalent focal length (mm)": "--focal-35mm",
 }
+
+#: The page's label of each recon-mesh option it sets: the page shows these, and an error that names an
+#: option is reworded with the label, so a message on the page names a field the user can see.
+PAGE_LABELS = {
+    "--depth": "Depth cue",
+    "--normal": "Normal cue",
+    "--mask": "Mask",
+    "--depth-kind": "Depth kind",
+    "--depth-scale": "16-bit depth PNG: stored value per metre",
+    "--normal-convention": "Normal convention",
+    "--domain": "Scene domain",
+    "--fov": "Camera value",
+    "--focal": "Camera value",
+    "--focal-35mm": "Camera value",
+    "--median-depth": "Median depth, metres",
+    "--anchor": "Known depth",
+    "--fusion": "Fusion of the depth cue and the normals",
+    "--prior-weight": "Prior weight",
+    "-k": "Discontinuity sharpness k",
+    "--decimate": "Keep this fraction of the faces",
+    "--watertight": "Watertight",
+}
+_OPTION = re.compile(r"(?:argument )?(?<![\w-])(--[a-z0-9][a-z0-9-]*|-k)(?![\w-])")
 
 #: The files of a run folder, by what the page does with them.
 MESH_GLB, MESH_PLY, MESH_OBJ_ZIP = "mesh.glb", "mesh.ply", "mesh_obj.zip"
@@ -96,9 +121,37 @@ class AppRequest:
 
 
 def _integral(value: float, name: str) -> str:
-    if float(value) != int(value):
+    if not math.isfinite(value) or float(value) != int(value):
         raise InputError(f"the {name} must be a whole number of pixels, got {value:g}")
     return str(int(value))
+
+
+def page_number(text: "str | None", label: str) -> float | None:
+    """A number field of the page: None when empty (or "auto"), else a finite number.
+
+    The page's numbers are text fields because Gradio's number field sends 0 for an empty one once its
+    panel has been opened, and 0 is a value (refused, or used) where the user asked for the default.
+    """
+    if text is None or text.strip().lower() in ("", "auto"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(f"{label!r} expects a number (or nothing, for the default), got {text.strip()!r}") from None
+    if not math.isfinite(value):
+        raise InputError(f"{label!r} expects a finite number, got {text.strip()!r}")
+    return value
+
+
+def in_page_words(message: str) -> str:
+    """``message`` with each recon-mesh option it names replaced by the page's field ("argument --depth-scale:
+    must be positive" -> "'16-bit depth PNG: stored value per metre': must be positive")."""
+
+    def label(match: re.Match) -> str:
+        name = PAGE_LABELS.get(match.group(1))
+        return match.group(0) if name is None else repr(name)
+
+    return _OPTION.sub(label, message)
 
 
 @dataclass(frozen=True)
@@ -117,6 +170,9 @@ class AppResult:
         Markdown: the camera, the fit, the mesh, the notes of the run.
     timings : tuple of (str, float)
         Seconds per stage, the writing of the files included.
+    view : tuple of float
+        The 3-D view's camera at the input camera, as Gradio's ``Model3D`` takes it: (alpha, beta) in degrees
+        and the radius, metres from the input camera to the centre of the mesh's bounding box.
     """
 
     mesh: Path
@@ -124,6 +180,31 @@ class AppResult:
     pictures: tuple[Path, ...]
     report: str
     timings: tuple[tuple[str, float], ...]
+    view: tuple[float, float, float] = (90.0, 90.0, 1.0)
+
+
+def input_view(vertices: np.ndarray) -> tuple[float, float, float]:
+    """The orbit camera of the page's 3-D view placed at the input camera, looking at the mesh.
+
+    Gradio's ``Model3D`` viewer (Babylon.js, right-handed) orbits the centre c of the bounding box, its eye at
+    ``c + radius * (cos a sin b, cos b, sin a sin b)``. The input camera is the origin of the glTF frame, so
+    the eye is put there: radius = |c| and (a, b) the direction from c to the origin.
+
+    Parameters
+    ----------
+    vertices : (V, 3) array
+        The mesh in the glTF frame (y up, input camera at the origin looking along -z), metres.
+
+    Returns
+    -------
+    (alpha, beta, radius) : degrees, degrees, metres
+    """
+    centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2 if len(vertices) else np.array([0.0, 0.0, -1.0])
+    radius = float(np.linalg.norm(centre))
+    if radius == 0:  # the box is centred on the camera: look along -z from a unit distance
+        return 90.0, 90.0, 1.0
+    x, y, z = -centre / radius
+    return float(np.degrees(np.arctan2(z, x))), float(np.degrees(np.arccos(np.clip(y, -1, 1)))), radius
 
 
 def parse_args(argv: Sequence[str]):
@@ -133,7 +214,7 @@ def parse_args(argv: Sequence[str]):
     parser = build_parser()
 
     def refuse(message: str):
-        raise InputError(message)
+        raise InputError(in_page_words(message))
 
     parser.error = refuse
     return parser.parse_intermixed_args(list(argv))
@@ -184,7 +265,7 @@ def run_request(
     export_mesh(mesh, job.out, texture=texture, metadata=metadata)
     pictures = write_pictures(result, folder)
     timings = (*result.timings.items(), ("write", time.perf_counter() - start))
-    partial = AppResult(job.out, (), pictures, report(result, mesh, notes), timings)
+    partial = AppResult(job.out, (), pictures, report(result, mesh, notes), timings, input_view(mesh.vertices))
     if shown is not None:
         shown(partial)
     stage("downloads")

@@ -10,6 +10,7 @@ page removes them.
 
 import contextlib
 import itertools
+import math
 import queue
 import shutil
 import threading
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import gradio as gr  # this module is the app's Gradio edge: recon.app.cli checks that Gradio is installed first
 
-from recon.app.job import CAMERA_MODES, AppRequest, AppResult
+from recon.app.job import CAMERA_MODES, PAGE_LABELS, AppRequest, AppResult, page_number
 from recon.app.worker import RunFailed, WorkerPool
 from recon.errors import InputError, one_line
 
@@ -135,7 +136,8 @@ def build_page(settings: AppSettings, workers: WorkerPool):
     def outputs_of(result: AppResult) -> tuple:
         photo, depth, normals = (str(p) for p in result.pictures)
         timings = "| stage | seconds |\n|---|---:|\n" + "\n".join(f"| {n} | {t:.2f} |" for n, t in result.timings)
-        return str(result.mesh), photo, depth, normals, result.report, timings, [str(p) for p in result.downloads]
+        model = gr.Model3D(str(result.mesh), camera_position=result.view)  # the view opens at the input camera
+        return model, photo, depth, normals, result.report, timings, [str(p) for p in result.downloads]
 
     # Gradio passes the inputs by position, in the order of ``inputs`` below (the AppRequest's fields), and the
     # request and the progress bar by their annotations.
@@ -146,16 +148,16 @@ def build_page(settings: AppSettings, workers: WorkerPool):
         normal: str | None,
         mask: str | None,
         depth_kind: str,
-        depth_scale: float | None,
+        depth_scale: str,
         normal_convention: str,
         domain: str,
         camera: str,
-        camera_value: float | None,
-        median_depth: float | None,
+        camera_value: str,
+        median_depth: str,
         anchor: str,
         fusion: str,
-        prior_weight: float | None,
-        k: float | None,
+        prior_weight: str,
+        k: str,
         decimate: float,
         watertight: bool,
         request: gr.Request,
@@ -167,28 +169,36 @@ def build_page(settings: AppSettings, workers: WorkerPool):
             yield failed("upload a photo first, or run the built-in example")
             return
         try:
+            numbers = {
+                field: page_number(text, PAGE_LABELS[option])
+                for field, option, text in (
+                    ("depth_scale", "--depth-scale", depth_scale),
+                    ("camera_value", "--fov", camera_value),
+                    ("median_depth", "--median-depth", median_depth),
+                    ("prior_weight", "--prior-weight", prior_weight),
+                    ("k", "-k", k),
+                )
+            }
             anchor_values = parse_anchor(anchor)
         except InputError as error:
             yield failed(str(error))
             return
+        k_value = numbers.pop("k")
         app_request = AppRequest(
             photo=photo,
             depth=depth,
             normal=normal,
             mask=mask,
             depth_kind=depth_kind,
-            depth_scale=depth_scale,
             normal_convention=normal_convention,
             domain=domain,
             camera=camera,
-            camera_value=camera_value,
-            median_depth=median_depth,
             anchor=anchor_values,
             fusion=fusion,
-            prior_weight=prior_weight,
-            k=2.0 if k is None else k,
+            k=AppRequest.k if k_value is None else k_value,
             decimate=decimate,
             watertight=watertight,
+            **numbers,
         )
         yield from run(app_request, request.session_hash, progress)
 
@@ -205,29 +215,61 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                 with gr.Row():
                     run_button = gr.Button("Reconstruct", variant="primary", elem_id="reconstruct")
                     example_button = gr.Button("Run the built-in example", elem_id="example")
-                with gr.Accordion("Cues (optional: predicted by GeoWizard when missing)", open=False):
-                    depth = gr.File(label="Depth cue (.npy, 16-bit .png, .exr)", elem_id="depth")
-                    normal = gr.File(label="Normal cue (.npy, .png)", elem_id="normal")
-                    mask = gr.File(label="Mask (.png nonzero, .npy)", elem_id="mask")
-                    depth_kind = gr.Radio(["affine", "metric"], value="affine", label="Depth kind")
-                    depth_scale = gr.Number(None, label="16-bit depth PNG: stored value per metre")
-                    convention = gr.Dropdown(sorted(CONVENTIONS), value="geowizard", label="Normal convention")
-                domain = gr.Radio(list(DOMAINS), value="indoor", label="Scene domain")
-                with gr.Accordion("Camera", open=False):
-                    camera = gr.Radio(list(CAMERA_MODES), value=next(iter(CAMERA_MODES)), label="Camera from")
-                    camera_value = gr.Number(None, label="Value (degrees, pixels or mm)", minimum=0)
-                with gr.Accordion("Scale gauge", open=False):
-                    median_depth = gr.Number(None, label="Median depth, metres (empty: the domain's default)")
-                    anchor = gr.Textbox("", label="Or a known depth: ROW COL METRES", placeholder="e.g. 240 320 2.5")
-                with gr.Accordion("BiNI integration", open=False):
-                    fusion = gr.Dropdown(list(FUSIONS), value="auto", label="Fusion of the depth cue and the normals")
-                    prior_weight = gr.Number(
-                        None, label=f"Prior weight (fusion 'prior'; recommended {RECOMMENDED_PRIOR_WEIGHT:g})"
+                with gr.Accordion(
+                    "Cues (optional: predicted by GeoWizard when missing)", open=False, elem_id="cues-panel"
+                ):
+                    gr.Markdown(
+                        "Depth: `.npy`, 16-bit `.png`, `.exr`; normals: `.npy`, `.png`; mask: nonzero `.png`, `.npy`"
                     )
-                    k = gr.Number(2.0, label="Discontinuity sharpness k", minimum=0)
-                with gr.Accordion("Mesh", open=False):
-                    decimate = gr.Slider(0.05, 1.0, value=1.0, step=0.05, label="Keep this fraction of the faces")
-                    watertight = gr.Checkbox(False, label="Watertight (screened Poisson; vertex colours)")
+                    depth = gr.File(label=PAGE_LABELS["--depth"], elem_id="depth")
+                    normal = gr.File(label=PAGE_LABELS["--normal"], elem_id="normal")
+                    mask = gr.File(label=PAGE_LABELS["--mask"], elem_id="mask")
+                    depth_kind = gr.Radio(
+                        ["affine", "metric"], value="affine", label=PAGE_LABELS["--depth-kind"], elem_id="depth-kind"
+                    )
+                    depth_scale = number_field(
+                        "--depth-scale", "needed for a 16-bit PNG, e.g. 1000 for millimetres", "depth-scale"
+                    )
+                    convention = gr.Dropdown(
+                        sorted(CONVENTIONS),
+                        value="geowizard",
+                        label=PAGE_LABELS["--normal-convention"],
+                        elem_id="normal-convention",
+                    )
+                domain = gr.Radio(list(DOMAINS), value="indoor", label=PAGE_LABELS["--domain"], elem_id="domain")
+                with gr.Accordion("Camera", open=False, elem_id="camera-panel"):
+                    camera = gr.Radio(
+                        list(CAMERA_MODES), value=next(iter(CAMERA_MODES)), label="Camera from", elem_id="camera"
+                    )
+                    camera_value = number_field("--fov", "degrees, pixels or mm, as chosen above", "camera-value")
+                with gr.Accordion("Scale gauge", open=False, elem_id="gauge-panel"):
+                    median_depth = number_field("--median-depth", "empty: the domain's default", "median-depth")
+                    anchor = gr.Textbox(
+                        "",
+                        label=PAGE_LABELS["--anchor"],
+                        info="instead of the median: ROW COL METRES",
+                        placeholder="e.g. 240 320 2.5",
+                        elem_id="anchor",
+                    )
+                with gr.Accordion("BiNI integration", open=False, elem_id="bini-panel"):
+                    fusion = gr.Dropdown(list(FUSIONS), value="auto", label=PAGE_LABELS["--fusion"], elem_id="fusion")
+                    prior_weight = number_field(
+                        "--prior-weight",
+                        f"BiNI's depth-prior weight; given alone it means fusion 'prior' "
+                        f"(recommended {RECOMMENDED_PRIOR_WEIGHT:g})",
+                        "prior-weight",
+                    )
+                    k = number_field("-k", "empty: 2", "k")
+                with gr.Accordion("Mesh", open=False, elem_id="mesh-panel"):
+                    decimate = gr.Slider(
+                        0.05, 1.0, value=1.0, step=0.05, label=PAGE_LABELS["--decimate"], elem_id="decimate"
+                    )
+                    watertight = gr.Checkbox(
+                        False,
+                        label=PAGE_LABELS["--watertight"],
+                        info="screened Poisson; vertex colours",
+                        elem_id="watertight",
+                    )
             with gr.Column(scale=2):
                 model = gr.Model3D(label="Mesh", clear_color=(1.0, 1.0, 1.0, 1.0), height=480, elem_id="mesh")
                 with gr.Row():
@@ -260,14 +302,20 @@ def page_theme():
     return gr.themes.Default(font=system, font_mono=["ui-monospace", "monospace"])
 
 
+def number_field(option: str, info: str, elem_id: str):
+    """A text field for an optional number (see :func:`recon.app.job.page_number`), labelled as the page names
+    ``option``."""
+    return gr.Textbox("", label=PAGE_LABELS[option], info=info, placeholder="auto", elem_id=elem_id)
+
+
 def parse_anchor(text: str) -> tuple[float, float, float] | None:
-    """The known-depth field, "ROW COL METRES", as three numbers (None when empty)."""
+    """The known-depth field, "ROW COL METRES", as three finite numbers (None when empty)."""
     if not text or not text.strip():
         return None
     try:
         values = tuple(float(v) for v in text.split())
     except ValueError:
         values = ()
-    if len(values) != 3:
-        raise InputError(f"a known depth is ROW COL METRES (three numbers), got {text!r}")
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise InputError(f"{PAGE_LABELS['--anchor']!r} is ROW COL METRES (three finite numbers), got {text.strip()!r}")
     return values

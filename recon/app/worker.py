@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from recon.app.job import AppRequest, AppResult
+from recon.app.job import AppRequest, AppResult, in_page_words
 from recon.errors import one_line
 
 __all__ = ["RunFailed", "Worker", "WorkerPool"]
@@ -224,6 +224,7 @@ def page_message(error: BaseException, request: AppRequest, folder: "str | Path"
     else:
         log.error("reconstruction failed", exc_info=error)
         message = f"the reconstruction failed: unexpected {type(error).__name__}: {one_line(error)}"
+    message = in_page_words(message)
     for path in request.uploads().values():
         message = message.replace(str(path), Path(path).name)
     return message.replace(str(Path(folder)), "the output")

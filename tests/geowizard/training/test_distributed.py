@@ -68,13 +68,20 @@ def _torchrun() -> list[str]:
 
 
 def _one_sample_config(tiny_config, tmp_path: Path, **settings):
-    """One sample per micro-batch from a two-scene folder, lr 1e-3, no logging."""
+    """One sample per micro-batch from a two-scene folder, plain SGD at lr 1e-3, no logging.
+
+    Two processes reduce the gradients in another order than one process accumulating, and that order
+    changes their last bits on some CPUs. SGD's step is linear in the gradient, so the weights then differ
+    by about lr * steps * eps * |g|, far below the bound of the tests; Adam would scale the last bits of a
+    tiny gradient up to a step of the full learning rate, a difference that is no property of the code.
+    """
     write_folder(tmp_path / "data")
     return dataclasses.replace(
         tiny_config,
         datasets=(str(tmp_path / "data"),),
         resolution=(32, 48),
         train_batch_size=1,
+        optimizer="sgd",
         learning_rate=1e-3,
         gradient_checkpointing=False,
         report_to="none",

@@ -3,11 +3,13 @@
 import io
 import json
 import os
+import queue
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import zipfile
 
@@ -18,7 +20,7 @@ from PIL import Image
 
 from recon.example import example_scene
 from tests.conftest import tiny_predictor_options
-from tests.recon.app.test_job import vertex_colors
+from tests.recon.app.test_job import load_mesh, vertex_colors
 
 pytestmark = pytest.mark.slow
 
@@ -43,7 +45,11 @@ def browser():
 
 
 class ServedApp:
-    """``recon-app`` on a free port of this machine, its temporary files under ``tmp``."""
+    """``recon-app`` on a free port of this machine, its temporary files under ``tmp``.
+
+    Its output is read to the end by a thread of its own, so an app that logs more than a pipe holds
+    never blocks on a write (and so never fails to stop).
+    """
 
     def __init__(self, tmp, *options: str) -> None:
         with socket.socket() as probe:
@@ -55,8 +61,15 @@ class ServedApp:
         command = [sys.executable, "-m", "recon", "app", "--port", str(port), *options]
         self.process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.url = f"http://127.0.0.1:{port}/"
-        line = self.process.stdout.readline()  # the first line: "serving URL", or the error that stopped it
+        self.lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=self._read_output, daemon=True).start()
+        line = self.lines.get(timeout=300)  # the first line: "serving URL", or the error that stopped it
         assert line.startswith(f"recon-app: serving {self.url}"), line
+
+    def _read_output(self) -> None:
+        for line in self.process.stdout:
+            self.lines.put(line)
+        self.lines.put("")  # the app closed its output: it is stopping
 
     @property
     def root(self):
@@ -68,10 +81,11 @@ class ServedApp:
     def sessions(self):
         return self.root / "sessions"
 
-    def stop(self) -> int:
-        self.process.send_signal(signal.SIGINT)
+    def stop(self, signum: int = signal.SIGINT) -> int:
+        """Signal the app and wait until it has exited (it removes its files first)."""
+        self.process.send_signal(signum)
         try:
-            return self.process.wait(timeout=60)
+            return self.process.wait(timeout=300)  # a bound for a broken app, not a pause: exit ends the wait
         finally:
             self.process.kill()
 
@@ -142,7 +156,7 @@ def check_downloads(page, tmp_path) -> dict[str, bytes]:
     files = {href.rsplit("/", 1)[-1]: download(page, href) for href in links}
     assert sorted(files) == sorted(["mesh.glb", "mesh.ply", "mesh_obj.zip", "cues_monosdf.zip", "cues_nerfstudio.zip"])
     for name in ("mesh.glb", "mesh.ply"):
-        mesh = trimesh.load(io.BytesIO(files[name]), file_type=name.split(".")[1], force="mesh", process=False)
+        mesh = load_mesh(io.BytesIO(files[name]), name.split(".")[1])
         assert len(mesh.faces) > 0 and len(vertex_colors(mesh)) == len(mesh.vertices)
     with zipfile.ZipFile(io.BytesIO(files["mesh_obj.zip"])) as archive:
         archive.extractall(tmp_path / "obj")
@@ -205,6 +219,18 @@ def test_the_example_in_a_browser_bad_uploads_and_downloads(browser, served, tmp
     assert not list(app.tmp.glob("recon-app-*"))
 
 
+def test_sigterm_stops_the_app_and_removes_the_users_files(browser, served, tmp_path):
+    app = served()
+    page = browser.new_page()
+    page.goto(app.url)
+    photo = tmp_path / "mine.png"
+    Image.fromarray(example_scene(64, 48).image).save(photo)
+    upload(page, photo)
+    assert list(app.root.rglob("mine.png"))  # the upload is on the server
+    assert app.stop(signal.SIGTERM) == 0
+    assert not list(app.tmp.glob("recon-app-*"))
+
+
 def test_a_photo_predicted_by_the_tiny_checkpoint(browser, served, tmp_path):
     from geowizard.testing import save_tiny_checkpoint
 
@@ -238,5 +264,104 @@ def test_the_limits_of_a_shared_machine(browser, served, tmp_path):
     page.wait_for_selector("#report >> text=/0.0144 megapixels, over the limit of 0.01/", timeout=60_000)
     page.click("#example")  # the full-size example takes longer than 2 s
     page.wait_for_selector("#report >> text=/2 s time limit/", timeout=60_000)
+    text = page.inner_text("body")
+    assert "Traceback" not in text and str(app.tmp) not in text
+
+
+def choose(page, field: str, option: str) -> None:
+    """Pick ``option`` in the page's radio group or dropdown ``field`` (an elem_id)."""
+    radio = page.locator(f"#{field} label:has-text('{option}')")
+    if radio.count():
+        radio.first.click()
+        return
+    page.locator(f"#{field} input").click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def type_into(page, field: str, text: str) -> None:
+    page.locator(f"#{field} :is(input, textarea)").first.fill(text)
+
+
+def give_file(page, field: str, path, attempts: int = 3) -> None:
+    """Give the file input ``field`` a file and wait until the page lists it; on Gradio's upload race (see
+    :func:`upload`) the input is still there, and the file is given again."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    for attempt in range(attempts):
+        page.set_input_files(f"#{field} input[type=file]", str(path))
+        try:
+            page.wait_for_selector(f"#{field} >> text={path.name}", timeout=20_000)
+            return
+        except PlaywrightTimeout:
+            if attempt == attempts - 1:
+                page.screenshot(path=path.parent / f"upload-{field}.png", full_page=True)
+                raise
+
+
+def test_a_user_opens_every_panel_uploads_cues_and_changes_each_option(browser, served, tmp_path):
+    """The whole form, as a user fills it: the mesh is the one recon-mesh makes of the same files and options."""
+    from recon.cli import main
+    from recon.io import write_depth
+
+    scene = example_scene(128, 96)
+    Image.fromarray(scene.image).save(tmp_path / "photo.png")
+    write_depth(tmp_path / "depth.png", scene.depth_affine + 1.0, scale=1000.0)  # 16-bit PNG, 1000 per unit
+    np.save(tmp_path / "normal.npy", scene.normals_cv)
+    app = served()
+    page = browser.new_page(viewport={"width": 1400, "height": 1400})
+    page.goto(app.url)
+    page.wait_for_selector("#example")
+    upload(page, tmp_path / "photo.png")  # first: its retry reloads the page, which closes the panels
+    for panel in ("cues-panel", "camera-panel", "gauge-panel", "bini-panel", "mesh-panel"):
+        page.locator(f"#{panel} > button").first.click()
+    give_file(page, "depth", tmp_path / "depth.png")
+    give_file(page, "normal", tmp_path / "normal.npy")
+    type_into(page, "depth-scale", "1000")
+    choose(page, "normal-convention", "opencv")
+    choose(page, "domain", "object")
+    choose(page, "camera", "horizontal field of view (degrees)")
+    type_into(page, "camera-value", "60")
+    type_into(page, "median-depth", "2.5")
+    choose(page, "fusion", "prior")
+    type_into(page, "prior-weight", "0.02")
+    type_into(page, "k", "3")
+    page.locator("#decimate input[type=number]").fill("0.5")
+    page.locator("#decimate input[type=number]").press("Tab")
+    page.click("#reconstruct")
+    wait_for_run(page)
+    page.screenshot(path=tmp_path / "form.png", full_page=True)
+    files = check_downloads(page, tmp_path)
+
+    cues = ["--depth", str(tmp_path / "depth.png"), "--depth-scale", "1000", "--normal", str(tmp_path / "normal.npy")]
+    options = ["--normal-convention", "opencv", "--domain", "object", "--fov", "60", "--median-depth", "2.5"]
+    options += ["--fusion", "prior", "--prior-weight", "0.02", "-k", "3", "--decimate", "0.5", "--quiet"]
+    assert main([str(tmp_path / "photo.png"), str(tmp_path / "cli.glb"), *cues, *options]) == 0
+    on_page = trimesh.load(io.BytesIO(files["mesh.glb"]), file_type="glb", force="mesh", process=False)
+    from_cli = trimesh.load(tmp_path / "cli.glb", force="mesh", process=False)
+    assert np.array_equal(on_page.faces, from_cli.faces)
+    np.testing.assert_allclose(on_page.vertices, from_cli.vertices, rtol=0, atol=1e-6)
+    assert "fx = 110.9 px" in page.locator("#report").inner_text()  # 60 degrees over 128 pixels
+
+    # Two ways to give the scale at once: refused, in the page's words.
+    choose(page, "depth-kind", "metric")
+    type_into(page, "anchor", "48 64 2.0")
+    page.click("#reconstruct")
+    page.wait_for_selector("#report >> text=/not allowed with/", timeout=60_000)
+    refused = page.locator("#report").inner_text()
+    assert "'Median depth, metres'" in refused and "'Known depth'" in refused and "--" not in refused, refused
+
+    # The anchor alone, and the watertight surface: a Poisson mesh, as recon-mesh makes it.
+    type_into(page, "median-depth", "")
+    page.locator("#watertight input[type=checkbox]").check()
+    page.click("#reconstruct")
+    page.wait_for_selector("#report >> text=/Poisson|vertices/", timeout=240_000)
+    wait_for_run(page)
+    files = check_downloads(page, tmp_path)
+    options = [o for o in options if o not in ("--median-depth", "2.5")]
+    watertight = [*cues, *options, "--depth-kind", "metric", "--anchor", "48", "64", "2.0", "--watertight"]
+    assert main([str(tmp_path / "photo.png"), str(tmp_path / "cli_watertight.glb"), *watertight]) == 0
+    on_page = trimesh.load(io.BytesIO(files["mesh.glb"]), file_type="glb", force="mesh", process=False)
+    from_cli = trimesh.load(tmp_path / "cli_watertight.glb", force="mesh", process=False)
+    np.testing.assert_allclose(on_page.bounds, from_cli.bounds, rtol=0, atol=0.01 * np.ptp(from_cli.bounds))
     text = page.inner_text("body")
     assert "Traceback" not in text and str(app.tmp) not in text

@@ -32,10 +32,25 @@ def scene_request(folder, **settings) -> AppRequest:
     return AppRequest(**{**files, "normal_convention": "opencv", **settings})
 
 
+def load_mesh(source, file_type: str | None = None) -> trimesh.Trimesh:
+    """The one mesh of a file (a path, or bytes with ``file_type``), as written.
+
+    Not ``force="mesh"``: its concatenation drops the vertex attributes where trimesh keeps the COLOR_0
+    of a glTF primitive that also has a material (the watertight GLB).
+    """
+    loaded = trimesh.load(source, file_type=file_type, process=False)
+    if isinstance(loaded, trimesh.Scene):
+        (loaded,) = loaded.geometry.values()
+    return loaded
+
+
 def vertex_colors(mesh: trimesh.Trimesh) -> np.ndarray:
-    """(V, 4) uint8 colours of a loaded mesh, from its texture when it has one."""
-    visual = mesh.visual if mesh.visual.kind == "vertex" else mesh.visual.to_color()
-    return np.asarray(visual.vertex_colors)
+    """(V, 4) uint8 colours of a loaded mesh: its vertex colours, or its texture's at the vertices."""
+    if mesh.visual.kind == "vertex":
+        return np.asarray(mesh.visual.vertex_colors)
+    if getattr(mesh.visual.material, "baseColorTexture", None) is None and "color" in mesh.visual.vertex_attributes:
+        return np.asarray(mesh.visual.vertex_attributes["color"])
+    return np.asarray(mesh.visual.to_color().vertex_colors)
 
 
 def test_a_request_is_a_recon_mesh_command_line(tmp_path):
@@ -79,7 +94,7 @@ def test_the_page_writes_what_recon_mesh_writes_and_every_download_opens(small_s
     names = [p.name for p in result.downloads]
     assert names == ["mesh.glb", "mesh.ply", "mesh_obj.zip", "cues_monosdf.zip", "cues_nerfstudio.zip"]
     for path in result.downloads[:2]:
-        mesh = trimesh.load(path, force="mesh", process=False)
+        mesh = load_mesh(path)
         assert len(mesh.faces) > 1000 and len(vertex_colors(mesh)) == len(mesh.vertices)
     with zipfile.ZipFile(run / "mesh_obj.zip") as archive:
         assert sorted(archive.namelist()) == ["mesh.mtl", "mesh.obj", "mesh_texture.png"]
@@ -158,3 +173,23 @@ def test_the_worker_enforces_the_time_limit_survives_a_crash_and_serves_the_next
         assert worker._process.is_alive()
     finally:
         worker.stop()
+
+
+def test_a_refused_setting_is_named_by_its_page_field_and_the_view_opens_at_the_input_camera(small_scene, tmp_path):
+    from recon.app.job import PAGE_LABELS
+
+    for setting, option in (("depth_scale", "--depth-scale"), ("median_depth", "--median-depth"), ("k", "-k")):
+        with pytest.raises(InputError) as refused:
+            run_request(scene_request(small_scene, **{setting: -1.0}), tmp_path / setting)
+        assert PAGE_LABELS[option] in str(refused.value) and option + " " not in str(refused.value)
+    run = tmp_path / "run"
+    run.mkdir()
+    result = run_request(scene_request(small_scene), run)
+    mesh = trimesh.load(result.mesh, force="mesh", process=False)
+    alpha, beta, radius = result.view
+    centre = (mesh.bounds[0] + mesh.bounds[1]) / 2  # what the viewer orbits
+    # Gradio's viewer (Babylon.js, right-handed) puts the camera at centre + radius (cos a sin b, cos b, sin a sin b).
+    a, b = np.radians([alpha, beta])
+    eye = centre + radius * np.array([np.cos(a) * np.sin(b), np.cos(b), np.sin(a) * np.sin(b)])
+    assert np.abs(eye).max() < 1e-6 * radius, (eye, centre)  # the input camera (float32 vertices): the glTF origin
+    assert centre[2] < 0  # the scene lies in front of the input camera (glTF: along -z)

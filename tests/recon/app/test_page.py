@@ -42,3 +42,27 @@ def test_the_server_listens_on_this_machine_only_unless_told():
     args = build_parser().parse_args([])
     assert (args.host, args.port, args.share, args.workers) == ("127.0.0.1", 7860, False, 1)
     assert args.max_upload_mb > 0 and args.max_pixels > 0 and args.time_limit > 0
+
+
+def test_an_empty_number_field_is_the_default_and_a_bad_one_names_the_field():
+    from recon.app.job import PAGE_LABELS, page_number
+
+    label = PAGE_LABELS["--median-depth"]
+    assert page_number("", label) is None and page_number("  auto ", label) is None and page_number(None, label) is None
+    assert page_number(" 2.5 ", label) == 2.5 and page_number("0", label) == 0.0  # 0 is a value, refused downstream
+    for text in ("abc", "1e309", "nan", "-inf"):
+        with pytest.raises(InputError, match=label):
+            page_number(text, label)
+    with pytest.raises(InputError, match="three finite numbers"):
+        parse_anchor("10 20 1e309")
+
+
+def test_recon_mesh_options_in_a_message_are_named_as_the_page_names_them():
+    from recon.app.job import PAGE_LABELS, in_page_words
+
+    worded = in_page_words("argument --depth-scale: must be positive, got '0'")
+    assert worded == f"{PAGE_LABELS['--depth-scale']!r}: must be positive, got '0'"
+    assert in_page_words("-k must be >= 0; see --median-depth") == (
+        f"{PAGE_LABELS['-k']!r} must be >= 0; see {PAGE_LABELS['--median-depth']!r}"
+    )
+    assert in_page_words("a depth-scale of --nonsense, file-k.png") == "a depth-scale of --nonsense, file-k.png"
