@@ -286,11 +286,13 @@ def image_size(
     try:
         with pillow_pixel_limit_lifted(), Image.open(path) as image:
             width, height = image.size
-            orientation = _exif_orientation(image)
+            check_pixel_count(width, height, max_pixels, path)  # before anything else is read
+            orientation = _exif_orientation(image) if upright else 1
+    except InputError:
+        raise
     except Exception as error:  # as in open_image
         raise InputError(f"not a readable image ({_reason(error, path)})", path) from None
-    check_pixel_count(width, height, max_pixels, path)
-    return (height, width) if upright and orientation in (5, 6, 7, 8) else (width, height)
+    return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
 
 
 def exif_intrinsics(path: "str | os.PathLike[str]") -> "Intrinsics | None":
@@ -308,9 +310,15 @@ def exif_intrinsics(path: "str | os.PathLike[str]") -> "Intrinsics | None":
 
 
 def _exif_orientation(image: "PILImage.Image") -> int:
-    """EXIF Orientation (1-8; 1 when absent or unreadable)."""
+    """EXIF Orientation (1-8; 1 when absent or unreadable), from the blocks read with the header.
+
+    Pillow's PNG reader decodes the whole image to look for an eXIf chunk after the pixels (a 300 KB PNG
+    of 50,000 x 50,000 pixels took 2.4 GB); the base class reads the EXIF and XMP blocks found so far.
+    """
+    from PIL import Image
+
     try:
-        value = int(image.getexif().get(0x0112, 1))
+        value = int(Image.Image.getexif(image).get(0x0112, 1))
     except Exception:  # damaged EXIF
         return 1
     return value if 1 <= value <= 8 else 1

@@ -3,6 +3,7 @@ import pytest
 from PIL import Image
 
 from recon.conventions import CONVENTIONS, convert_normals
+from recon.errors import InputError
 from recon.io import atomic_output, read_depth, read_normals, write_bytes_atomic, write_depth, write_normals
 from tests.conftest import shared_path
 
@@ -259,3 +260,26 @@ def test_a_streamed_json_is_what_json_dumps_writes(tmp_path, head, items):
     path = write_json_streamed(tmp_path / "meta.json", head, "frames", generated())
     assert consumed == items
     assert path.read_text() == json.dumps({**head, "frames": items}, indent=2) + "\n"
+
+
+@pytest.mark.parametrize("suffix, orientation", [(".png", 6), (".png", None), (".jpg", 6), (".webp", None)])
+def test_image_size_reads_the_header_and_exif_block_without_decoding_a_pixel(
+    tmp_path, monkeypatch, suffix, orientation
+):
+    """Pillow's PNG reader decodes the whole image to look for EXIF when the header has none."""
+    from PIL import Image, ImageFile
+
+    from recon.io import image_size
+
+    exif = Image.Exif()
+    exif[0x0112] = orientation  # 6: rotated, the upright image is 30 wide, 40 high
+    path = tmp_path / f"photo{suffix}"
+    Image.new("RGB", (40, 30)).save(path, **({} if orientation is None else {"exif": exif.tobytes()}))
+
+    decoded = []  # recorded, not raised: a reader may catch what a damaged file raises
+    monkeypatch.setattr(ImageFile.ImageFile, "load", lambda image: decoded.append(image))
+    upright = (30, 40) if orientation == 6 else (40, 30)
+    assert image_size(path) == upright and image_size(path, upright=False) == (40, 30)
+    assert decoded == []
+    with pytest.raises(InputError, match="over the limit"):
+        image_size(path, max_pixels=100)
