@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from recon.errors import shown
+
 __all__ = ["PRESETS", "TrainConfig", "load_config", "save_config"]
 
 
@@ -37,7 +39,10 @@ class TrainConfig:
     """v1: where the CLIP image encoder and its preprocessing come from (the reference's hard-coded id)."""
     image_embed_dim: int = 768
     """v1: width of the CLIP image embedding, the UNet's cross-attention width."""
-    optimizer: Literal["adamw", "adam"] = "adamw"
+    optimizer: Literal["adamw", "adam", "sgd"] = "adamw"
+    """``sgd`` is plain gradient descent (no momentum): its step is linear in the gradient, so two runs whose
+    gradients differ in the last bits (another reduction order) stay as close; Adam divides by the gradient's
+    running size and turns such bits of a tiny gradient into steps of the full learning rate."""
     learning_rate: float = 3e-5
     weight_decay: float = 0.01
     """Applied to every parameter, norms and biases included, as the reference does."""
@@ -88,7 +93,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name, hint in _field_types().items():  # every setting has its annotated type (Literal choices too)
             if not _conforms(getattr(self, name), hint):
-                raise ValueError(f"{name} must be {_describe(hint)}, got {getattr(self, name)!r}")
+                raise ValueError(f"{name} must be {_describe(hint)}, got {shown(getattr(self, name))}")
         if self.init == "geowizard" and not self.checkpoint:
             raise ValueError("init='geowizard' fine-tunes a released checkpoint: give checkpoint")
         at_least = dict.fromkeys(_POSITIVE_INTEGERS, 1) | {"dataloader_num_workers": 0, "lr_warmup_steps": 0}
@@ -96,6 +101,9 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and value < low:
                 raise ValueError(f"{name} must be {'positive' if low else '0 or more'}, got {value!r}")
+            high = _AT_MOST.get(name, MAX_COUNT)
+            if value is not None and value > high:
+                raise ValueError(f"{name} must be at most {high:,}, got {shown(value)}")
         if self.lora_rank is not None and self.init != "geowizard":
             # From SD2, v1's cross-attention keys and values are random: frozen under adapters, they stay so.
             raise ValueError("lora_rank fine-tunes a released checkpoint: set init: geowizard and its checkpoint")
@@ -104,14 +112,31 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not (self.weight_decay >= 0 and 0 < self.ema_max_decay < 1 and 0 < self.noise_discount <= 1):
             raise ValueError("weight_decay must be >= 0, ema_max_decay in (0, 1) and noise_discount in (0, 1]")
-        if any(side < 8 or side % 8 for side in self.resolution):
+        if any(side < 8 or side % 8 or side > MAX_SIDE for side in self.resolution):
             raise ValueError(
-                f"resolution must be (height, width) in multiples of 8 (the latent grid), got {self.resolution}"
+                f"resolution must be (height, width) in multiples of 8 (the latent grid) up to {MAX_SIDE}, "
+                f"got {shown(self.resolution)}"
             )
         low, high = self.noise_ratio_range
         if not 1 < low < high:
             raise ValueError(f"noise_ratio_range must be (low, high) with 1 < low < high, got {self.noise_ratio_range}")
 
+
+#: The largest count any integer setting may hold (steps, epochs, seeds aside): a typo such as 10^20 would
+#: otherwise run for ever or allocate without bound.
+MAX_COUNT = 10**9
+#: Tighter physical bounds: what fits a machine's memory at all.
+_AT_MOST = {
+    "train_batch_size": 4096,
+    "gradient_accumulation_steps": 65_536,
+    "validation_num_inference_steps": 1000,
+    "image_embed_dim": 8192,
+    "noise_levels": 1000,
+    "lora_rank": 4096,
+    "dataloader_num_workers": 1024,
+}
+#: The longest side of a training crop, pixels.
+MAX_SIDE = 8192
 
 #: Integer settings that must be at least 1 (when set).
 _POSITIVE_INTEGERS = (
@@ -190,22 +215,21 @@ def load_config(path: "str | os.PathLike[str]") -> TrainConfig:
     ``output_dir`` and the datasets; for ``base``, ``checkpoint`` and ``image_encoder`` when the path exists
     there (otherwise they are Hub ids).
     """
-    import yaml
-
-    from recon.errors import InputError, one_line
+    from recon.errors import InputError
+    from recon.structured import read_yaml
 
     path = Path(path)
     try:
-        values = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as error:
-        raise InputError(f"cannot read the run file ({one_line(error)})", path) from None
+        values = read_yaml(path) or {}
+    except InputError as error:
+        raise InputError(f"cannot read the run file ({error.what})", path) from None
     if not isinstance(values, dict):
         raise InputError("a run file is a mapping of settings", path)
     preset = values.pop("preset", "reference")
-    if preset not in PRESETS:
-        raise InputError(f"unknown preset {preset!r}; use one of {', '.join(PRESETS)}", path)
+    if not isinstance(preset, str) or preset not in PRESETS:
+        raise InputError(f"unknown preset {shown(preset)}; use one of {', '.join(PRESETS)}", path)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(values) - names)
+    unknown = sorted(shown(key) for key in set(values) - names)
     if unknown:
         raise InputError(f"unknown settings {', '.join(unknown)}", path)
     values = {k: tuple(v) if k in _TUPLES and isinstance(v, list) else v for k, v in values.items()}

@@ -150,7 +150,7 @@ def micro_batch_generator(seed: int, index: int, device: "str | torch.device" = 
 
 
 def make_optimizer(unet, config: TrainConfig) -> torch.optim.Optimizer:
-    """AdamW (or Adam) with two groups: the class embedding at ``class_embedding_lr_mult`` times the rate.
+    """AdamW (or Adam, or plain SGD) with two groups: the class embedding at ``class_embedding_lr_mult`` times the rate.
 
     Weight decay applies to every parameter, norms and biases included, as in the reference.
     """
@@ -162,6 +162,8 @@ def make_optimizer(unet, config: TrainConfig) -> torch.optim.Optimizer:
         {"params": rest, "lr": config.learning_rate},
         {"params": embedding, "lr": config.learning_rate * config.class_embedding_lr_mult},
     ]
+    if config.optimizer == "sgd":
+        return torch.optim.SGD(groups, momentum=0.0, weight_decay=config.weight_decay)
     if config.optimizer == "adam":
         return torch.optim.Adam(groups, betas=(0.9, 0.999), eps=1e-8, weight_decay=config.weight_decay)
     return torch.optim.AdamW(groups, betas=(0.9, 0.999), eps=1e-8, weight_decay=config.weight_decay)

@@ -97,12 +97,24 @@ def test_two_processes_train_as_one_process_accumulating_two_micro_batches(tiny_
     assert (one["processes"], two["processes"]) == (1, 2)
     assert two["backend"] == "gloo"
     assert one["losses"] == pytest.approx(two["losses"], rel=1e-6)
-    start = _train(tmp_path, dataclasses.replace(config, learning_rate=1e-12), "untrained", [sys.executable])
-    for name, weight in one["unet"].items():
-        difference = (two["unet"][name] - weight).norm()
-        assert difference <= 1e-6 * weight.norm() + 1e-12, name
-    moved = sum(float((one["unet"][n] - start["unet"][n]).norm()) for n in one["unet"])
+    start = _untrained(tmp_path, config)
+    _assert_same_steps(two["unet"], one["unet"], start)
+    moved = sum(float((one["unet"][n] - start[n]).norm()) for n in one["unet"])
     assert moved > 1e-3  # three steps at lr 1e-3 changed the weights, so the agreement above is not vacuous
+
+
+def _untrained(tmp_path: Path, config) -> dict:
+    """The weights a run starts from (the same seed, a learning rate too small to move them)."""
+    return _train(tmp_path, dataclasses.replace(config, learning_rate=1e-12), "untrained", [sys.executable])["unet"]
+
+
+def _assert_same_steps(weights: dict, expected: dict, start: dict) -> None:
+    """``weights`` took the steps of ``expected``: equal up to float32 rounding of the weights (1e-6 of their
+    size) and of the steps' gradients, which sum many terms that may cancel (1e-4 of how far they moved; a
+    zero-initialised bias moves by 1e-5 and differs by 1e-11 between reduction orders)."""
+    for name, weight in expected.items():
+        difference = (weights[name] - weight).norm()
+        assert difference <= 1e-6 * weight.norm() + 1e-4 * (weight - start[name]).norm() + 1e-12, name
 
 
 @pytest.mark.slow
@@ -115,5 +127,4 @@ def test_a_run_resumes_on_two_processes_where_one_left_off(tiny_config, tmp_path
     two_processes = dataclasses.replace(config, gradient_accumulation_steps=1)
     switched = _train(tmp_path, two_processes, "second", _torchrun(), resume=True, run="switched")
     assert switched["processes"] == 2 and switched["losses"] == pytest.approx(straight["losses"], rel=1e-6)
-    for name, weight in straight["unet"].items():
-        assert (switched["unet"][name] - weight).norm() <= 1e-6 * weight.norm() + 1e-12, name
+    _assert_same_steps(switched["unet"], straight["unet"], _untrained(tmp_path, one_process))
