@@ -383,15 +383,16 @@ def _one_of(name: str, value, alias: str, alias_value, default):
 
 def _saved_pipeline(path_or_repo_id) -> dict | None:
     """The model_index.json of a folder written by :meth:`GeoWizardPipeline.save_pretrained`, else None."""
-    import json
+    from recon.errors import InputError
+    from recon.structured import read_json
 
     index = Path(path_or_repo_id) / "model_index.json"
     if not index.is_file():
         return None
     try:
-        config = json.loads(index.read_text())
-    except (OSError, ValueError) as error:
-        raise CheckpointError(f"not a readable model_index.json ({error})", index) from None
+        config = read_json(index)
+    except InputError as error:
+        raise CheckpointError(f"not a readable model_index.json ({error.what})", index) from None
     return config if isinstance(config, dict) and config.get("_class_name") == "GeoWizardPipeline" else None
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import reprlib
 from pathlib import Path
 
 #: The longest description an :class:`InputError` keeps whole.
@@ -36,3 +37,19 @@ class InputError(ValueError):
 def one_line(error: BaseException) -> str:
     """An error's message on one line (its type's name when it has none), as the tools print it."""
     return " ".join(str(error).split()) or type(error).__name__
+
+
+def _short_repr() -> reprlib.Repr:
+    short = reprlib.Repr()  # keyword arguments need Python 3.12
+    short.maxlevel, short.maxdict, short.maxlist, short.maxtuple, short.maxset = 2, 4, 4, 4, 4
+    short.maxstring, short.maxlong, short.maxother = 60, 40, 60
+    return short
+
+
+_SHOWN = _short_repr()
+
+
+def shown(value) -> str:
+    """A value quoted from a file, cut to a few dozen characters whatever its size or depth (a YAML alias bomb,
+    a 10^20-digit number): messages quote what they refuse without formatting all of it."""
+    return _SHOWN.repr(value)

@@ -33,6 +33,7 @@ from pathlib import Path
 
 from recon.errors import InputError
 from recon.spill import SpilledRecords, first_repeat
+from recon.structured import read_json
 
 # The (temporary, target) pairs waiting in the current output_set, or None outside one.
 _STAGED: contextvars.ContextVar["_StagedFiles | None"] = contextvars.ContextVar("recon_staged_outputs", default=None)
@@ -252,13 +253,12 @@ def read_manifest(folder: "str | os.PathLike[str]", name: str) -> set[Path]:
     A folder command skips them when it looks for inputs, so its own
     outputs never become inputs of a rerun.
     """
-    import json
 
     record = Path(folder) / name
     if not record.is_file():
         return set()
     try:
-        names = json.loads(record.read_text())["files"]
+        names = read_json(record)["files"]
         return {(Path(folder) / entry).resolve() for entry in names if isinstance(entry, str)}
     except (OSError, ValueError, KeyError, TypeError, RecursionError):
         return set()

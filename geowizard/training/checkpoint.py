@@ -15,9 +15,27 @@ from pathlib import Path
 
 import torch
 
-from recon.errors import InputError, one_line
+from recon.errors import InputError, one_line, shown
 
-__all__ = ["complete_checkpoints", "is_lora", "latest_checkpoint", "load_weights", "save_weights", "weights_to_export"]
+__all__ = [
+    "complete_checkpoints",
+    "is_lora",
+    "latest_checkpoint",
+    "load_weights",
+    "read_trainer_state",
+    "save_weights",
+    "weights_to_export",
+]
+
+#: The typed fields of ``trainer_state.json``: (type, required). Optional ones are absent in older checkpoints.
+STATE_FIELDS = {
+    "global_step": (int, True),
+    "losses": (list, True),
+    "global_batch": (int, False),
+    "config_hash": (str, False),
+    "settings": (dict, False),
+    "best_score": (float, False),
+}
 
 _STEP_FOLDER = re.compile(r"^step-(\d{8})$")
 
@@ -35,6 +53,38 @@ def latest_checkpoint(folder: Path, *, purpose: str = "to resume from") -> Path:
     if not found:
         raise InputError(f"no complete checkpoint {purpose}", folder)
     return found[-1]
+
+
+def read_trainer_state(checkpoint: Path) -> dict:
+    """``checkpoint/trainer_state.json``, each field of :data:`STATE_FIELDS` checked for its type and range.
+
+    Raises
+    ------
+    InputError
+        Naming the file and the field: missing, damaged, of the wrong type, a negative step, losses that
+        are not numbers.
+    """
+    from recon.structured import read_json
+
+    path = Path(checkpoint) / "trainer_state.json"
+    try:
+        state = read_json(path)
+    except InputError as error:
+        raise InputError(f"not a complete checkpoint ({error.what})", path) from None
+    if not isinstance(state, dict):
+        raise InputError("not a complete checkpoint (a trainer state is a JSON object)", path)
+    for name, (kind, required) in STATE_FIELDS.items():
+        value = state.get(name)
+        if value is None and not required:
+            continue
+        numeric = kind is float and isinstance(value, int)
+        if isinstance(value, bool) or not (isinstance(value, kind) or numeric):
+            raise InputError(f"field {name} must be {kind.__name__}, got {shown(value)}", path)
+    if state["global_step"] < 0 or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in state["losses"]
+    ):
+        raise InputError("field global_step must be >= 0 and losses a list of numbers", path)
+    return state
 
 
 def is_lora(unet) -> bool:

@@ -13,14 +13,13 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from pathlib import Path
 
 from geowizard.loading import disable_loading_bars
 from recon.cli_common import positive_float
-from recon.errors import InputError, one_line
+from recon.errors import InputError
 
 __all__ = ["add_commands", "run_command"]
 
@@ -114,7 +113,7 @@ def train(args: argparse.Namespace) -> int:
 def export(args: argparse.Namespace) -> int:
     import torch
 
-    from geowizard.training.checkpoint import latest_checkpoint, weights_to_export
+    from geowizard.training.checkpoint import latest_checkpoint, read_trainer_state, weights_to_export
     from geowizard.training.config import load_config
     from geowizard.training.export import export_release
     from geowizard.training.step import training_pipeline
@@ -130,12 +129,7 @@ def export(args: argparse.Namespace) -> int:
         raise InputError("not a training run folder nor one of its checkpoints", checkpoint)
     run = checkpoint.parent.parent
     config = load_config(run / "config.yaml")
-    state_path = checkpoint / "trainer_state.json"
-    try:
-        state = json.loads(state_path.read_text())
-        step = int(state["global_step"])
-    except (OSError, ValueError, KeyError, TypeError) as error:
-        raise InputError(f"not a complete checkpoint ({one_line(error)})", state_path) from None
+    step = read_trainer_state(checkpoint)["global_step"]
     torch.manual_seed(0)
     pipe = training_pipeline(config)
     weights = weights_to_export(pipe.unet, checkpoint, use_ema=not args.no_ema)

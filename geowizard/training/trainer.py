@@ -29,7 +29,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geowizard.training.checkpoint import complete_checkpoints, latest_checkpoint, load_weights, save_weights
+from geowizard.training.checkpoint import (
+    complete_checkpoints,
+    latest_checkpoint,
+    load_weights,
+    read_trainer_state,
+    save_weights,
+)
 from geowizard.training.config import TrainConfig, save_config
 from geowizard.training.data.order import MicroBatches, micro_batch_index
 from geowizard.training.data.sample import Sample
@@ -209,6 +215,17 @@ class Trainer:
 
         ``on_step(trainer, loss)`` is called after each step (and its checkpoint), e.g. for progress.
         """
+        before = set(self.run.iterdir()) if self.run.is_dir() else None
+        try:
+            return self._train(steps, on_step)
+        except BaseException:
+            # A run that failed before its first checkpoint (a check of its data, an interrupt) leaves nothing,
+            # so that the corrected run starts as this one would have: no config.yaml of other settings.
+            if self.accelerator.is_main_process and not complete_checkpoints(self.checkpoints):
+                _remove_new(self.run, before)
+            raise
+
+    def _train(self, steps: int, on_step) -> list[float]:
         with contextlib.ExitStack() as owned:
             if self.accelerator.is_main_process:
                 owned.enter_context(RunLock(self.run / ".train"))  # one run per output folder
@@ -362,10 +379,7 @@ class Trainer:
         """Load a checkpoint of this run (``"latest"``: the newest complete one) and continue from it exactly."""
         path = self._checkpoint(checkpoint)
         state_path = path / "trainer_state.json"
-        try:
-            state = json.loads(state_path.read_text())
-        except (OSError, ValueError) as error:
-            raise InputError(f"not a complete checkpoint ({one_line(error)})", path) from None
+        state = read_trainer_state(path)
         recorded = state.get("settings")
         differences = settings_differences(recorded, self.config) if isinstance(recorded, dict) else []
         if differences or (recorded is None and state.get("config_hash") != config_hash(self.config)):
@@ -391,6 +405,18 @@ class Trainer:
 
     def _checkpoint(self, checkpoint) -> Path:
         return latest_checkpoint(self.checkpoints) if checkpoint == "latest" else Path(checkpoint)
+
+
+def _remove_new(folder: Path, before: "set[Path] | None") -> None:
+    """Remove what is in ``folder`` but not in ``before`` (None: the folder did not exist, so all of it)."""
+    if before is None:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    for entry in set(folder.iterdir()) - before if folder.is_dir() else ():
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
 
 
 def _flat(config: TrainConfig) -> dict:

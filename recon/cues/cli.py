@@ -41,6 +41,7 @@ from recon.cli_common import (
 )
 from recon.errors import InputError
 from recon.spill import SpilledRecords, first_repeat
+from recon.structured import read_json
 
 PROG = "recon-cues"
 CACHE_FOLDER = ".cue_cache"
@@ -185,7 +186,6 @@ def earlier_outputs(args) -> set[Path]:
 
     They are never taken as inputs, so an export into (or beside) its own image folder can be rerun.
     """
-    import json
 
     from recon.cues import planned_files
     from recon.cues.frames import FRAME_NAMES_FILE
@@ -194,7 +194,7 @@ def earlier_outputs(args) -> set[Path]:
     for record in planned_files(args.format, args.out, 0, **options):
         if record.name == FRAME_NAMES_FILE and record.is_file():
             try:
-                count = len(json.loads(record.read_text())["frames"])
+                count = len(read_json(record)["frames"])
             except (OSError, ValueError, KeyError, TypeError, RecursionError):
                 return set()
             return {p.resolve() for p in planned_files(args.format, args.out, count, **options)}

@@ -30,6 +30,7 @@ import numpy as np
 
 from recon.cli_common import ArgumentParser, add_common_arguments, configure_logging, run_cli
 from recon.errors import InputError, one_line
+from recon.structured import read_json
 
 PROG = "recon-eval"
 PROTOCOL_BENCHMARKS = ("diligent-bini", "diligent-scale-shift")
@@ -560,11 +561,9 @@ def score_mesh(args) -> int:
 def _read_summary(folder: Path) -> dict:
     path = folder / "summary.json"
     try:
-        return json.loads(path.read_text())
-    except OSError as error:
-        raise InputError(f"not a finished recon-eval run ({error.strerror.lower()})", path) from None
-    except ValueError:
-        raise InputError("not a finished recon-eval run (damaged summary)", path) from None
+        return read_json(path)
+    except InputError as error:
+        raise InputError(f"not a finished recon-eval run ({error.what})", path) from None
 
 
 def seed_table(folders: list[Path]) -> str:

@@ -28,7 +28,6 @@ error that names it.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,6 +38,7 @@ import numpy as np
 from recon.conventions import check_convention, convert_normals
 from recon.errors import InputError
 from recon.io import DEFAULT_MAX_PIXELS, read_npy
+from recon.structured import read_json
 
 MANIFEST = "predictions.json"
 DEPTH_KINDS = ("depth", "disparity", "metric")
@@ -102,7 +102,7 @@ def read_prediction_info(folder: "str | os.PathLike[str]") -> PredictionInfo:
     if not path.is_file():
         return PredictionInfo()
     try:
-        given = json.loads(path.read_text())
+        given = read_json(path)
         if not isinstance(given, dict):
             raise ValueError("expected a JSON object")
         known = {

@@ -52,6 +52,7 @@ from recon.evaluation.scoring import (
 from recon.evaluation.summary import markdown_table, summarise
 from recon.io import save_npy_atomic, write_bytes_atomic, write_json_atomic
 from recon.outputs import check_outputs
+from recon.structured import read_json
 
 NORMAL_COLUMNS = tuple(f"normal_{name}" for name in NORMAL_METRICS)
 CSV_COLUMNS = (
@@ -322,7 +323,7 @@ def _open_run(run_path: Path, record: dict, shard, split: Split, n_samples: int,
     shard_record = list(shard) if shard else None
     if run_path.is_file():
         try:
-            previous = json.loads(run_path.read_text())
+            previous = read_json(run_path)
             if not isinstance(previous, dict):
                 raise ValueError("not an object")
         except (ValueError, UnicodeDecodeError):
@@ -478,7 +479,7 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
     runs = []
     for folder in folders:
         try:
-            run = json.loads((folder / "run.json").read_text())
+            run = read_json(folder / "run.json")
             if not isinstance(run, dict) or not all(key in run for key in ("config_hash", "shard", "benchmark")):
                 raise ValueError("not a run record")
         except (OSError, ValueError, UnicodeDecodeError):

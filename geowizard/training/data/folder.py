@@ -24,7 +24,6 @@ from the camera are turned around and counted (:attr:`FolderDataset.flipped`).
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -35,7 +34,8 @@ import numpy as np
 from geowizard.config import DOMAINS
 from geowizard.training.data.sample import Sample
 from recon.cli_common import IMAGE_SUFFIXES
-from recon.errors import InputError, one_line
+from recon.errors import InputError
+from recon.structured import read_json
 
 __all__ = ["MANIFEST", "FolderDataset", "FolderManifest"]
 
@@ -60,13 +60,9 @@ class FolderManifest:
 
     @classmethod
     def read(cls, path: Path) -> "FolderManifest":
-        try:
-            values = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(f"no {MANIFEST} (make one with geowizard make-dataset-manifest)", path) from None
-        except (OSError, ValueError) as error:
-            raise InputError(f"cannot read the manifest ({one_line(error)})", path) from None
-        return cls.from_values(values, path)
+        if not path.is_file():
+            raise InputError(f"no {MANIFEST} (make one with geowizard make-dataset-manifest)", path)
+        return cls.from_values(read_json(path), path)
 
     @classmethod
     def from_values(cls, values, path: Path) -> "FolderManifest":
@@ -170,10 +166,7 @@ class FolderDataset(Sequence):
         path = self.root / "camera" / f"{stem}.json"
         values = None
         if path.is_file():
-            try:
-                values = json.loads(path.read_text())
-            except (OSError, ValueError) as error:
-                raise InputError(f"cannot read the camera ({one_line(error)})", path) from None
+            values = read_json(path)
         values = values or self.manifest.intrinsics
         if values is not None:
             try:

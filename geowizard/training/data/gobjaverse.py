@@ -20,7 +20,6 @@ refused with an error naming it instead of being trained on silently.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import numpy as np
 
 from geowizard.training.data.sample import Sample
 from recon.errors import InputError, one_line
+from recon.structured import read_json
 
 __all__ = ["BACKGROUND_DEPTH", "GObjaverseDataset", "decode_normals"]
 
@@ -123,7 +123,7 @@ class GObjaverseDataset:
     @staticmethod
     def _camera(path: Path) -> dict:
         try:
-            values = json.loads(path.read_text())
+            values = read_json(path)
             axes = np.array([values["x"], values["y"], values["z"]], dtype=np.float64)
             camera = {"axes": axes, "origin": np.array(values["origin"], dtype=np.float64)}
             camera |= {key: float(values[key]) for key in ("x_fov", "y_fov")}

@@ -23,7 +23,6 @@ the few that do are turned around.
 from __future__ import annotations
 
 import io
-import json
 import os
 import pickle
 from collections.abc import Sequence
@@ -34,6 +33,7 @@ import numpy as np
 
 from geowizard.training.data.sample import Sample
 from recon.errors import InputError, one_line
+from recon.structured import read_json
 
 __all__ = ["REFERENCE_DATASETS", "ReferenceDataset", "read_metadata", "reference_datasets"]
 
@@ -91,7 +91,7 @@ class ReferenceDataset(Sequence):
         self.root, self.kind, self.spec = Path(root), kind, REFERENCE_DATASETS[kind]
         self.annotations = self.root / self.spec.annotations
         try:
-            files = json.loads(self.annotations.read_text())["files"]
+            files = read_json(self.annotations)["files"]
         except (OSError, ValueError, KeyError, TypeError) as error:
             raise InputError(f"not a reference annotation file ({one_line(error)})", self.annotations) from None
         if not isinstance(files, list) or not all(isinstance(f, dict) and "meta_data" in f for f in files):
@@ -183,7 +183,7 @@ def reference_datasets(root: "str | os.PathLike[str]", kinds: Sequence[str] | No
     listing = root / "objaverse" / "annos_all.json"
     if (kinds is None and listing.is_file()) or (kinds and "objaverse" in kinds):
         try:
-            folders = json.loads(listing.read_text())
+            folders = read_json(listing)
         except (OSError, ValueError) as error:
             raise InputError(f"not an objaverse listing ({one_line(error)})", listing) from None
         if not isinstance(folders, list) or not all(isinstance(f, str) for f in folders):

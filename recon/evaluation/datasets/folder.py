@@ -16,7 +16,6 @@ sample, in sorted order.
 
 from __future__ import annotations
 
-import json
 from pathlib import PurePosixPath
 
 import numpy as np
@@ -28,6 +27,7 @@ from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
 from recon.evaluation.datasets.archive import DataRoot, decode_npy
 from recon.evaluation.samples import Sample
+from recon.structured import parse_json
 
 SETTINGS_FILE = "eval.json"
 DEFAULTS = {"domain": "indoor", "min_depth": 1e-3, "max_depth": float("inf"), "normal_convention": "opencv"}
@@ -37,10 +37,7 @@ def read_settings(root: DataRoot) -> dict:
     """``eval.json`` merged over :data:`DEFAULTS`, checked."""
     settings = dict(DEFAULTS)
     if root.exists(SETTINGS_FILE):
-        try:
-            given = json.loads(root.read(SETTINGS_FILE))
-        except (ValueError, UnicodeDecodeError) as error:
-            raise InputError(f"not valid JSON ({error})", root.where(SETTINGS_FILE)) from None
+        given = parse_json(root.read(SETTINGS_FILE), root.where(SETTINGS_FILE))
         if not isinstance(given, dict):
             raise InputError("expected a JSON object", root.where(SETTINGS_FILE))
         settings.update(given)

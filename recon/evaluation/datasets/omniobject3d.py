@@ -30,7 +30,6 @@ after the rotation are flipped.
 from __future__ import annotations
 
 import functools
-import json
 import re
 from pathlib import PurePosixPath
 
@@ -43,6 +42,7 @@ from recon.evaluation.datasets import RootReader
 from recon.evaluation.datasets.archive import DataRoot, decode_image, exr_rgb
 from recon.evaluation.samples import Sample
 from recon.io import decode_exr_channels
+from recon.structured import parse_json
 
 #: Half-float's largest value: what the Depth pass holds where no surface is.
 BACKGROUND_DEPTH = 65504.0
@@ -141,7 +141,7 @@ class OmniObject3D(RootReader):
         path = f"{render}/transforms.json"
         where = self.root.where(path)
         try:
-            meta = json.loads(self.root.read(path))
+            meta = parse_json(self.root.read(path), where)
             angle_x = float(meta["camera_angle_x"])
             poses = {}
             for frame in meta["frames"]:

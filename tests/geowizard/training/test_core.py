@@ -230,7 +230,19 @@ def test_a_run_files_relative_paths_are_read_from_its_folder(tmp_path, monkeypat
         ("resolution: 7\n", "resolution must be a list of 2"),
         ("max_train_steps: 0\n", "max_train_steps must be positive, got 0"),
         ("noise_ratio_range: [3, 1]\n", "1 < low < high"),
-        ("optimizer: sgd\n", "optimizer must be one of adamw, adam, got 'sgd'"),
+        ("optimizer: rmsprop\n", "optimizer must be one of adamw, adam, sgd, got 'rmsprop'"),
+        ("train_batch_size: 100000000000000000000\n", "train_batch_size must be at most 4,096, got 1000000"),
+        ("max_train_steps: 10000000000\n", "max_train_steps must be at most 1,000,000,000"),
+        ("resolution: [576, 100000]\n", "multiples of 8 (the latent grid) up to 8192"),
+        (
+            "a: &a [x, x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+            "c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c, *c]\n"
+            "e: &e [*d, *d, *d, *d, *d, *d, *d, *d, *d, *d]\nf: &f [*e, *e, *e, *e, *e, *e, *e, *e, *e, *e]\n"
+            "datasets: *f\n",
+            "expands to more than",
+        ),
+        ("datasets: " + "[" * 5000 + "]" * 5000 + "\n", "nested deeper"),
+        ("preset: [1]\n", "unknown preset [1]"),
         ("seed: [1]\n", "seed must be an integer, got [1]"),
     ],
 )

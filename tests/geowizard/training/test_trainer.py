@@ -229,3 +229,25 @@ def test_a_checkpoint_from_before_a_setting_existed_resumes_while_the_setting_ho
     masked = dataclasses.replace(config, invalid_policy="mask")
     with pytest.raises(InputError, match=r"invalid_policy: 'fill' there, 'mask' here"):
         Trainer(masked, FolderDataset(config.datasets[0])).resume("latest")
+
+
+def test_a_run_that_fails_its_checks_leaves_nothing_and_the_corrected_run_starts(run_config):
+    """A sample refused on the first micro-batch: no run folder (so no config.yaml of other settings) remains."""
+    dataset = FolderDataset(run_config.datasets[0])
+
+    class Refused(list):
+        def __getitem__(self, index):
+            raise InputError("depth is not finite in any pixel", "data/depth/a.npy")
+
+    broken = dataclasses.replace(run_config, learning_rate=5e-4)
+    with pytest.raises(InputError, match="not finite"):
+        Trainer(broken, Refused(dataset[i] for i in range(len(dataset)))).train(1)
+    assert not Path(run_config.output_dir).exists()
+    assert len(Trainer(run_config, dataset).train(1)) == 1  # other settings, the same folder: it starts
+    # In a folder that existed before, only what the failed run wrote goes.
+    other = Path(run_config.output_dir).parent / "existing"
+    (other / "notes.txt").parent.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="not finite"):
+        Trainer(dataclasses.replace(broken, output_dir=str(other)), Refused(list(dataset))).train(1)
+    assert sorted(p.name for p in other.iterdir() if not p.name.startswith(".")) == ["notes.txt"]

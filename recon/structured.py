@@ -1,0 +1,124 @@
+"""The one reader of structured files (JSON, YAML): bounded in size, nesting and expansion, errors naming the file.
+
+Every JSON or YAML file a tool reads (predictions.json, eval.json, run
+files, manifests, trainer states, model indexes) goes through
+:func:`read_json` or :func:`read_yaml`, so a hostile file of a few
+kilobytes can neither exhaust the memory nor the time of a command, nor
+end it with an internal error:
+
+- the file is refused above ``max_bytes`` before it is read;
+- nesting deeper than :data:`MAX_DEPTH` is refused (the parsers recurse, and
+  so does the code that walks the values);
+- a YAML alias shares one object among many places, and a "billion laughs"
+  file expands to more values than memory holds once anything walks it:
+  more than :data:`MAX_VALUES` values, aliases counted where they are used,
+  are refused before anything walks them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from recon.errors import InputError, one_line
+
+__all__ = ["MAX_DEPTH", "MAX_VALUES", "check_bounded", "parse_json", "read_json", "read_yaml"]
+
+#: The deepest nesting of lists and mappings accepted: no file of the toolkit needs more than a few levels.
+MAX_DEPTH = 64
+#: The most values (scalars, lists, mappings, each alias use counted again) a YAML file may expand to.
+MAX_VALUES = 1_000_000
+#: The largest structured file read, in bytes (a predictions.json of a million samples is about 200 MB).
+MAX_BYTES = 512 * 2**20
+
+
+def read_json(path: "str | os.PathLike[str]", *, max_bytes: int = MAX_BYTES):
+    """The value of the JSON file ``path``, checked by :func:`check_bounded`.
+
+    Raises
+    ------
+    InputError
+        The file is missing, larger than ``max_bytes``, not UTF-8, not JSON, or nested too deep.
+    """
+    return parse_json(_read_bytes(Path(path), max_bytes), path)
+
+
+def parse_json(data: "bytes | str", path: "str | os.PathLike[str] | None" = None):
+    """The value of JSON text ``data`` (a file's or an archive member's bytes), named ``path`` in errors."""
+    text = _decoded(data, path) if isinstance(data, bytes) else data
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise InputError(f"not valid JSON ({error.msg} at line {error.lineno}, column {error.colno})", path) from None
+    except RecursionError:
+        raise InputError(f"nested deeper than {MAX_DEPTH} levels", path) from None
+    check_bounded(value, path, max_values=None)  # without aliases, the values are bounded by the size
+    return value
+
+
+def read_yaml(path: "str | os.PathLike[str]", *, max_bytes: int = 16 * 2**20):
+    """The value of the YAML file ``path`` (safe loading: plain data only), checked by :func:`check_bounded`."""
+    import yaml
+
+    path = Path(path)
+    text = _decoded(_read_bytes(path, max_bytes), path)
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        raise InputError(f"not valid YAML ({one_line(error)})", path) from None
+    except RecursionError:
+        raise InputError(f"nested deeper than {MAX_DEPTH} levels", path) from None
+    check_bounded(value, path)
+    return value
+
+
+def check_bounded(value, path: "str | os.PathLike[str] | None" = None, *, max_values: int | None = MAX_VALUES) -> None:
+    """Refuse ``value`` if it nests deeper than :data:`MAX_DEPTH` or expands to more than ``max_values`` values.
+
+    Walks with a stack of its own (no recursion) and stops at the first bound crossed, so a shared
+    object reached a billion times costs ``max_values`` steps at most.
+    """
+    stack = [(value, 1)]
+    count = 0
+    while stack:
+        item, depth = stack.pop()
+        count += 1
+        if max_values is not None and count > max_values:
+            raise InputError(f"expands to more than {max_values:,} values (YAML aliases?)", path)
+        if isinstance(item, dict):
+            children = [*item.keys(), *item.values()]
+        elif isinstance(item, (list, tuple)):
+            children = item
+        else:
+            continue
+        if depth > MAX_DEPTH:
+            raise InputError(f"nested deeper than {MAX_DEPTH} levels", path)
+        stack.extend((child, depth + 1) for child in children)
+
+
+def _read_bytes(path: Path, max_bytes: int) -> bytes:
+    try:
+        size = path.stat().st_size
+        if size > max_bytes:
+            raise InputError(
+                f"{size / 2**20:.1f} MiB, more than a file of this kind may be ({max_bytes / 2**20:g} MiB)", path
+            )
+        with open(path, "rb") as file:
+            data = file.read(max_bytes + 1)  # the file may grow after the check
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except IsADirectoryError:
+        raise InputError("a folder, not a file", path) from None
+    except OSError as error:
+        raise InputError(f"cannot read it ({one_line(error)})", path) from None
+    if len(data) > max_bytes:
+        raise InputError(f"more than a file of this kind may be ({max_bytes / 2**20:g} MiB)", path)
+    return data
+
+
+def _decoded(data: bytes, path) -> str:
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise InputError(f"not UTF-8 text (byte {error.start})", path) from None
