@@ -20,9 +20,19 @@ import numpy as np
 from recon.errors import InputError, one_line
 from recon.io import DEFAULT_MAX_PIXELS, check_pixel_count, pillow_pixel_limit_lifted
 
+#: The most bytes a pixel takes in any file a benchmark holds (four float32 channels, uncompressed): a member
+#: or file declaring more than this times the pixel limit cannot be a map the decoders accept.
+MAX_BYTES_PER_PIXEL = 16
+#: What a file may hold beyond its pixels (headers, metadata, a JSON listing).
+HEADER_ALLOWANCE = 2**20
+
 
 class DataRoot:
     """Files of a benchmark, from a folder or an (uncompressed or compressed) tar archive.
+
+    Every file is checked by its declared size (the tar header's, or the file system's) before it is read:
+    at most :data:`MAX_BYTES_PER_PIXEL` bytes per pixel of ``max_pixels`` plus :data:`HEADER_ALLOWANCE`, so a
+    small compressed or sparse archive that declares gigabytes is refused before a byte of it is expanded.
 
     Parameters
     ----------
@@ -75,19 +85,35 @@ class DataRoot:
             return _normalise(relative) in self._members
         return (self.path / relative).is_file()
 
+    @property
+    def max_bytes(self) -> int:
+        """The largest file this root reads (see the class)."""
+        return MAX_BYTES_PER_PIXEL * self.max_pixels + HEADER_ALLOWANCE
+
     def read(self, relative: str) -> bytes:
-        """The bytes of one file; a missing file is an :class:`InputError` naming it."""
+        """The bytes of one file; a missing or oversized file is an :class:`InputError` naming it."""
         self.check_inside(relative)
         if self._tar is not None:
             member = self._members.get(_normalise(relative))
             if member is None:
                 raise InputError("missing from the archive", self.where(relative))
+            self._check_size(member.size, relative)
             with self._tar_lock:
-                return self._tar.extractfile(member).read()
+                return self._tar.extractfile(member).read(self.max_bytes + 1)
         path = self.path / relative
         if not path.is_file():
             raise InputError("missing from the dataset", path)
-        return path.read_bytes()
+        self._check_size(path.stat().st_size, relative)
+        with open(path, "rb") as file:
+            return file.read(self.max_bytes + 1)
+
+    def _check_size(self, size: int, relative: str) -> None:
+        if size > self.max_bytes:
+            raise InputError(
+                f"declares {size:,} bytes, more than any map of at most {self.max_pixels:,} pixels holds "
+                f"({self.max_bytes:,}; see --max-pixels)",
+                self.where(relative),
+            )
 
     def read_image(self, relative: str):
         """A member decoded by Pillow (:func:`decode_image`, this root's pixel limit)."""

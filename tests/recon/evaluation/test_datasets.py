@@ -308,3 +308,30 @@ def test_omniobject3d_bad_files_name_themselves(tmp_path, damage, message, names
     with pytest.raises(InputError, match=re.escape(message)) as error:
         reader.load("toy/toy_001/render/images/r_0.png")
     assert str(error.value).endswith(names)
+
+
+@pytest.mark.parametrize("mode", ["w:gz", "w"])
+def test_a_member_declaring_more_than_the_pixel_limit_holds_is_refused_before_it_is_read(tmp_path, mode):
+    """A few kilobytes of .tar.gz that expand to megabytes: refused by the member's declared size."""
+    import io
+    import tarfile
+
+    from recon.evaluation.datasets.archive import HEADER_ALLOWANCE, MAX_BYTES_PER_PIXEL
+
+    max_pixels = 10_000
+    limit = MAX_BYTES_PER_PIXEL * max_pixels + HEADER_ALLOWANCE
+    archive = tmp_path / f"data.tar{'.gz' if 'gz' in mode else ''}"
+    with tarfile.open(archive, mode) as tar:
+        for name, size in (("depth/big.png", limit + 1), ("depth/fits.npy", limit)):
+            info = tarfile.TarInfo(name)
+            info.size = size
+            tar.addfile(info, io.BytesIO(bytes(size)))
+    root = DataRoot(archive, max_pixels=max_pixels)
+    with pytest.raises(InputError, match=r"declares 1,208,577 bytes, more than any map of at most 10,000 pixels"):
+        root.read("depth/big.png")
+    assert len(root.read("depth/fits.npy")) == limit
+    folder = tmp_path / "folder"
+    (folder / "depth").mkdir(parents=True)
+    (folder / "depth" / "big.png").write_bytes(bytes(limit + 1))
+    with pytest.raises(InputError, match="declares"):
+        DataRoot(folder, max_pixels=max_pixels).read("depth/big.png")
