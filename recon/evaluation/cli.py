@@ -14,6 +14,15 @@ Commands::
 ``run`` writes the per-image CSV, ``summary.json``, ``summary.md`` and
 ``run.json`` into OUT (one sub-folder ``seed-N`` per seed of a live run) and
 resumes when OUT holds an interrupted run with the same settings.
+
+A prediction's non-finite depth pixels are left out (counted per sample);
+a sample left with no valid pixel, or whose normals fit a flipped frame
+better than their declared convention (the frame self-check, per sample),
+is failed with its reason in the CSV.
+
+Exit status: 0 every sample scored, 1 a run finished with samples missing
+or failed (the summary counts them) or the work failed, 2 bad input or
+options, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -290,9 +299,23 @@ def run_benchmark(args) -> int:
         )
         if not args.quiet:
             print(markdown_table(summary), end="")
+        status = max(status, _unscored_status(summary, out))
     if len(runs) > 1 and not args.quiet:
         print(seed_table([out for out, _, _ in runs]), end="")
     return status
+
+
+def _unscored_status(summary: dict, out: Path) -> int:
+    """1 (with one line saying why) when not every sample of the run was scored, else 0."""
+    unscored = summary["n"] - summary["n_scored"]
+    if not unscored:
+        return 0
+    print(
+        f"{PROG}: error: {unscored} of {summary['n']} samples not scored ({summary['n_missing']} missing, "
+        f"{summary['n_failed']} failed; the reasons are in the per-sample CSV), {out}",
+        file=sys.stderr,
+    )
+    return 1
 
 
 def _shard_folder(out: Path, shard: tuple[int, int] | None) -> Path:

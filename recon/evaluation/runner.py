@@ -60,6 +60,7 @@ CSV_COLUMNS = (
     "status",
     "domain",
     "n_valid",
+    "n_nonfinite",
     "scale",
     "shift",
     *DEPTH_METRICS,
@@ -220,7 +221,8 @@ def evaluate(
         todo += [
             (i, line) for i, line in zip(ids, lines) if rows.get(i, {}).get("status") == "ok" and i not in pooled_ids
         ]
-    # The frame self-check looks at the first samples scored; their rows wait until it has passed.
+    # The frame self-check looks at each sample, and at the first samples together: a convention wrong for
+    # the whole run stops it there (their rows wait until the check has passed).
     checking = benchmark.task == "normal" and settings.frame_check and bool(todo)
     check_count = min(FRAME_CHECK_SAMPLES, len(todo))
 
@@ -238,10 +240,16 @@ def evaluate(
             row, errors = score_sample(
                 sample, maps, benchmark, settings, source.info, where=where, depth_range=depth_range
             )
-            if checking and maps.normal is not None:
+            if benchmark.task == "normal" and settings.frame_check and maps.normal is not None:
                 valid = sample.normal_valid
                 step = max(1, int(valid.sum()) // FRAME_CHECK_PIXELS)
                 pair = (pixels(maps.normal, valid, step), pixels(sample.normal_gt, valid, step))
+                try:  # each file on its own: one file in another convention must not be scored at 176°
+                    if row["status"] == "ok":
+                        frame_check([pair], source.info.normal_convention)
+                except InputError as error:
+                    row, errors = {"sample_id": sample_id, "status": "failed", "message": error.what}, None
+                pair = pair if checking else None
         row["seconds"] = round(time.perf_counter() - begin, 4)
         return sample_id, row, errors, pair
 

@@ -122,9 +122,14 @@ def score_sample(
         if maps.depth is None:
             raise InputError("the prediction has no depth map", where)
         depth = maps.depth
-        valid = sample.depth_valid
-        if not np.all(np.isfinite(depth[valid])):
-            row.update(status="nonfinite", n_valid=int(valid.sum()), message="non-finite depth on valid pixels")
+        # A prediction's non-finite pixels are invalid (counted in the row); a sample left without a valid
+        # pixel, by them or by the ground truth's range, is failed, and the run says so in its exit status.
+        finite = np.isfinite(depth)
+        valid = sample.depth_valid & finite
+        row["n_nonfinite"] = int((sample.depth_valid & ~finite).sum())
+        if not valid.any():
+            reason = "the prediction is non-finite on every one" if sample.depth_valid.any() else "none in range"
+            row.update(status="failed", n_valid=0, message=f"no valid pixel to score ({reason})")
             return row, None
         method = settings.alignment or ALIGNMENT_OF_KIND[info.depth_kind]
         try:

@@ -27,16 +27,14 @@ def summarise(
 ) -> dict:
     """The dataset values from the per-image rows (and the pooled normal state)."""
     scored = [r for r in rows if r.get("status") == "ok"]
-    counts = {
-        status: sum(r.get("status") == status for r in rows) for status in ("ok", "missing", "failed", "nonfinite")
-    }
+    counts = {status: sum(r.get("status") == status for r in rows) for status in ("ok", "missing", "failed")}
     summary: dict = {
         "benchmark": benchmark.id,
         "task": benchmark.task,
         "n": len(rows),
         "n_scored": counts["ok"],
         "n_missing": counts["missing"],
-        "n_failed": counts["failed"] + counts["nonfinite"],
+        "n_failed": counts["failed"],
         "comparable": counts["ok"] == len(rows) and split.published,
         "published_split": split.published,
     }

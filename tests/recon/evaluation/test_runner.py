@@ -557,3 +557,41 @@ def test_omniobject3d_scores_a_sample_list_and_refuses_a_wrong_line(tmp_path, ca
     err = capsys.readouterr().err
     assert err.startswith("recon-eval: error: expected <category>/<object>/render/images/r_<i>.png")
     assert err.count("\n") == 1 and str(fixture.root) in err
+
+
+def test_non_finite_pixels_are_invalid_a_sample_without_a_valid_one_fails_and_the_exit_status_says_so(
+    tmp_path, capsys, nyu
+):
+    fixture, *_, samples = nyu
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    first, second = (tmp_path / "pred" / f"{s.id}_depth.npy" for s in samples[:2])
+    depth = np.load(first)
+    row, col = np.argwhere(samples[0].depth_valid)[0]
+    depth[row, col] = np.nan  # one pixel: left out, the rest scored
+    np.save(first, depth)
+    np.save(second, np.full_like(np.load(second), np.nan))  # every pixel: nothing to score
+    out = tmp_path / "out"
+    assert main([*run_args("nyuv2-depth", fixture), "--predictions", str(pred), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"recon-eval: error: 1 of 3 samples not scored (0 missing, 1 failed; the reasons are in the "
+        f"per-sample CSV), {out}"
+    ]
+    rows = {r["sample_id"]: r for r in rows_of(out)}
+    assert rows[samples[0].id]["status"] == "ok" and rows[samples[0].id]["n_nonfinite"] == "1"
+    assert float(rows[samples[0].id]["abs_rel"]) < 1e-9
+    assert rows[samples[1].id]["status"] == "failed" and "no valid pixel" in rows[samples[1].id]["message"]
+    assert rows[samples[2].id]["status"] == "ok"
+
+
+def test_the_frame_self_check_is_per_sample_so_one_file_in_another_convention_fails_alone(tmp_path):
+    fixture = fixtures.write_dsine(tmp_path, frames=3)
+    benchmark, reader, split, samples = fixtures.open_fixture("nyuv2-normal", fixture)
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    flipped = pred / f"{samples[1].id}_normal.npy"
+    np.save(flipped, convert_normals(np.load(flipped), "opencv", "geowizard"))
+    summary = score_folder(benchmark, reader, split, pred, tmp_path / "out")
+    rows = {r["sample_id"]: r for r in rows_of(tmp_path / "out")}
+    assert rows[samples[1].id]["status"] == "failed" and "geowizard" in rows[samples[1].id]["message"]
+    assert [rows[s.id]["status"] for s in (samples[0], samples[2])] == ["ok", "ok"]
+    assert summary["n_scored"] == 2 and summary["metrics"]["mean"] < 1e-5  # not 176°: the flipped file is out
