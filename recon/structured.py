@@ -21,9 +21,9 @@ import json
 import os
 from pathlib import Path
 
-from recon.errors import InputError, one_line
+from recon.errors import InputError, one_line, shown
 
-__all__ = ["MAX_DEPTH", "MAX_VALUES", "check_bounded", "parse_json", "read_json", "read_yaml"]
+__all__ = ["MAX_DEPTH", "MAX_VALUES", "check_bounded", "field", "parse_json", "read_json", "read_yaml"]
 
 #: The deepest nesting of lists and mappings accepted: no file of the toolkit needs more than a few levels.
 MAX_DEPTH = 64
@@ -95,6 +95,41 @@ def check_bounded(value, path: "str | os.PathLike[str] | None" = None, *, max_va
         if depth > MAX_DEPTH:
             raise InputError(f"nested deeper than {MAX_DEPTH} levels", path)
         stack.extend((child, depth + 1) for child in children)
+
+
+_KIND_NAMES = {
+    bool: "true or false",
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+    list: "a list",
+    dict: "a mapping",
+    type(None): "null",
+}
+_REQUIRED = object()
+
+
+def field(values, name: str, kinds, path, *, default=_REQUIRED, low: float | None = None):
+    """``values[name]``, checked to be of one of ``kinds`` (a type or a tuple; int counts as float, bool as
+    neither) and at least ``low``; else an :class:`InputError` naming the file and the field.
+
+    ``default`` is returned when the field is absent (absent without a default is refused).
+    """
+    kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+    if not isinstance(values, dict):
+        raise InputError(f"expected a mapping with the field {name}, got {shown(values)}", path)
+    if name not in values:
+        if default is _REQUIRED:
+            raise InputError(f"the field {name} is missing", path)
+        return default
+    value = values[name]
+    allowed = (*kinds, int) if float in kinds else kinds
+    if (isinstance(value, bool) and bool not in kinds) or not isinstance(value, allowed):
+        wanted = " or ".join(_KIND_NAMES.get(kind, kind.__name__) for kind in kinds)
+        raise InputError(f"the field {name} must be {wanted}, got {shown(value)}", path)
+    if low is not None and isinstance(value, (int, float)) and not value >= low:
+        raise InputError(f"the field {name} must be at least {low:g}, got {shown(value)}", path)
+    return value
 
 
 def _read_bytes(path: Path, max_bytes: int) -> bytes:

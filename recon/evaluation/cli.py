@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from recon.cli_common import ArgumentParser, add_common_arguments, configure_logging, run_cli
-from recon.errors import InputError, one_line
-from recon.structured import read_json
+from recon.errors import InputError, one_line, shown
+from recon.structured import field, read_json
 
 PROG = "recon-eval"
 PROTOCOL_BENCHMARKS = ("diligent-bini", "diligent-scale-shift")
@@ -582,11 +582,20 @@ def score_mesh(args) -> int:
 
 
 def _read_summary(folder: Path) -> dict:
+    """A run's ``summary.json``, every field the tables read checked for its type."""
     path = folder / "summary.json"
     try:
-        return read_json(path)
+        summary = read_json(path)
     except InputError as error:
         raise InputError(f"not a finished recon-eval run ({error.what})", path) from None
+    field(summary, "benchmark", str, path)
+    if field(summary, "task", str, path) not in ("depth", "normal"):
+        raise InputError(f"the field task must be depth or normal, got {shown(summary['task'])}", path)
+    for name in ("n", "n_scored", "n_missing", "n_failed"):
+        field(summary, name, int, path, low=0)
+    for name in field(summary, "metrics", dict, path):
+        field(summary["metrics"], name, (float, type(None)), path)
+    return summary
 
 
 def seed_table(folders: list[Path]) -> str:

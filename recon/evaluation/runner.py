@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.errors import InputError
+from recon.errors import InputError, one_line, shown
 from recon.evaluation.benchmarks import Benchmark, Split
 from recon.evaluation.datasets import Reader
 from recon.evaluation.metrics import DEPTH_METRICS, NORMAL_METRICS, PooledNormalErrors
@@ -52,7 +52,7 @@ from recon.evaluation.scoring import (
 from recon.evaluation.summary import markdown_table, summarise
 from recon.io import save_npy_atomic, write_bytes_atomic, write_json_atomic
 from recon.outputs import check_outputs
-from recon.structured import read_json
+from recon.structured import field, read_json
 
 NORMAL_COLUMNS = tuple(f"normal_{name}" for name in NORMAL_METRICS)
 CSV_COLUMNS = (
@@ -468,6 +468,30 @@ def _write_results(out: Path, rows: list[dict], summary: dict) -> None:
     write_bytes_atomic(out / "summary.md", markdown_table(summary).encode())
 
 
+#: The most shards a run may be split into (one per process or GPU).
+MAX_SHARDS = 100_000
+
+
+def _read_run(path: Path) -> dict:
+    """A shard's ``run.json``, the fields a merge reads checked for their types and ranges."""
+    try:
+        run = read_json(path)
+    except InputError as error:
+        raise InputError(f"not a recon-eval run ({error.what})", path.parent) from None
+    for name, kind in (("config_hash", str), ("benchmark", str), ("split_sha256", str), ("split_source", str)):
+        field(run, name, kind, path)
+    field(run, "published_split", bool, path)
+    field(run, "settings", dict, path)
+    shard = field(run, "shard", (list, type(None)), path)
+    if shard is not None:
+        valid = len(shard) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in shard)
+        if not (valid and 0 <= shard[0] < shard[1] <= MAX_SHARDS):
+            raise InputError(
+                f"the field shard must be [k, n] with 0 <= k < n <= {MAX_SHARDS}, got {shown(shard)}", path
+            )
+    return run
+
+
 def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[str]") -> dict:
     """Combine the finished shards of one run (``--shard K/N`` for every K) into ``out``'s summary.
 
@@ -484,15 +508,7 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
         [out / name for name in RUN_FILES if name != "normal_hist.npz"],
         [folder / name for folder in folders for name in RUN_FILES],
     )
-    runs = []
-    for folder in folders:
-        try:
-            run = read_json(folder / "run.json")
-            if not isinstance(run, dict) or not all(key in run for key in ("config_hash", "shard", "benchmark")):
-                raise ValueError("not a run record")
-        except (OSError, ValueError, UnicodeDecodeError):
-            raise InputError("not a recon-eval run (no readable run.json)", folder) from None
-        runs.append(run)
+    runs = [_read_run(folder / "run.json") for folder in folders]
     if len({run["config_hash"] for run in runs}) != 1:
         raise InputError("the shards were scored with different settings", folders[0])
     shards = sorted((tuple(run["shard"] or (0, 1)), folder) for run, folder in zip(runs, folders))
@@ -507,11 +523,14 @@ def merge_runs(folders: list["str | os.PathLike[str]"], out: "str | os.PathLike[
     for _, folder in shards:
         pooled = pooled + _read_pooled(folder / "normal_hist.npz")[0]
     run = runs[0]
-    benchmark = get_benchmark(run["benchmark"])
+    run_path = shards[0][1] / "run.json"
+    try:
+        benchmark = get_benchmark(run["benchmark"])
+        settings = EvalSettings(**run["settings"])
+    except (TypeError, ValueError) as error:
+        raise InputError(f"not a run record of this version of recon-eval ({one_line(error)})", run_path) from None
     split = Split((), run["split_sha256"], run["split_source"], run["published_split"])
-    summary = summarise(
-        benchmark, rows, pooled if benchmark.task == "normal" else None, EvalSettings(**run["settings"]), split
-    )
+    summary = summarise(benchmark, rows, pooled if benchmark.task == "normal" else None, settings, split)
     out.mkdir(parents=True, exist_ok=True)
     _write_results(out, rows, summary)
     merged_run = {**run, "shard": None, "merged_from": [str(f) for _, f in shards], "n_samples": len(rows)}

@@ -24,6 +24,7 @@ from the camera are turned around and counted (:attr:`FolderDataset.flipped`).
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,8 +35,8 @@ import numpy as np
 from geowizard.config import DOMAINS
 from geowizard.training.data.sample import Sample
 from recon.cli_common import IMAGE_SUFFIXES
-from recon.errors import InputError
-from recon.structured import read_json
+from recon.errors import InputError, shown
+from recon.structured import field, read_json
 
 __all__ = ["MANIFEST", "FolderDataset", "FolderManifest"]
 
@@ -83,10 +84,25 @@ class FolderManifest:
             raise InputError(
                 f"unknown normal_convention {values['normal_convention']!r}; use one of {', '.join(CONVENTIONS)}", path
             )
-        if not (isinstance(values.get("weight", 1.0), (int, float)) and values.get("weight", 1.0) > 0):
-            raise InputError(f"the manifest's weight must be a positive number, got {values['weight']!r}", path)
-        if "valid_range" in values:
-            values["valid_range"] = tuple(values["valid_range"])
+        number_or_null = (float, type(None))
+        for name, kinds in (("depth_scale", number_or_null), ("far_plane", number_or_null), ("weight", float)):
+            value = field(values, name, kinds, path, default=None)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise InputError(f"the field {name} must be a positive number, got {shown(value)}", path)
+        fov = field(values, "assume_fov_deg", number_or_null, path, default=None)
+        if fov is not None and not 0 < fov < 180:
+            raise InputError(f"the field assume_fov_deg must lie strictly between 0 and 180, got {shown(fov)}", path)
+        field(values, "intrinsics", (dict, type(None)), path, default=None)
+        valid_range = field(values, "valid_range", (list, type(None)), path, default=None)
+        if valid_range is not None:
+            numbers = len(valid_range) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in valid_range
+            )
+            if not (numbers and 0 <= valid_range[0] < valid_range[1]):
+                raise InputError(
+                    f"the field valid_range must be [min, max] with 0 <= min < max, got {shown(valid_range)}", path
+                )
+            values["valid_range"] = tuple(valid_range)
         return cls(**values)
 
 

@@ -163,3 +163,24 @@ def test_the_manifests_far_plane_is_what_invalid_pixels_are_trained_as(tmp_path,
     per_sample = encode_batch(pipe, [holed]).geometry_latent
     torch.testing.assert_close(per_sample, encode_batch(pipe, [holed], far_plane=7.5).geometry_latent)
     assert not torch.allclose(per_sample, encode_batch(pipe, [holed], far_plane=20.0).geometry_latent)
+
+
+@pytest.mark.parametrize(
+    "manifest, message",
+    [
+        ({"depth_scale": "abc"}, "the field depth_scale must be a number or null, got 'abc'"),
+        ({"depth_scale": -2}, "the field depth_scale must be a positive number, got -2"),
+        ({"valid_range": 5}, "the field valid_range must be a list or null, got 5"),
+        ({"valid_range": [5, 1]}, "the field valid_range must be [min, max] with 0 <= min < max, got [5, 1]"),
+        ({"valid_range": [0, "x"]}, "the field valid_range must be [min, max]"),
+        ({"weight": True}, "the field weight must be a number, got True"),
+        ({"assume_fov_deg": 1e300}, "the field assume_fov_deg must lie strictly between 0 and 180"),
+        ({"intrinsics": [1, 2]}, "the field intrinsics must be a mapping or null, got [1, 2]"),
+    ],
+)
+def test_every_manifest_field_is_typed_and_bounded(tmp_path, manifest, message):
+    write_folder(tmp_path, manifest=manifest)
+    with pytest.raises(InputError) as raised:
+        FolderDataset(tmp_path)
+    text = str(raised.value)
+    assert message in text and text.endswith(str(tmp_path / "geowizard_dataset.json")), text

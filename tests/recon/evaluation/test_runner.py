@@ -595,3 +595,40 @@ def test_the_frame_self_check_is_per_sample_so_one_file_in_another_convention_fa
     assert rows[samples[1].id]["status"] == "failed" and "geowizard" in rows[samples[1].id]["message"]
     assert [rows[s.id]["status"] for s in (samples[0], samples[2])] == ["ok", "ok"]
     assert summary["n_scored"] == 2 and summary["metrics"]["mean"] < 1e-5  # not 176°: the flipped file is out
+
+
+@pytest.mark.parametrize(
+    "command, file, damage, message",
+    [
+        ("summarize", "summary.json", [1, 2], "expected a mapping with the field benchmark, got [1, 2]"),
+        ("summarize", "summary.json", {"metrics": None}, "the field benchmark is missing"),
+        ("summarize", "summary.json", {"metrics": {"abs_rel": "x"}}, "the field abs_rel must be a number or null"),
+        ("summarize", "summary.json", {"n": -1}, "the field n must be at least 0"),
+        ("merge", "run.json", {"shard": 5}, "the field shard must be a list or null, got 5"),
+        ("merge", "run.json", {"shard": [3, 2]}, "the field shard must be [k, n] with 0 <= k < n"),
+        ("merge", "run.json", {"settings": {"bogus": 1}}, "not a run record of this version of recon-eval"),
+        ("merge", "run.json", {"benchmark": 7}, "the field benchmark must be a string, got 7"),
+        ("merge", "run.json", "[" * 10_000 + "]" * 10_000, "nested deeper than 64 levels"),
+    ],
+)
+def test_damaged_summaries_and_run_records_are_one_line_naming_the_field(
+    tmp_path, capsys, command, file, damage, message
+):
+    fixture = fixtures.write_scannet(tmp_path)
+    samples = fixtures.open_fixture("scannet-depth", fixture)[3]
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    out = tmp_path / "out"
+    assert main([*run_args("scannet-depth", fixture), "--predictions", str(pred), "--out", str(out), "--quiet"]) == 0
+    path = out / file
+    if isinstance(damage, dict):
+        damage = {**json.loads(path.read_text()), **damage}
+        damage = {
+            k: v
+            for k, v in damage.items()
+            if not (k == "benchmark" and "metrics" in damage and damage["metrics"] is None)
+        }
+    path.write_text(damage if isinstance(damage, str) else json.dumps(damage))
+    argv = ["summarize", str(out)] if command == "summarize" else ["merge", str(out), "--out", str(tmp_path / "m")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("recon-eval: error: ") and message in err and err.count("\n") == 1, err
