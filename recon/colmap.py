@@ -248,8 +248,12 @@ def _images_txt(path: Path) -> list[ColmapImage]:
     images = []
     for (number, pose), (obs_number, observations) in zip(numbered[0::2], numbered[1::2] + [(None, "")]):
         f = pose.split()
-        if not f:
-            continue
+        if not f:  # each image is exactly two lines: a blank one here shifts every record after it
+            raise InputError(
+                f"line {number}: a blank line where an image record (IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME) "
+                "should be; every image takes exactly two lines, the second its observations (possibly empty)",
+                path,
+            )
         if len(f) < 10:
             raise InputError(
                 f"line {number}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {pose.strip()[:80]!r}", path

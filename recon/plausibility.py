@@ -233,3 +233,86 @@ def _depth_normals(depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np
     full_normals[::stride, ::stride] = normals
     full_valid[::stride, ::stride] = fit_valid
     return full_normals, full_valid
+
+
+# --------------------------------------------------------------------------- depth
+
+#: A depth map is refused when fewer than this fraction of the pixels it should cover hold usable depth.
+MIN_USABLE_DEPTH_FRACTION = 0.5
+#: Depth of this magnitude or more is absurd in any unit a capture uses (metres: a thousand kilometres).
+MAX_DEPTH_MAGNITUDE = 1e6
+
+
+def depth_problem(depth: np.ndarray, mask: np.ndarray | None = None, *, metric: bool) -> str | None:
+    """What makes ``depth`` unusable as a cue, or None: the rule shared by recon-cues, training and recon-eval.
+
+    A pixel holds usable depth when it is finite, below :data:`MAX_DEPTH_MAGNITUDE` in magnitude and, for
+    metric depth, positive (affine-invariant depth may be zero or negative: its shift is unknown). The map is
+    refused when fewer than :data:`MIN_USABLE_DEPTH_FRACTION` of the pixels of ``mask`` (all, without one)
+    are usable, or when its usable pixels hold one value (no shape to recover).
+
+    Parameters
+    ----------
+    depth : (H, W) array
+        z-depth.
+    mask : (H, W) bool array, optional
+        The pixels the depth should cover.
+    metric : bool
+        Whether the depth is metric (else affine-invariant).
+    """
+    values = np.asarray(depth, dtype=np.float64)
+    values = values[mask] if mask is not None else values.ravel()
+    if values.size == 0:
+        return "it covers no pixel"
+    usable = np.isfinite(values) & (np.abs(values) < MAX_DEPTH_MAGNITUDE)
+    if metric:
+        usable &= values > 0
+    share = float(usable.mean())
+    if share < MIN_USABLE_DEPTH_FRACTION:
+        kind = "finite, positive" if metric else "finite"
+        return (
+            f"only {100 * share:.0f}% of its pixels hold usable depth ({kind}, below {MAX_DEPTH_MAGNITUDE:g}); "
+            f"at least {100 * MIN_USABLE_DEPTH_FRACTION:.0f}% must"
+        )
+    kept = values[usable]
+    if kept.min() == kept.max():
+        return f"it holds one value ({kept[0]:g}) on every usable pixel: there is no shape to use"
+    return None
+
+
+# --------------------------------------------------------------------------- cameras
+
+#: Focal lengths outside these multiples of the image's longer side (fields of view of about 170° to
+#: 0.06°) describe no pinhole camera a photo comes from.
+FOCAL_RANGE = (0.05, 1000.0)
+#: The largest image side a camera may declare, pixels.
+MAX_IMAGE_SIDE = 1_000_000
+
+
+def camera_problem(K, c2w: np.ndarray) -> str | None:
+    """What makes a camera physically implausible, or None: the rule shared by the camera readers.
+
+    Refused: an image side over :data:`MAX_IMAGE_SIDE`; a focal length outside :data:`FOCAL_RANGE` times
+    the longer side; a principal point more than one image size outside the image; a camera centre
+    :data:`MAX_DEPTH_MAGNITUDE` or more from the origin.
+
+    Parameters
+    ----------
+    K : recon.camera.Intrinsics
+    c2w : (4, 4) array
+        Camera-to-world pose.
+    """
+    if not (0 < K.width <= MAX_IMAGE_SIDE and 0 < K.height <= MAX_IMAGE_SIDE):
+        return f"an image of {K.width}x{K.height} pixels"
+    side = max(K.width, K.height)
+    low, high = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+    if not (low <= K.fx <= high and low <= K.fy <= high):
+        size = f"{K.width}x{K.height}"
+        return f"focal lengths fx={K.fx:.4g}, fy={K.fy:.4g} px for a {size} image (plausible: {low:g} to {high:g})"
+    if not (-K.width <= K.cx <= 2 * K.width and -K.height <= K.cy <= 2 * K.height):
+        return f"the principal point ({K.cx:.4g}, {K.cy:.4g}) far outside the {K.width}x{K.height} image"
+    centre = np.asarray(c2w, dtype=np.float64)[:3, 3]
+    if not (np.all(np.isfinite(centre)) and np.abs(centre).max() < MAX_DEPTH_MAGNITUDE):
+        shown = np.array2string(centre, precision=3)
+        return f"the camera centre {shown} (at most {MAX_DEPTH_MAGNITUDE:g} from the origin)"
+    return None

@@ -98,10 +98,11 @@ class CameraSource:
 def cameras_from_colmap(folder: "str | Path") -> CameraSource:
     """Views and all 3-D points (with colours) of a COLMAP sparse model (text or binary)."""
     model = read_colmap_model(folder)
-    views = {
-        image.name: CameraView(model.cameras[image.camera_id], image.c2w, model.points_of(image))
-        for image in model.images
-    }
+    views = {}
+    for image in model.images:
+        K = model.cameras[image.camera_id]
+        _check_camera(K, image.c2w, f"image {image.name!r}", folder)
+        views[image.name] = CameraView(K, image.c2w, model.points_of(image))
     ids = list(model.points)
     points = np.array([model.points[i] for i in ids]).reshape(-1, 3)
     colors = np.array([model.point_colors.get(i, (128, 128, 128)) for i in ids], dtype=np.uint8).reshape(-1, 3)
@@ -162,11 +163,20 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
             c2w = np.zeros(0)
         if c2w.shape != (4, 4) or not np.all(np.isfinite(c2w)) or not _is_rigid(c2w):
             raise InputError(f"{where} needs a finite rigid 4x4 'transform_matrix'", path)
+        _check_camera(K, c2w, where, path)
         views.add(name, CameraView(K, opengl_c2w(c2w)))
     repeated = views.repeated()
     if repeated is not None:
         raise InputError(f"two frames are the image {repeated!r}", path)
     return CameraSource(views)
+
+
+def _check_camera(K: Intrinsics, c2w: np.ndarray, where: str, path) -> None:
+    from recon.plausibility import camera_problem
+
+    problem = camera_problem(K, c2w)
+    if problem is not None:
+        raise InputError(f"{where} has {problem}: no camera a photo comes from", path)
 
 
 #: A transforms.json larger than this is refused (a million frames take about 500 MB).

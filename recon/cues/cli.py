@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import json
+import math
 import os
 import sys
 from collections.abc import ItemsView, Iterator, Mapping
@@ -424,10 +425,14 @@ def frame_cues(args, name: str, path: Path, shape, files: dict, predict) -> tupl
 def read_frame_arrays(args, name: str, path: Path, files: dict, predict, *, check: bool):
     """(image, depth, normals_cv, mask or None) of one frame; ``check``: test the normal cue's convention."""
     from recon.io import read_image
-    from recon.plausibility import diagnose_normals, normalize_normals
+    from recon.plausibility import depth_problem, diagnose_normals, normalize_normals
 
     image, alpha = read_image(path, max_pixels=args.max_pixels)
     depth, normal = frame_cues(args, name, path, image.shape[:2], files, predict)
+    if check and "depth" in files:
+        problem = depth_problem(depth, alpha, metric=args.depth_kind == "metric")
+        if problem is not None:
+            raise InputError(f"frame {name}: the depth cue is not usable: {problem}", files["depth"])
     normal, has_normal, _ = normalize_normals(normal)
     if check and args.normal_dir is not None:
         problem = diagnose_normals(normal, args.normal_convention, alpha, depth=depth)
@@ -488,6 +493,7 @@ def build_frames(args, images: ImageFolder, source, cues: CueFolders):
         print(f"{PROG}: warning: some frames see too few COLMAP points to align; depth left unaligned", file=sys.stderr)
     elif alignments:
         fits, depth_kind = {view.name: fit for view, fit in zip(views, alignments)}, "metric"
+        check_alignments(fits, args.colmap)
 
     def load(view: FrameView) -> CueFrame:
         path = images.path(view.name)
@@ -498,6 +504,30 @@ def build_frames(args, images: ImageFolder, source, cues: CueFolders):
         return CueFrame(view.name, image, depth, normal, view.intrinsics, view.c2w, mask)
 
     return FrameStore(views, load), depth_kind
+
+
+def remove_unless_cached(out: Path) -> None:
+    """Remove the folder ``out`` of a refused run, unless it holds cached predictions (a rerun reuses them)."""
+    import shutil
+
+    from recon.batch.state import STATE_FOLDER
+
+    if out.is_dir() and all(entry.name == STATE_FOLDER for entry in out.iterdir()):
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def check_alignments(fits: dict[str, tuple[float, float]], colmap: "Path | None") -> None:
+    """Refuse alignments to the COLMAP points that cannot be right: a scale that is not positive and finite, or
+    a shift beyond :data:`recon.plausibility.MAX_DEPTH_MAGNITUDE` (points behind the cameras, another scene)."""
+    from recon.plausibility import MAX_DEPTH_MAGNITUDE
+
+    for name, (scale, shift) in fits.items():
+        if not (math.isfinite(scale) and 0 < scale < MAX_DEPTH_MAGNITUDE and abs(shift) < MAX_DEPTH_MAGNITUDE):
+            raise InputError(
+                f"frame {name}: the COLMAP points give its depth the scale {scale:.3g} and shift {shift:.3g}, "
+                "which no capture has (points of another scene, or behind the cameras?); --no-align skips it",
+                colmap,
+            )
 
 
 # --------------------------------------------------------------------------- running
@@ -512,19 +542,24 @@ def run(args) -> int:
     cues = cue_folders(args, images)
     options = writer_options(args)
     check_plan(args, images, cues)
-    with RunLock(state_folder(args.out)):  # one run owns OUT: its cache, its export
-        try:
+    fresh = not args.out.exists()
+    try:
+        with RunLock(state_folder(args.out)):  # one run owns OUT: its cache, its export
             frames, depth_kind = build_frames(args, images, source, cues)
-        except FramesFailed as failed:
-            print(f"{PROG}: {failed}", file=sys.stderr)
-            return failed.exit_status
-        points = source.points if source is not None else None
-        colors = source.point_colors if source is not None else None
-        # The frames hold their cameras now; each per-frame table goes before the export.
-        del source
-        scene = CueScene.create(frames, depth_kind, points, colors)
-        del frames
-        written, next_step = export_cues(scene, args.out, args.format, **options)
+            points = source.points if source is not None else None
+            colors = source.point_colors if source is not None else None
+            # The frames hold their cameras now; each per-frame table goes before the export.
+            del source
+            scene = CueScene.create(frames, depth_kind, points, colors)
+            del frames
+            written, next_step = export_cues(scene, args.out, args.format, **options)
+    except BaseException as error:
+        if fresh:  # refused before any export: an OUT made for this run goes, unless it caches predictions
+            remove_unless_cached(args.out)
+        if not isinstance(error, FramesFailed):
+            raise
+        print(f"{PROG}: {error}", file=sys.stderr)
+        return error.exit_status
     if not args.quiet:
         print(
             f"wrote {len(written)} files for {len(scene.frames)} frames to {args.out} "

@@ -1,5 +1,6 @@
 """COLMAP readers against hostile models: every failure is an InputError naming the file, none hangs or allocates."""
 
+import re
 import struct
 
 import numpy as np
@@ -144,3 +145,26 @@ def test_names_are_paths_relative_to_the_image_folder(tmp_path):
     assert model.image("rigA/view_a.png") is model.images[0] and model.image("view_a.png") is model.images[1]
     with pytest.raises(KeyError):
         model.image("view_a")  # no match by stem any more
+
+
+def test_a_blank_line_where_a_record_should_be_is_refused_not_a_record_dropped(tmp_path):
+    shifted = f"{POSE} 1 a.png\n\n\n2 1 0 0 0 5 6 7 1 b.png\n\n"
+    refused(text_model(tmp_path, shifted), "line 3: a blank line where an image record")
+
+
+@pytest.mark.parametrize(
+    "cameras, pose, match",
+    [
+        ("1 PINHOLE 64 48 1e-300 1e-300 32 24\n", POSE, "focal lengths fx=1e-300"),
+        ("1 PINHOLE 64 48 1e300 1e300 32 24\n", POSE, "focal lengths fx=1e+300"),
+        ("1 PINHOLE 64 48 70 72 1e12 24\n", POSE, "the principal point (1e+12"),
+        (CAMERA_TXT, "1 1 0 0 0 1e200 0 0", "the camera centre"),
+    ],
+)
+def test_implausible_cameras_are_refused_by_recon_cues_camera_source(tmp_path, cameras, pose, match):
+    from recon.cues.cameras import cameras_from_colmap
+
+    folder = text_model(tmp_path, f"{pose} 1 a.png\n\n", cameras=cameras)
+    with pytest.raises(InputError, match=re.escape(match)) as raised:
+        cameras_from_colmap(folder)
+    assert "image 'a.png' has" in str(raised.value) and str(raised.value).endswith(str(folder))

@@ -399,6 +399,7 @@ def test_end_to_end_tiny_checkpoint_to_monosdf(scene, tmp_path):
         "--size",
         "48",
         "48",
+        "--no-align",  # random weights predict no real depth: their fit to the points is refused as implausible
         "--quiet",
     ]
     assert recon_cues(args) == 0

@@ -111,6 +111,11 @@ def test_images_in_sub_folders_match_colmap_names_by_path(workspace, capsys):
             lambda meta: meta["frames"][2].update(file_path="./images/view_a.png"),
             "two frames are the image 'view_a.png'",
         ),
+        (lambda meta: meta.update(fl_x=1e-300, fl_y=1e-300), "has focal lengths fx=1e-300"),
+        (lambda meta: meta.update(fl_x=1e300), "has focal lengths fx=1e+300"),
+        (lambda meta: meta.update(cx=1e12), "has the principal point (1e+12"),
+        (lambda meta: meta["frames"][1]["transform_matrix"][0].__setitem__(3, 1e200), "has the camera centre"),
+        (lambda meta: meta.update(w=10**12), "has an image of 1000000000000x"),
     ],
 )
 def test_bad_transforms_json(workspace, capsys, edit, message):
@@ -174,12 +179,22 @@ def test_two_images_reading_one_cue_file_are_refused(workspace, capsys):
     one_error_line(capsys, "view_a.jpg and view_a.png would both read the depth cue view_a.npy")
 
 
-def test_a_frame_whose_focal_cannot_be_estimated_is_named(workspace, capsys):
-    np.save(workspace / "depth" / "view_b.npy", np.full((HEIGHT, WIDTH), 2.0, np.float32))  # constant depth
-    argv = cue_args(workspace)
-    argv[argv.index("--colmap") : argv.index("--colmap") + 2] = []
-    assert recon_cues(argv) == 2
-    one_error_line(capsys, "frame view_b.png: the focal length cannot be estimated", "view_b.png")
+@pytest.mark.parametrize(
+    "kind, depth, message",
+    [
+        ("metric", np.full((HEIGHT, WIDTH), np.nan), "only 0% of its pixels hold usable depth (finite, positive"),
+        ("metric", np.zeros((HEIGHT, WIDTH)), "only 0% of its pixels hold usable depth (finite, positive"),
+        ("metric", -np.linspace(1, 2, HEIGHT * WIDTH).reshape(HEIGHT, WIDTH), "only 0% of its pixels"),
+        ("metric", np.full((HEIGHT, WIDTH), 1e300), "only 0% of its pixels hold usable depth"),
+        ("affine", np.zeros((HEIGHT, WIDTH)), "it holds one value (0) on every usable pixel"),
+        ("affine", np.full((HEIGHT, WIDTH), np.inf), "only 0% of its pixels hold usable depth (finite, below"),
+    ],
+)
+def test_an_unusable_depth_cue_is_refused_naming_the_frame_and_the_file(workspace, capsys, kind, depth, message):
+    np.save(workspace / "depth" / "view_b.npy", depth)
+    assert recon_cues(cue_args(workspace, "nerfstudio", "--depth-kind", kind)) == 2
+    one_error_line(capsys, f"frame view_b.png: the depth cue is not usable: {message}", "depth/view_b.npy")
+    assert not (workspace / "out").exists()
 
 
 # --------------------------------------------------------------------------- the prediction cache
