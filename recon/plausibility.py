@@ -239,17 +239,25 @@ def _depth_normals(depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np
 
 #: A depth map is refused when fewer than this fraction of the pixels it should cover hold usable depth.
 MIN_USABLE_DEPTH_FRACTION = 0.5
+#: Training data may hold sparse depth (LiDAR): a sample is refused below this fraction of usable pixels.
+MIN_USABLE_SPARSE_FRACTION = 1e-3
 #: Depth of this magnitude or more is absurd in any unit a capture uses (metres: a thousand kilometres).
 MAX_DEPTH_MAGNITUDE = 1e6
 
 
-def depth_problem(depth: np.ndarray, mask: np.ndarray | None = None, *, metric: bool) -> str | None:
+def depth_problem(
+    depth: np.ndarray,
+    mask: np.ndarray | None = None,
+    *,
+    metric: bool,
+    min_fraction: float = MIN_USABLE_DEPTH_FRACTION,
+) -> str | None:
     """What makes ``depth`` unusable as a cue, or None: the rule shared by recon-cues, training and recon-eval.
 
     A pixel holds usable depth when it is finite, below :data:`MAX_DEPTH_MAGNITUDE` in magnitude and, for
     metric depth, positive (affine-invariant depth may be zero or negative: its shift is unknown). The map is
-    refused when fewer than :data:`MIN_USABLE_DEPTH_FRACTION` of the pixels of ``mask`` (all, without one)
-    are usable, or when its usable pixels hold one value (no shape to recover).
+    refused when fewer than ``min_fraction`` of the pixels of ``mask`` (all, without one) are usable, or when
+    its usable pixels hold one value (no shape to recover).
 
     Parameters
     ----------
@@ -259,6 +267,8 @@ def depth_problem(depth: np.ndarray, mask: np.ndarray | None = None, *, metric: 
         The pixels the depth should cover.
     metric : bool
         Whether the depth is metric (else affine-invariant).
+    min_fraction : float
+        :data:`MIN_USABLE_DEPTH_FRACTION` for dense cues; training data may be sparse (LiDAR: a few percent).
     """
     values = np.asarray(depth, dtype=np.float64)
     values = values[mask] if mask is not None else values.ravel()
@@ -268,11 +278,11 @@ def depth_problem(depth: np.ndarray, mask: np.ndarray | None = None, *, metric: 
     if metric:
         usable &= values > 0
     share = float(usable.mean())
-    if share < MIN_USABLE_DEPTH_FRACTION:
+    if share < min_fraction or not usable.any():
         kind = "finite, positive" if metric else "finite"
         return (
-            f"only {100 * share:.0f}% of its pixels hold usable depth ({kind}, below {MAX_DEPTH_MAGNITUDE:g}); "
-            f"at least {100 * MIN_USABLE_DEPTH_FRACTION:.0f}% must"
+            f"only {100 * share:.3g}% of its pixels hold usable depth ({kind}, below {MAX_DEPTH_MAGNITUDE:g}); "
+            f"at least {100 * min_fraction:.3g}% must"
         )
     kept = values[usable]
     if kept.min() == kept.max():

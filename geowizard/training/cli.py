@@ -148,6 +148,8 @@ def export(args: argparse.Namespace) -> int:
 
 
 def make_manifest(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from geowizard.training.data.folder import MANIFEST, FolderDataset, FolderManifest
     from recon.io import write_json_atomic
 
@@ -158,8 +160,11 @@ def make_manifest(args: argparse.Namespace) -> int:
     optional = {"depth_scale": args.depth_scale, "assume_fov_deg": args.fov, "far_plane": args.far_plane}
     optional["weight"] = args.weight
     values |= {key: value for key, value in optional.items() if value is not None}
-    # The layout is checked now, not at the first training step, and before anything is written.
+    # The layout and every sample (decodable, plausible depth and camera) are checked now, not at the first
+    # training step, and before anything is written.
     dataset = FolderDataset(args.folder, manifest=FolderManifest.from_values(values, path))
+    for index in tqdm(range(len(dataset)), desc="geowizard make-dataset-manifest: checking", disable=args.quiet):
+        dataset[index]
     write_json_atomic(path, values)
     if not args.quiet:
         print(f"wrote {path}: {len(dataset)} samples, {args.domain}")

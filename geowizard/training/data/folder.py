@@ -145,6 +145,7 @@ class FolderDataset(Sequence):
     def __getitem__(self, index: int) -> Sample:
         from recon.camera import pixel_rays
         from recon.io import read_depth, read_image, read_mask, read_normals
+        from recon.plausibility import MIN_USABLE_SPARSE_FRACTION, camera_problem, depth_problem
 
         stem = self.stems[index]
         files = self.files[stem]
@@ -157,12 +158,18 @@ class FolderDataset(Sequence):
         rays = None if K is None else pixel_rays(K)
         if self.manifest.depth_type == "ray":
             depth = depth / np.linalg.norm(rays, axis=2).astype(np.float32)
+        mask = read_mask(files["mask"]) if "mask" in files else None
+        problem = depth_problem(depth, mask, metric=True, min_fraction=MIN_USABLE_SPARSE_FRACTION)
+        if problem is not None:  # it would train on the fill value alone
+            raise InputError(f"the depth is not usable: {problem}", files["depth"])
+        if K is not None and camera_problem(K, np.eye(4)) is not None:
+            raise InputError(f"the camera has {camera_problem(K, np.eye(4))}", self._camera_file(stem))
         valid = np.isfinite(depth) & (depth > 0)
         if self.manifest.valid_range is not None:
             low, high = self.manifest.valid_range
             valid &= (depth >= low) & (depth <= high)
-        if "mask" in files:
-            valid &= read_mask(files["mask"])
+        if mask is not None:
+            valid &= mask
         if "normal" in files:
             normal = read_normals(files["normal"], self.manifest.normal_convention)
         else:
@@ -191,6 +198,11 @@ class FolderDataset(Sequence):
             except (KeyError, TypeError, ValueError) as error:
                 raise InputError(f"a camera is {{fx, fy, cx, cy}} in pixels ({error})", path) from None
         return Intrinsics.from_fov(width, height, self.manifest.assume_fov_deg)
+
+    def _camera_file(self, stem: str) -> Path:
+        """Where the sample's camera comes from: its camera file, else the manifest."""
+        path = self.root / "camera" / f"{stem}.json"
+        return path if path.is_file() else self.root / MANIFEST
 
     def _has_camera(self, stem: str) -> bool:
         return (

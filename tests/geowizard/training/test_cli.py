@@ -36,7 +36,7 @@ def test_make_dataset_manifest_checks_the_folder_before_writing(tmp_path):
 def test_a_run_file_with_a_typo_is_one_line(tmp_path):
     (tmp_path / "run.yaml").write_text("learning_rat: 1\n")
     done = geowizard("train", "--config", tmp_path / "run.yaml")
-    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown settings learning_rat" in done.stderr
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown settings 'learning_rat'" in done.stderr
 
 
 def test_a_missing_base_model_is_one_line_before_anything_loads(tmp_path):
@@ -134,3 +134,32 @@ def test_a_killed_run_leaves_its_last_checkpoint_loadable_and_resumes(tiny_confi
     assert not list(checkpoints.glob(".*.tmp"))  # no half-written checkpoint is left
     exported = geowizard("export", tmp_path / "run", tmp_path / "exported")
     assert exported.returncode == 0, exported.stderr[-2000:]
+
+
+@pytest.mark.parametrize(
+    "damage, message, culprit",
+    [
+        ("nan depth", "the depth is not usable: only 0% of its pixels hold usable depth", "depth/room.npy"),
+        ("negative depth", "the depth is not usable: only 0% of its pixels hold usable depth", "depth/room.npy"),
+        ("damaged png", "not a readable image", "rgb/room.png"),
+    ],
+)
+def test_make_dataset_manifest_reads_every_sample_and_refuses_what_would_train_on_nothing(
+    tmp_path, damage, message, culprit
+):
+    import numpy as np
+
+    write_folder(tmp_path / "data")
+    (tmp_path / "data" / "geowizard_dataset.json").unlink()
+    depth = tmp_path / "data" / "depth" / "room.npy"
+    if damage == "nan depth":
+        np.save(depth, np.full_like(np.load(depth), np.nan))
+    elif damage == "negative depth":
+        np.save(depth, -np.abs(np.load(depth)))
+    else:
+        png = tmp_path / "data" / "rgb" / "room.png"
+        png.write_bytes(png.read_bytes()[:200])
+    done = geowizard("make-dataset-manifest", tmp_path / "data", "--domain", "indoor", "--quiet")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert message in done.stderr and str(tmp_path / "data" / culprit) in done.stderr
+    assert not (tmp_path / "data" / "geowizard_dataset.json").exists()

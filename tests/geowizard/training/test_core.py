@@ -197,7 +197,7 @@ def test_presets_and_yaml_round_trip(tmp_path):
     (tmp_path / "elsewhere").mkdir()
     assert load_config(save_config(config, tmp_path / "elsewhere" / "resolved.yaml")) == config
     for text, message in (
-        ("learning_rat: 1e-4\n", "unknown settings learning_rat"),
+        ("learning_rat: 1e-4\n", "unknown settings 'learning_rat'"),
         ("preset: fast\n", "unknown preset 'fast'"),
         ("init: geowizard\n", "give checkpoint"),
         ("- 1\n", "a mapping of settings"),
