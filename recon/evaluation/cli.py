@@ -28,8 +28,10 @@ options, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import collections
 import importlib
 import json
+import shutil
 import sys
 import warnings
 from dataclasses import dataclass, replace
@@ -394,9 +396,17 @@ def predict_live(args, reader, split, shard, config, out: Path):
     task = LivePredictTask(args, config, loaded, identity, out / "predictions", shard)
     ids, _ = run_samples(reader, split, shard=shard)
     items = [BatchItem(sample_id, args.data) for sample_id in ids]
+    fresh = not out.exists()
     summary = run_batch(task, items, task.folder, options=BatchOptions.from_args(args), quiet=args.quiet)
-    for _, error, _ in summary.failed:
-        print(f"{PROG}: error: {error}", file=sys.stderr)
+    if summary.failed and not summary.done and not summary.skipped_complete:
+        # Nothing predicted (a damaged checkpoint, a device that cannot run it): one line, not one per sample,
+        # and no run folder of an all-missing run.
+        if fresh:
+            shutil.rmtree(out, ignore_errors=True)
+        _, error, _ = summary.failed[0]
+        raise InputError(f"no sample could be predicted ({len(summary.failed)} failed; the first: {error})")
+    for error, count in collections.Counter(error for _, error, _ in summary.failed).items():
+        print(f"{PROG}: error: {error}" + (f" ({count} samples)" if count > 1 else ""), file=sys.stderr)
     saved = task.saved()
     write_json_atomic(make_folder(task.folder) / MANIFEST, saved.info.to_json())
     return Source(folder=saved), summary

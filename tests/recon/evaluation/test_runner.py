@@ -632,3 +632,18 @@ def test_damaged_summaries_and_run_records_are_one_line_naming_the_field(
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("recon-eval: error: ") and message in err and err.count("\n") == 1, err
+
+
+def test_live_geowizard_with_a_damaged_checkpoint_stops_in_one_line_and_writes_no_run(tmp_path, capsys, nyu):
+    from geowizard.testing import save_tiny_checkpoint
+
+    checkpoint = save_tiny_checkpoint(tmp_path / "tiny")
+    weights = checkpoint / "unet" / "diffusion_pytorch_model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    out = tmp_path / "out"
+    argv = [*run_args("nyuv2-depth", nyu[0]), "--geowizard", *tiny_predictor_options(checkpoint), "--out", str(out)]
+    capsys.readouterr()  # the checkpoint writer's progress
+    assert main([*argv, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no sample could be predicted (3 failed; the first: cannot load" in err[0], err
+    assert not out.exists()
