@@ -81,8 +81,12 @@ class ServedApp:
     def sessions(self):
         return self.root / "sessions"
 
-    def stop(self, signum: int = signal.SIGINT) -> int:
-        """Signal the app and wait until it has exited (it removes its files first)."""
+    def stop(self, signum: int = signal.SIGTERM) -> int:
+        """Signal the app and wait until it has exited (it removes its files first).
+
+        SIGTERM, not SIGINT: a process started in the background of a non-interactive shell (as CI may
+        start the suite) inherits SIGINT ignored, and so does the app; it never saw the Ctrl-C.
+        """
         self.process.send_signal(signum)
         try:
             return self.process.wait(timeout=300)  # a bound for a broken app, not a pause: exit ends the wait
@@ -116,7 +120,7 @@ def upload(page, path, attempts: int = 3) -> None:
     for attempt in range(attempts):
         try:
             page.set_input_files("#photo input[type=file]", str(path))
-            page.wait_for_selector(f"#photo >> text={path.name}", timeout=40_000)
+            page.wait_for_selector(listed("photo", path), timeout=40_000)
             return
         except PlaywrightTimeout:
             if attempt == attempts - 1:
@@ -282,15 +286,21 @@ def type_into(page, field: str, text: str) -> None:
     page.locator(f"#{field} :is(input, textarea)").first.fill(text)
 
 
+def listed(field: str, path) -> str:
+    """The selector of ``path`` listed by the file input ``field`` (its cell; the text splits stem and suffix
+    into two elements where the column is narrow)."""
+    return f'#{field} td.filename[aria-label="{path.name}"]'
+
+
 def give_file(page, field: str, path, attempts: int = 3) -> None:
     """Give the file input ``field`` a file and wait until the page lists it; on Gradio's upload race (see
-    :func:`upload`) the input is still there, and the file is given again."""
+    :func:`upload`) the page keeps its empty input, and the file is given again."""
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
     for attempt in range(attempts):
         page.set_input_files(f"#{field} input[type=file]", str(path))
         try:
-            page.wait_for_selector(f"#{field} >> text={path.name}", timeout=20_000)
+            page.wait_for_selector(listed(field, path), timeout=60_000)
             return
         except PlaywrightTimeout:
             if attempt == attempts - 1:
