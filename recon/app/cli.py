@@ -58,7 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="reconstructions run at the same time, one process each; the rest wait in the queue (default: 1)",
     )
     limits.add_argument(
-        "--queue-size", type=positive_int, default=20, help="requests that may wait (default: %(default)s)"
+        "--max-queue",
+        "--queue-size",
+        dest="max_queue",
+        type=positive_int,
+        default=20,
+        help="requests that may wait for a worker; one more is told at once that the queue is full "
+        "(default: %(default)s)",
     )
     limits.add_argument(
         "--max-upload-mb", type=positive_float, default=50.0, help="largest upload, MB (default: %(default)g)"
@@ -123,7 +129,7 @@ def serve(args: argparse.Namespace) -> int:
     try:
         workers.start()  # the workers warm up while the server starts
         page = build_page(settings, workers)
-        page.queue(max_size=args.queue_size)
+        page.queue(max_size=args.max_queue)
         try:
             _, url, share_url = page.launch(
                 server_name=args.host,
