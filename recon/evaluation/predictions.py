@@ -38,7 +38,7 @@ import numpy as np
 from recon.conventions import check_convention, convert_normals
 from recon.errors import InputError
 from recon.io import DEFAULT_MAX_PIXELS, read_npy
-from recon.structured import read_json
+from recon.structured import field, read_json
 
 MANIFEST = "predictions.json"
 DEPTH_KINDS = ("depth", "disparity", "metric")
@@ -101,15 +101,20 @@ def read_prediction_info(folder: "str | os.PathLike[str]") -> PredictionInfo:
     path = Path(folder) / MANIFEST
     if not path.is_file():
         return PredictionInfo()
+    given = read_json(path)
+    if not isinstance(given, dict):
+        raise InputError("not a usable prediction manifest (expected a JSON object)", path)
+    kinds = {
+        "depth_kind": str,
+        "normal_convention": str,
+        "layout": str,
+        "predictor": str,
+        "settings": (dict, type(None)),
+    }
+    known = {name: field(given, name, kind, path) for name, kind in kinds.items() if name in given}
     try:
-        given = read_json(path)
-        if not isinstance(given, dict):
-            raise ValueError("expected a JSON object")
-        known = {
-            k: given[k] for k in ("depth_kind", "normal_convention", "layout", "predictor", "settings") if k in given
-        }
         return PredictionInfo(**known)
-    except (ValueError, TypeError, UnicodeDecodeError) as error:
+    except ValueError as error:
         raise InputError(f"not a usable prediction manifest ({error})", path) from None
 
 

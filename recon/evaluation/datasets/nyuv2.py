@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from recon.camera import Intrinsics
-from recon.errors import InputError
+from recon.errors import InputError, one_line
 from recon.evaluation.datasets import RootReader, strip_suffix
 from recon.evaluation.samples import Sample, eigen_crop
 
@@ -101,7 +101,9 @@ def read_mat_split(splits_path: "str | os.PathLike[str]", key: str = "testNdxs")
     import scipy.io
 
     try:
-        indices = scipy.io.loadmat(splits_path)[key]
-    except (OSError, KeyError, ValueError) as error:
-        raise InputError(f"not a NYUv2 splits.mat with {key} ({error})", splits_path) from None
-    return [str(int(i)) for i in np.asarray(indices).ravel()]
+        indices = np.asarray(scipy.io.loadmat(splits_path)[key]).ravel()
+        if indices.dtype.kind not in "iuf" or not np.all(np.isfinite(indices)) or not np.all(indices >= 1):
+            raise ValueError(f"{key} must hold frame indices from 1, got {indices.dtype} values")
+    except Exception as error:  # scipy raises MatReadError, ValueError, TypeError, ... for damaged files
+        raise InputError(f"not a NYUv2 splits.mat with {key} ({one_line(error)})", splits_path) from None
+    return [str(int(i)) for i in indices]

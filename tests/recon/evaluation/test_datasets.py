@@ -335,3 +335,12 @@ def test_a_member_declaring_more_than_the_pixel_limit_holds_is_refused_before_it
     (folder / "depth" / "big.png").write_bytes(bytes(limit + 1))
     with pytest.raises(InputError, match="declares"):
         DataRoot(folder, max_pixels=max_pixels).read("depth/big.png")
+
+
+@pytest.mark.parametrize("content", [b"MATLAB 5.0 garbage" + bytes(200), b"\x00" * 10, b"not a mat file at all"])
+def test_a_garbage_splits_mat_is_one_input_error(tmp_path, content):
+    path = tmp_path / "splits.mat"
+    path.write_bytes(content)
+    with pytest.raises(InputError, match=r"not a NYUv2 splits\.mat with testNdxs") as raised:
+        read_mat_split(path)
+    assert raised.value.path == path

@@ -160,13 +160,20 @@ def test_the_flat_reference_layout_is_refused_when_stems_collide(tmp_path):
         ("no_root", "no such dataset root"),
         ("checksum", "split checksum mismatch"),
         ("bad_manifest", "not a usable prediction manifest"),
+        ("settings_typed", "the field settings must be a mapping or null, got 5"),
+        ("predictor_typed", "the field predictor must be a string, got [1]"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, case, message):
     fixture = fixtures.write_scannet(tmp_path)
     pred = fixtures.write_planted_predictions([], tmp_path / "pred")
-    if case == "bad_manifest":
-        (pred / "predictions.json").write_text('{"depth_kind": "inverse"}')
+    manifests = {
+        "bad_manifest": '{"depth_kind": "inverse"}',
+        "settings_typed": '{"settings": 5}',
+        "predictor_typed": '{"predictor": [1]}',
+    }
+    if case in manifests:
+        (pred / "predictions.json").write_text(manifests[case])
     data = tmp_path / "nowhere" if case == "no_root" else fixture.root
     argv = [
         "run",
