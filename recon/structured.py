@@ -47,14 +47,8 @@ def read_json(path: "str | os.PathLike[str]", *, max_bytes: int = MAX_BYTES):
 def parse_json(data: "bytes | str", path: "str | os.PathLike[str] | None" = None):
     """The value of JSON text ``data`` (a file's or an archive member's bytes), named ``path`` in errors."""
     text = _decoded(data, path) if isinstance(data, bytes) else data
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise InputError(f"not valid JSON ({error.msg} at line {error.lineno}, column {error.colno})", path) from None
-    except RecursionError:
-        raise InputError(f"nested deeper than {MAX_DEPTH} levels", path) from None
-    check_bounded(value, path, max_values=None)  # without aliases, the values are bounded by the size
-    return value
+    # Without aliases, the values are bounded by the size: only the nesting is checked.
+    return _parsed(json.loads, text, json.JSONDecodeError, "JSON", path, max_values=None)
 
 
 def read_yaml(path: "str | os.PathLike[str]", *, max_bytes: int = 16 * 2**20):
@@ -63,13 +57,18 @@ def read_yaml(path: "str | os.PathLike[str]", *, max_bytes: int = 16 * 2**20):
 
     path = Path(path)
     text = _decoded(_read_bytes(path, max_bytes), path)
+    return _parsed(yaml.safe_load, text, yaml.YAMLError, "YAML", path, max_values=MAX_VALUES)
+
+
+def _parsed(loads, text: str, invalid: type[Exception], kind: str, path, *, max_values: int | None):
+    """``loads(text)``, its failures as :class:`InputError` naming ``path``, checked by :func:`check_bounded`."""
     try:
-        value = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        raise InputError(f"not valid YAML ({one_line(error)})", path) from None
-    except RecursionError:
+        value = loads(text)
+    except invalid as error:
+        raise InputError(f"not valid {kind} ({one_line(error)})", path) from None
+    except RecursionError:  # the parsers recurse: a deep file ends them before check_bounded could
         raise InputError(f"nested deeper than {MAX_DEPTH} levels", path) from None
-    check_bounded(value, path)
+    check_bounded(value, path, max_values=max_values)
     return value
 
 
