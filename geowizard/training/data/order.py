@@ -35,6 +35,19 @@ def micro_batch_index(step: int, accumulation: int, world_size: int, rank: int, 
     return (step * accumulation + a) * world_size + rank
 
 
+def usable(sample: Sample) -> Sample:
+    """``sample`` as a dataset gave it, refused when it would train on the fill value alone: no valid pixel,
+    or valid depth that is not finite and positive (every adapter's samples pass here before their crop)."""
+    from recon.errors import InputError
+
+    if not sample.valid.any():
+        raise InputError("no pixel holds valid depth: the sample would train on the fill value alone", sample.name)
+    measured = sample.depth[sample.valid]
+    if not (np.all(np.isfinite(measured)) and measured.min() > 0):
+        raise InputError("depth marked valid must be finite and positive", sample.name)
+    return sample
+
+
 class MicroBatches(torch.utils.data.Dataset):
     """Item ``k``: the list of ``batch_size`` augmented samples of global micro-batch ``k``.
 
@@ -61,7 +74,7 @@ class MicroBatches(torch.utils.data.Dataset):
         epoch, position = divmod(i, len(self.dataset))
         order = epoch_order(self.seed, epoch, len(self.dataset))
         rng = np.random.default_rng([self.seed, epoch, position])
-        sample = random_crop(self.dataset[int(order[position])], *self.resolution, rng)
+        sample = random_crop(usable(self.dataset[int(order[position])]), *self.resolution, rng)
         sample = flip(sample) if rng.random() < FLIP_PROBABILITY else sample
         return replace(sample, rgb=photometric(sample.rgb, rng, *PHOTOMETRIC[sample.domain]))
 

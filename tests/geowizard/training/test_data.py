@@ -145,3 +145,24 @@ def test_the_camera_follows_crops_and_flips():
     np.testing.assert_allclose(mirrored[..., 1:], points[..., 1:])
     with pytest.raises(ValueError, match="camera is for"):
         Sample(sample.rgb, sample.depth, None, sample.valid, "indoor", "room", Intrinsics.from_fov(32, 24, 60.0))
+
+
+@pytest.mark.parametrize("damage", ["no valid pixel", "nan marked valid", "negative marked valid"])
+def test_a_sample_that_would_train_on_the_fill_value_alone_is_refused_naming_it(damage):
+    from dataclasses import replace
+
+    from geowizard.training.data.order import MicroBatches
+    from recon.errors import InputError
+    from tests.geowizard.training.conftest import scene_samples
+
+    sample = scene_samples()[0]
+    if damage == "no valid pixel":
+        sample = replace(sample, valid=np.zeros_like(sample.valid))
+    else:
+        bad = np.float32(np.nan if damage == "nan marked valid" else -1.0)
+        sample = replace(sample, depth=np.full_like(sample.depth, bad), valid=np.ones_like(sample.valid))
+    draws = MicroBatches([sample], seed=0, batch_size=1, resolution=(32, 48))
+    with pytest.raises(InputError, match=r"holds valid depth|marked valid") as refused:
+        draws[0]
+    assert str(refused.value).endswith(sample.name)
+    assert len(MicroBatches(scene_samples(), seed=0, batch_size=2, resolution=(32, 48))[0]) == 2  # valid ones pass
