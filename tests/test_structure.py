@@ -70,6 +70,10 @@ GEOWIZARD_TO_RECON = {
     "recon.normals",
     # Validation during training scores with the toolkit's metrics (spec R7), which import only the above.
     "recon.metrics",
+    # The one bounded reader of JSON and YAML (run files, manifests, trainer states, model_index.json), and the
+    # plausibility rule for depth and cameras that training shares with recon-cues and recon-eval (issue 34).
+    "recon.structured",
+    "recon.plausibility",
 }
 
 
