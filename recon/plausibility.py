@@ -326,3 +326,17 @@ def camera_problem(K, c2w: np.ndarray) -> str | None:
         shown = np.array2string(centre, precision=3)
         return f"the camera centre {shown} (at most {MAX_DEPTH_MAGNITUDE:g} from the origin)"
     return None
+
+
+def is_rigid(pose: np.ndarray, tolerance: float = 1e-4) -> bool:
+    """Whether the (4, 4) ``pose`` is a finite rigid transform: an orthonormal rotation of determinant 1 (within
+    ``tolerance``), any translation, and the last row (0, 0, 0, 1)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        return False
+    R = pose[:3, :3]
+    return (
+        np.allclose(R @ R.T, np.eye(3), atol=tolerance)
+        and abs(np.linalg.det(R) - 1) < tolerance
+        and np.allclose(pose[3], [0, 0, 0, 1])
+    )

@@ -22,6 +22,7 @@ from recon.colmap import read_colmap_model
 from recon.cues.frames import FrameView, ViewTable
 from recon.cues.nerfstudio import opengl_c2w
 from recon.errors import InputError
+from recon.plausibility import is_rigid
 from recon.spill import first_repeat
 from recon.streamed_json import iter_json_items, read_json_members
 
@@ -161,7 +162,7 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
             c2w = np.array(frame.get("transform_matrix"), dtype=np.float64)
         except (TypeError, ValueError):
             c2w = np.zeros(0)
-        if c2w.shape != (4, 4) or not np.all(np.isfinite(c2w)) or not _is_rigid(c2w):
+        if not is_rigid(c2w):
             raise InputError(f"{where} needs a finite rigid 4x4 'transform_matrix'", path)
         _check_camera(K, c2w, where, path)
         views.add(name, CameraView(K, opengl_c2w(c2w)))
@@ -216,12 +217,3 @@ def _relative_name(target: Path, images: Path, path: Path, raw: str) -> str:
         return PurePosixPath(resolved.relative_to(images).as_posix()).as_posix()
     except ValueError:
         raise InputError(f"file_path {raw!r} lies outside the image folder {images}", path) from None
-
-
-def _is_rigid(c2w: np.ndarray) -> bool:
-    R = c2w[:3, :3]
-    return (
-        np.allclose(R @ R.T, np.eye(3), atol=1e-4)
-        and abs(np.linalg.det(R) - 1) < 1e-4
-        and np.allclose(c2w[3], [0, 0, 0, 1])
-    )

@@ -614,19 +614,22 @@ def seed_table(folders: list[Path]) -> str:
     if len({s["benchmark"] for s in summaries}) != 1:
         raise InputError("summarize combines runs of one benchmark; these differ", folders[0])
     task = summaries[0]["task"]
-    key, better = ("abs_rel", min) if task == "depth" else ("mean", min)
+    key = "abs_rel" if task == "depth" else "mean"  # lower is better for both
     names = [n for n in summaries[0]["metrics"] if summaries[0]["metrics"][n] is not None]
+    # A metric a later run lacks (or could not compute) is NaN in the table, never a formatting error.
+    values = {n: np.array([s["metrics"].get(n) for s in summaries], dtype=float) for n in names}
     lines = ["| run | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for folder, summary in zip(folders, summaries):
-        lines.append(f"| {folder.name} | " + " | ".join(f"{summary['metrics'][n]:.4f}" for n in names) + " |")
-    values = {n: np.array([s["metrics"][n] for s in summaries], dtype=float) for n in names}
+    for i, folder in enumerate(folders):
+        lines.append(f"| {folder.name} | " + " | ".join(f"{values[n][i]:.4f}" for n in names) + " |")
     lines.append(
         "| mean ± std | " + " | ".join(f"{v.mean():.4f} ± {v.std(ddof=0):.4f}" for v in values.values()) + " |"
     )
-    best = better(range(len(summaries)), key=lambda i: summaries[i]["metrics"][key])
+    if key not in values or np.all(np.isnan(values[key])):
+        raise InputError(f"no run has a {key} to rank the seeds by", folders[0] / "summary.json")
+    best = int(np.nanargmin(values[key]))
     lines.append(
         f"| best-of-seeds by {key} ({folders[best].name}) | "
-        + " | ".join(f"{summaries[best]['metrics'][n]:.4f}" for n in names)
+        + " | ".join(f"{values[n][best]:.4f}" for n in names)
         + " |"
     )
     return "\n".join(lines) + "\n"

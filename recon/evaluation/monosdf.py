@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from recon.errors import InputError
+from recon.plausibility import is_rigid
 
 SCANNET_HEIGHT, SCANNET_WIDTH = 968, 1296
 SCENES = ("scene0050_00", "scene0084_00", "scene0580_00", "scene0616_00")
@@ -197,13 +198,21 @@ def read_scene(folder: "str | os.PathLike[str]", *, every: int = 10) -> MonoSdfS
     poses = []
     for path in pose_files[::every]:
         pose = _read_matrix(path, (4, 4))
-        if np.all(np.isfinite(pose)):
-            poses.append(pose)
+        if not np.all(np.isfinite(pose)):  # ScanNet marks lost tracking with -inf
+            continue
+        if not is_rigid(pose, tolerance=1e-3):
+            raise InputError("not a rigid camera-to-world pose (rotation, translation, last row 0 0 0 1)", path)
+        poses.append(pose)
     if not poses:
         raise InputError("every selected pose is invalid (ScanNet marks lost tracking with -inf)", folder / "pose")
-    K = _read_matrix(folder / "intrinsic" / "intrinsic_color.txt", (4, 4), allow=(3, 3))[:3, :3]
+    intrinsics_path = folder / "intrinsic" / "intrinsic_color.txt"
+    K = _read_matrix(intrinsics_path, (4, 4), allow=(3, 3))[:3, :3]
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise InputError("the intrinsics need finite, positive focal lengths", intrinsics_path)
     if scale_mat.shape != (4, 4):
         raise InputError(f"scale_mat_0 is {scale_mat.shape}, expected (4, 4)", folder / "cameras.npz")
+    if not (np.all(np.isfinite(scale_mat)) and abs(np.linalg.det(scale_mat[:3, :3])) > 0):
+        raise InputError("scale_mat_0 must be a finite, invertible similarity", folder / "cameras.npz")
     return MonoSdfScene(scale_mat, np.array(poses), K)
 
 

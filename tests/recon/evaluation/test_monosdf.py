@@ -116,3 +116,24 @@ def test_recon_eval_mesh(tmp_path, small_renders, capsys):
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat nonsense\n")
     assert main(["mesh", "--pred-mesh", str(tmp_path / "bad.ply"), *triples[2:6]]) == 2
     assert capsys.readouterr().err.count("recon-eval: error: ") == 2
+
+
+@pytest.mark.parametrize(
+    "file, content, message",
+    [
+        ("pose/10.txt", np.zeros((4, 4)), "not a rigid camera-to-world pose"),
+        ("pose/20.txt", np.diag([2.0, 2.0, 2.0, 1.0]), "not a rigid camera-to-world pose"),
+        ("intrinsic/intrinsic_color.txt", np.zeros((4, 4)), "finite, positive focal lengths"),
+    ],
+)
+def test_a_singular_pose_or_camera_is_refused_naming_its_file(tmp_path, file, content, message):
+    from recon.errors import InputError
+
+    folder = write_scene(tmp_path / "scan1")
+    np.savetxt(folder / file, content)
+    with pytest.raises(InputError, match=message) as refused:
+        read_scene(folder)
+    assert refused.value.path == folder / file
+    np.savez(write_scene(tmp_path / "scan2") / "cameras.npz", scale_mat_0=np.zeros((4, 4)))
+    with pytest.raises(InputError, match="finite, invertible similarity"):
+        read_scene(tmp_path / "scan2")

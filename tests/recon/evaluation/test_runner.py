@@ -654,3 +654,21 @@ def test_live_geowizard_with_a_damaged_checkpoint_stops_in_one_line_and_writes_n
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no sample could be predicted (3 failed; the first: cannot load" in err[0], err
     assert not out.exists()
+
+
+def test_summarize_of_seeds_where_a_run_lacks_a_metric_shows_nan(tmp_path, capsys):
+    fixture = fixtures.write_scannet(tmp_path)
+    samples = fixtures.open_fixture("scannet-depth", fixture)[3]
+    pred = fixtures.write_planted_predictions(samples, tmp_path / "pred")
+    runs = [tmp_path / "seed-0", tmp_path / "seed-1"]
+    for out in runs:
+        assert (
+            main([*run_args("scannet-depth", fixture), "--predictions", str(pred), "--out", str(out), "--quiet"]) == 0
+        )
+    summary = json.loads((runs[1] / "summary.json").read_text())
+    summary["metrics"]["delta2"] = None
+    (runs[1] / "summary.json").write_text(json.dumps(summary))
+    capsys.readouterr()
+    assert main(["summarize", *map(str, runs)]) == 0
+    table = capsys.readouterr().out
+    assert "| seed-1 |" in table and "nan" in table and "best-of-seeds by abs_rel (seed-0)" in table
