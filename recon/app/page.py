@@ -74,7 +74,10 @@ class Sessions:
     def close(self, session: str) -> None:
         with self._lock:
             shutil.rmtree(self.results / _safe(session), ignore_errors=True)
-            uploads = self._uploads.pop(session, ())
+            # Gradio keeps one file per content: two sessions that uploaded the same photo share it, and
+            # it goes with the last of them.
+            uploads = self._uploads.pop(session, set())
+            uploads -= set().union(*self._uploads.values())
         for upload in uploads:
             upload.unlink(missing_ok=True)
             with contextlib.suppress(OSError):  # Gradio keeps each upload in a folder of its own

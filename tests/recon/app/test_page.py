@@ -66,3 +66,17 @@ def test_recon_mesh_options_in_a_message_are_named_as_the_page_names_them():
         f"{PAGE_LABELS['-k']!r} must be >= 0; see {PAGE_LABELS['--median-depth']!r}"
     )
     assert in_page_words("a depth-scale of --nonsense, file-k.png") == "a depth-scale of --nonsense, file-k.png"
+
+
+def test_an_upload_two_sessions_share_goes_with_the_last_of_them(tmp_path):
+    """Gradio keeps one file per content, so two users who upload the same photo hold one path."""
+    sessions = Sessions(tmp_path / "cache")
+    shared = tmp_path / "cache" / "3f2a" / "photo.jpg"
+    shared.parent.mkdir(parents=True)
+    shared.write_bytes(b"jpeg")
+    sessions.new_run("first", [str(shared)])
+    sessions.new_run("second", [str(shared)])
+    sessions.close("first")
+    assert shared.exists()  # the second session's run still reads it
+    sessions.close("second")
+    assert not shared.exists() and not shared.parent.exists()
