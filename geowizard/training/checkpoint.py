@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from recon.errors import InputError, one_line, shown
+from recon.errors import InputError, one_line
 
 __all__ = [
     "complete_checkpoints",
@@ -64,7 +64,7 @@ def read_trainer_state(checkpoint: Path) -> dict:
         Naming the file and the field: missing, damaged, of the wrong type, a negative step, losses that
         are not numbers.
     """
-    from recon.structured import read_json
+    from recon.structured import field, read_json
 
     path = Path(checkpoint) / "trainer_state.json"
     try:
@@ -74,15 +74,10 @@ def read_trainer_state(checkpoint: Path) -> dict:
     if not isinstance(state, dict):
         raise InputError("not a complete checkpoint (a trainer state is a JSON object)", path)
     for name, (kind, required) in STATE_FIELDS.items():
-        value = state.get(name)
-        if value is None and not required:
-            continue
-        numeric = kind is float and isinstance(value, int)
-        if isinstance(value, bool) or not (isinstance(value, kind) or numeric):
-            raise InputError(f"field {name} must be {kind.__name__}, got {shown(value)}", path)
-    if state["global_step"] < 0 or not all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in state["losses"]
-    ):
+        if required or state.get(name) is not None:
+            field(state, name, kind, path)
+    numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in state["losses"])
+    if state["global_step"] < 0 or not numbers:
         raise InputError("field global_step must be >= 0 and losses a list of numbers", path)
     return state
 

@@ -162,8 +162,9 @@ class FolderDataset(Sequence):
         problem = depth_problem(depth, mask, metric=True, min_fraction=MIN_USABLE_SPARSE_FRACTION)
         if problem is not None:  # it would train on the fill value alone
             raise InputError(f"the depth is not usable: {problem}", files["depth"])
-        if K is not None and camera_problem(K, np.eye(4)) is not None:
-            raise InputError(f"the camera has {camera_problem(K, np.eye(4))}", self._camera_file(stem))
+        camera = None if K is None else camera_problem(K, np.eye(4))
+        if camera is not None:
+            raise InputError(f"the camera has {camera}", self._camera_file(stem))
         valid = np.isfinite(depth) & (depth > 0)
         if self.manifest.valid_range is not None:
             low, high = self.manifest.valid_range
