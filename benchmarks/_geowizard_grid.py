@@ -12,8 +12,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from recon.camera import Intrinsics
-from recon.normals import angular_error_deg, normals_from_depth
+from recon.core.camera import Intrinsics
+from recon.core.normals import angular_error_deg, normals_from_depth
 
 #: The focal length (pixels) the released search hard-codes.
 GRID_FOCAL_PX = 500.0

@@ -42,7 +42,7 @@ def free_port() -> int:
 def write_inputs(folder: Path, size: tuple[int, int]) -> tuple[Path, Path, Path]:
     """A photo of the example scene and its cues (depth .npy affine, normals .npy OpenCV)."""
     sys.path.insert(0, str(ROOT))
-    from recon.example import example_scene
+    from recon.testing.example import example_scene
 
     scene = example_scene(*size)
     Image.fromarray(scene.image).save(folder / "photo.png")

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from _timing import timed  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
-from recon.bini import integrate  # noqa: E402
+from recon.core.bini import integrate  # noqa: E402
 from recon.evaluation.diligent import OBJECTS, REFERENCE_ITERATIONS, REFERENCE_MADE, made, read_object  # noqa: E402
 from tests.recon.bini_oracle import integrate_oracle  # noqa: E402
 

@@ -29,7 +29,7 @@ from skimage.transform import resize
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from recon.bini import integrate, read_bini_folder  # noqa: E402
+from recon import integrate, read_bini_folder  # noqa: E402
 from tests.recon.bini_oracle import integrate_oracle  # noqa: E402
 
 PLANT = ROOT.parent / "shared" / "data" / "bini_examples" / "Fig5_plant"
@@ -81,8 +81,8 @@ def main() -> None:
                 flush=True,
             )
     if args.full_size:
-        from recon.camera import Intrinsics
-        from recon.synthetic import SCENES, render
+        from recon.core.camera import Intrinsics
+        from recon.testing.synthetic import SCENES, render
 
         size = args.full_size
         _, normals, hit = render(Intrinsics.from_fov(size, size, 60.0), SCENES["floor"])

@@ -31,8 +31,8 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from recon.camera import Intrinsics  # noqa: E402
-from recon.synthetic import Plane, Sphere, render  # noqa: E402
+from recon.core.camera import Intrinsics  # noqa: E402
+from recon.testing.synthetic import Plane, Sphere, render  # noqa: E402
 
 WIDTH, HEIGHT = 64, 48  # the default frame size (--frame-size)
 # The child reports VmHWM, its own address space's peak. ru_maxrss would not do: Linux carries the RSS of the

@@ -1,6 +1,6 @@
 """Scoring throughput of recon-eval, prediction excluded: NYUv2-size images per second on this machine.
 
-Writes 480×640 fixtures (``recon.evaluation.fixtures``) of ``--frames``
+Writes 480×640 fixtures (``recon.testing.miniatures``) of ``--frames``
 frames with planted predictions: a NYUv2 depth extract and a DSINE-layout
 normal set. It times the whole runner (decode the PNGs, mask, align, clip,
 every metric, CSV row; for normals the pooled statistics too) into a fresh
@@ -25,11 +25,11 @@ sys.path.insert(0, str(ROOT))
 
 from _timing import timed  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
-from recon.evaluation import fixtures  # noqa: E402
+from recon.core.metrics import depth_errors  # noqa: E402
 from recon.evaluation.alignment import align_depth  # noqa: E402
-from recon.evaluation.metrics import depth_errors  # noqa: E402
 from recon.evaluation.predictions import PredictionFolder  # noqa: E402
-from recon.evaluation.runner import Source, evaluate  # noqa: E402
+from recon.evaluation.runs import Source, evaluate  # noqa: E402
+from recon.testing import miniatures as fixtures  # noqa: E402
 
 
 def main() -> None:

@@ -4,7 +4,7 @@ Every row runs ``recon.reconstruct`` with the known camera and prints the
 MADE (mm, after median scaling, as the BiNI evaluation does) of
 
 * ``normals``: BiNI of the normals alone (``fusion="none"``);
-* ``cue``: the depth cue alone, aligned by ``recon.scale_shift``;
+* ``cue``: the depth cue alone, aligned by ``recon.core.scale_shift``;
 * ``old``: the former default, BiNI with the prior weight 1e-2 (``fusion="prior"``);
 * ``new``: the default, ``fusion="auto"``, with the regime it chose;
 
@@ -40,10 +40,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from recon.example import example_scene  # noqa: E402
-from recon.io import read_bini_folder  # noqa: E402
-from recon.reconstruction import ReconstructionConfig, reconstruct  # noqa: E402
-from recon.synthetic import SCENES, tilt_normals  # noqa: E402
+from recon.io.maps import read_bini_folder  # noqa: E402
+from recon.pipeline import ReconstructionConfig, reconstruct  # noqa: E402
+from recon.testing.example import example_scene  # noqa: E402
+from recon.testing.synthetic import SCENES, tilt_normals  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "diligent"
 OBJECTS = ["bear", "buddha", "cat", "cow", "goblet", "harvest", "pot1", "pot2", "reading"]
@@ -170,8 +170,8 @@ def main() -> None:
 def crab(repeats: int) -> None:
     import trimesh
 
-    from recon.conventions import convert_normals
-    from recon.normals import angular_error_deg
+    from recon.core.conventions import convert_normals
+    from recon.core.normals import angular_error_deg
 
     folder = ROOT.parent / "shared" / "data" / "geowizard_samples" / "crab"
     if not folder.is_dir():

@@ -1,6 +1,6 @@
 """Mesh quality (F-score at 1% of the scene diagonal) of recon.reconstruct on synthetic scenes.
 
-For each scene of ``recon.synthetic.SCENES`` (rendered with exact depth and
+For each scene of ``recon.testing.synthetic.SCENES`` (rendered with exact depth and
 normals, 60° FOV):
 
 * exact cues: metric depth, exact normals, known intrinsics;
@@ -27,12 +27,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recon.camera import Intrinsics
-from recon.example import example_scene
-from recon.mesh import depth_to_mesh
-from recon.quality import mesh_fscore
-from recon.reconstruction import ReconstructionConfig, reconstruct
-from recon.synthetic import SCENES, tilt_normals
+from recon.core.camera import Intrinsics
+from recon.core.mesh import depth_to_mesh
+from recon.pipeline import ReconstructionConfig, reconstruct
+from recon.testing.example import example_scene
+from recon.testing.quality import mesh_fscore
+from recon.testing.synthetic import SCENES, tilt_normals
 
 
 def degraded_normals(scene, degrees: float = 3.0) -> np.ndarray:

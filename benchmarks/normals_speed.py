@@ -1,4 +1,4 @@
-"""Time recon.normals.normals_from_depth on a 1024×1024 map at windows 3, 5 and 9.
+"""Time recon.core.normals.normals_from_depth on a 1024×1024 map at windows 3, 5 and 9.
 
 Prints the median of several runs per window, the time per megapixel and the
 window-9 / window-5 ratio (cost should not grow with the window). Run alone:
@@ -15,9 +15,9 @@ import time
 
 import torch
 
-from recon.camera import Intrinsics
-from recon.normals import normals_from_depth
-from recon.synthetic import Paraboloid, Plane, Sphere, render
+from recon.core.camera import Intrinsics
+from recon.core.normals import normals_from_depth
+from recon.testing.synthetic import Paraboloid, Plane, Sphere, render
 
 
 def time_call(fn, repeats: int) -> float:

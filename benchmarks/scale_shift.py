@@ -1,4 +1,4 @@
-"""Shift/scale (and focal) recovery: recon.scale_shift against GeoWizard's released grid.
+"""Shift/scale (and focal) recovery: recon.core.scale_shift against GeoWizard's released grid.
 
 For each synthetic scene (rendered with exact depth and normals, depth
 affinely distorted and normalised to [0, 1] like GeoWizard's output) prints
@@ -31,9 +31,9 @@ import torch
 from _geowizard_grid import grid_baseline  # benchmarks/ is on sys.path when run as a script
 from _timing import timed
 
-from recon.camera import Intrinsics
-from recon.scale_shift import fit_depth_geometry
-from recon.synthetic import SCENES, render, tilt_normals
+from recon.core.camera import Intrinsics
+from recon.core.scale_shift import fit_depth_geometry
+from recon.testing.synthetic import SCENES, render, tilt_normals
 
 
 def main() -> None:

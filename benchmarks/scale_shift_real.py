@@ -32,9 +32,9 @@ sys.path.insert(0, str(ROOT))
 from _geowizard_grid import GRID_FOCAL_PX, grid_baseline  # noqa: E402  (benchmarks/ is on sys.path)
 from _timing import timed  # noqa: E402
 
-from recon.camera import Intrinsics  # noqa: E402
+from recon.core.camera import Intrinsics  # noqa: E402
+from recon.core.scale_shift import fit_depth_geometry  # noqa: E402
 from recon.evaluation.diligent import OBJECTS, read_object  # noqa: E402
-from recon.scale_shift import fit_depth_geometry  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "diligent"
 

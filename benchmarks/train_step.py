@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 def synthetic_samples(count: int, height: int, width: int):
     from geowizard.training.data.sample import Sample
-    from recon.example import example_scene
+    from recon.testing.example import example_scene
 
     samples = []
     for i in range(count):

@@ -10,7 +10,7 @@ from geowizard.config import PredictorConfig
 
 @dataclass(frozen=True)
 class PredictTask:
-    """Predict one image and write its nine files (:func:`geowizard.cli.write_prediction`), named by its stem.
+    """Predict one image and write its nine files (:func:`geowizard.output.write_prediction`), named by its stem.
 
     Attributes
     ----------
@@ -56,18 +56,18 @@ class PredictTask:
         }
 
     def outputs(self, key: str) -> list[Path]:
-        from geowizard.cli import output_files
+        from geowizard.output import output_files
 
         return output_files(self.out, key)
 
     def check(self, item) -> None:
-        from recon.io import image_size
+        from recon.io.images import image_size
 
         image_size(item.path, max_pixels=self.max_pixels)  # the header: a bad file is found before the model loads
 
     def open(self):
-        from geowizard.cli import write_prediction
-        from recon.io import open_image
+        from geowizard.output import write_prediction
+        from recon.io.images import open_image
 
         predict = self.loaded.load_predictor(progress=False)
 

@@ -34,10 +34,8 @@ import logging
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from recon.cli_common import (
-    IMAGE_SUFFIXES,
+from geowizard.output import output_files
+from recon.cli.common import (
     ArgumentParser,
     add_common_arguments,
     add_normal_convention_argument,
@@ -45,9 +43,9 @@ from recon.cli_common import (
     run_cli,
 )
 from recon.errors import InputError
+from recon.io import IMAGE_SUFFIXES
 
 PROG = "geowizard"
-REFERENCE_FOLDERS = ("depth_npy", "normal_npy", "depth_colored", "normal_colored")
 #: The record, in the output folder, of the files this command wrote there.
 MANIFEST = ".geowizard_predict.json"
 log = logging.getLogger("geowizard")
@@ -102,19 +100,6 @@ def evaluate(argv: list[str]) -> int:
 # --------------------------------------------------------------------------- inputs and outputs
 
 
-def output_files(out: Path, stem: str) -> list[Path]:
-    """Every file :func:`write_prediction` writes for ``stem``."""
-    return [
-        out / f"{stem}{tail}"
-        for tail in ("_depth.npy", "_depth.png", "_depth_colored.png", "_normal.npy", "_normal.png")
-    ] + [
-        out / "depth_npy" / f"{stem}_pred.npy",
-        out / "normal_npy" / f"{stem}_pred.npy",
-        out / "depth_colored" / f"{stem}_pred_colored.png",
-        out / "normal_colored" / f"{stem}_pred_colored.png",
-    ]
-
-
 def collect_images(inputs: list[Path], out: Path) -> tuple[list[Path], list[str]]:
     """Image files named or found in folders (sorted), and problems with the inputs.
 
@@ -122,7 +107,7 @@ def collect_images(inputs: list[Path], out: Path) -> tuple[list[Path], list[str]
     Two images with the same stem would write the same files: refused.
     """
     from recon.batch import finished_keys, state_folder
-    from recon.outputs import read_manifest
+    from recon.io.outputs import read_manifest
 
     ours = read_manifest(out, MANIFEST)  # written by releases before the batch runner
     ours |= {p.resolve() for key in finished_keys(state_folder(out)) for p in output_files(out, key)}
@@ -150,44 +135,6 @@ def collect_images(inputs: list[Path], out: Path) -> tuple[list[Path], list[str]
     return images, problems
 
 
-def write_prediction(out: Path, stem: str, prediction, normal_convention: str) -> list[Path]:
-    """All output files of one image, as one set (each atomic; all appear or none)."""
-    from geowizard.output import colorize_depth
-    from recon.conventions import convert_normals
-    from recon.io import png_bytes, save_npy_atomic, write_bytes_atomic, write_normals
-    from recon.outputs import make_folder, output_set
-
-    files = output_files(out, stem)
-    with output_set():
-        for folder in REFERENCE_FOLDERS:
-            make_folder(out / folder)
-        (
-            depth_npy,
-            depth_png,
-            depth_colored,
-            normal_npy,
-            normal_png,
-            ref_depth,
-            ref_normal,
-            ref_depth_colored,
-            ref_normal_colored,
-        ) = files
-        save_npy_atomic(depth_npy, prediction.depth)
-        # Affine depth includes an exact 0 (the nearest pixel), so this is not a metric depth PNG (0 = invalid).
-        write_bytes_atomic(depth_png, png_bytes(np.rint(prediction.depth * 65535).astype(np.uint16)))
-        colored = png_bytes(colorize_depth(prediction.depth))
-        write_bytes_atomic(depth_colored, colored)
-        save_npy_atomic(normal_npy, convert_normals(prediction.normal, "opencv", normal_convention))
-        write_normals(normal_png, prediction.normal, normal_convention, bits=16)
-        # The reference's folders and names.
-        save_npy_atomic(ref_depth, prediction.depth)
-        save_npy_atomic(ref_normal, prediction.normal_raw)
-        write_bytes_atomic(ref_depth_colored, colored)
-        normal_rgb = ((prediction.normal_raw + 1.0) / 2.0 * 255.0).astype(np.uint8)  # truncation, as the reference
-        write_bytes_atomic(ref_normal_colored, png_bytes(normal_rgb))
-    return files
-
-
 # --------------------------------------------------------------------------- running
 
 
@@ -195,7 +142,7 @@ def predict(args: argparse.Namespace) -> int:
     from geowizard.batch import PredictTask
     from geowizard.config import PredictorConfig
     from recon.batch import BatchItem, BatchOptions, run_batch
-    from recon.outputs import check_outputs
+    from recon.io.outputs import check_outputs
 
     batch = BatchOptions.from_args(args)
     images, missing = collect_images(args.inputs, args.output)

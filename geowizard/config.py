@@ -150,7 +150,7 @@ class PredictorConfig:
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         """Add the predictor options to ``parser`` (a group titled "GeoWizard predictor")."""
-        from recon.cli_common import nonnegative_int, positive_int
+        from recon.argtypes import nonnegative_int, positive_int
 
         d = cls()
         group = parser.add_argument_group("GeoWizard predictor")

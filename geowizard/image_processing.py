@@ -29,7 +29,7 @@ def load_image(image: "str | os.PathLike[str] | Image.Image | np.ndarray") -> Im
     become 8-bit greyscale (the reference would saturate them at 255 when
     converting to RGB).
     """
-    from recon.io import open_image, to_8bit
+    from recon.io.images import open_image, to_8bit
 
     if isinstance(image, (str, os.PathLike)):
         return open_image(image)

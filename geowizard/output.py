@@ -1,8 +1,16 @@
-"""What the GeoWizard pipeline returns, and how its depth is coloured for viewing."""
+"""What the GeoWizard pipeline returns, how its depth is coloured for viewing, and the files of one prediction.
+
+Per image ``<stem>``, :func:`write_prediction` writes ``<stem>_depth.npy`` (float32,
+affine [0, 1], 0 near), ``<stem>_depth.png`` (16-bit, depth × 65535),
+``<stem>_depth_colored.png``, ``<stem>_normal.npy`` and ``<stem>_normal.png`` (16-bit,
+(n + 1) / 2) in the named normal convention, and the reference's layout
+(:data:`REFERENCE_FOLDERS`).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -66,3 +74,58 @@ def colorize_depth(depth: np.ndarray) -> np.ndarray:
     lut = colormaps["Spectral"](np.linspace(0, 1, 256))[:, :3]
     index = np.clip(np.nan_to_num(depth * 256, nan=0.0), 0, 255).astype(np.int64)
     return (lut[index] * 255).astype(np.uint8)
+
+
+#: The reference implementation's output folders, written beside the toolkit's own files.
+REFERENCE_FOLDERS = ("depth_npy", "normal_npy", "depth_colored", "normal_colored")
+
+
+def output_files(out: Path, stem: str) -> list[Path]:
+    """Every file :func:`write_prediction` writes for ``stem``."""
+    return [
+        out / f"{stem}{tail}"
+        for tail in ("_depth.npy", "_depth.png", "_depth_colored.png", "_normal.npy", "_normal.png")
+    ] + [
+        out / "depth_npy" / f"{stem}_pred.npy",
+        out / "normal_npy" / f"{stem}_pred.npy",
+        out / "depth_colored" / f"{stem}_pred_colored.png",
+        out / "normal_colored" / f"{stem}_pred_colored.png",
+    ]
+
+
+def write_prediction(out: Path, stem: str, prediction, normal_convention: str) -> list[Path]:
+    """All output files of one image, as one set (each atomic; all appear or none)."""
+    from recon.core.conventions import convert_normals
+    from recon.io.atomic import png_bytes, save_npy_atomic, write_bytes_atomic
+    from recon.io.maps import write_normals
+    from recon.io.outputs import make_folder, output_set
+
+    files = output_files(out, stem)
+    with output_set():
+        for folder in REFERENCE_FOLDERS:
+            make_folder(out / folder)
+        (
+            depth_npy,
+            depth_png,
+            depth_colored,
+            normal_npy,
+            normal_png,
+            ref_depth,
+            ref_normal,
+            ref_depth_colored,
+            ref_normal_colored,
+        ) = files
+        save_npy_atomic(depth_npy, prediction.depth)
+        # Affine depth includes an exact 0 (the nearest pixel), so this is not a metric depth PNG (0 = invalid).
+        write_bytes_atomic(depth_png, png_bytes(np.rint(prediction.depth * 65535).astype(np.uint16)))
+        colored = png_bytes(colorize_depth(prediction.depth))
+        write_bytes_atomic(depth_colored, colored)
+        save_npy_atomic(normal_npy, convert_normals(prediction.normal, "opencv", normal_convention))
+        write_normals(normal_png, prediction.normal, normal_convention, bits=16)
+        # The reference's folders and names.
+        save_npy_atomic(ref_depth, prediction.depth)
+        save_npy_atomic(ref_normal, prediction.normal_raw)
+        write_bytes_atomic(ref_depth_colored, colored)
+        normal_rgb = ((prediction.normal_raw + 1.0) / 2.0 * 255.0).astype(np.uint8)  # truncation, as the reference
+        write_bytes_atomic(ref_normal_colored, png_bytes(normal_rgb))
+    return files

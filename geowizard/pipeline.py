@@ -330,7 +330,7 @@ class GeoWizardPipeline(DiffusionPipeline):
         return depth.cpu().numpy(), normal.cpu().numpy()
 
     def _finish(self, input_size, depth, normal, uncertainty, match_input_res, return_processing_res, calls):
-        from recon.conventions import convert_normals
+        from recon.core.conventions import convert_normals
 
         depth_out, normal_out, uncertainty_out = depth, normal, uncertainty
         if match_input_res:
@@ -384,7 +384,7 @@ def _one_of(name: str, value, alias: str, alias_value, default):
 def _saved_pipeline(path_or_repo_id) -> dict | None:
     """The model_index.json of a folder written by :meth:`GeoWizardPipeline.save_pretrained`, else None."""
     from recon.errors import InputError
-    from recon.structured import read_json
+    from recon.io.structured import read_json
 
     index = Path(path_or_repo_id) / "model_index.json"
     if not index.is_file():

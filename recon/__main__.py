@@ -2,7 +2,12 @@
 
 import sys
 
-TOOLS = {"mesh": "recon.cli", "cues": "recon.cues.cli", "eval": "recon.evaluation.cli", "app": "recon.app.cli"}
+TOOLS = {
+    "mesh": "recon.cli.recon_mesh",
+    "cues": "recon.cues.cli",
+    "eval": "recon.evaluation.cli",
+    "app": "recon.app.cli",
+}
 USAGE = (
     "usage: python -m recon {mesh,cues,eval,app} ...  (the same as recon-mesh, recon-cues, recon-eval, recon-app)\n"
     "  mesh   a photo (or a folder of photos) to a mesh\n"

@@ -16,7 +16,7 @@ TOOLS = ["recon-mesh", "recon-cues", "geowizard"]
 def parsers():
     from geowizard.cli import build_parser as geowizard_parser
     from recon.app.cli import build_parser as app_parser
-    from recon.cli import build_parser as mesh_parser
+    from recon.cli.recon_mesh import build_parser as mesh_parser
     from recon.cues.cli import build_parser as cues_parser
 
     predict = geowizard_parser().commands["predict"]
@@ -109,7 +109,7 @@ def test_the_reference_scripts_spellings_are_aliases():
 
 @pytest.fixture
 def photo(tmp_path):
-    from recon.example import example_scene
+    from recon.testing.example import example_scene
 
     scene = example_scene(64, 48, scene="object")
     Image.fromarray(scene.image).save(tmp_path / "photo.png")
@@ -186,7 +186,7 @@ def test_options_anywhere_in_every_tool(photo):
 
 def test_a_folder_of_photos_with_one_model_load(tmp_path, monkeypatch):
     from geowizard.testing import save_tiny_checkpoint
-    from recon.cli import main
+    from recon.cli.recon_mesh import main
 
     checkpoint = save_tiny_checkpoint(tmp_path / "tiny")
     photos = tmp_path / "photos"

@@ -12,8 +12,7 @@ import recon
 
 def _modules(package) -> list[str]:
     names = [info.name for info in pkgutil.walk_packages(package.__path__, package.__name__ + ".")]
-    # __main__ modules run a tool; recon.reconstruct only re-exports recon.reconstruction under its old name.
-    return [name for name in names if not name.endswith("__main__") and name != "recon.reconstruct"]
+    return [name for name in names if not name.endswith("__main__")]  # a __main__ module runs a tool
 
 
 MODULES = _modules(recon) + _modules(geowizard)
@@ -29,10 +28,10 @@ def test_docstring_examples(name):
 def test_the_public_stages_have_examples():
     """A newcomer can copy a working call from each of these docstrings."""
     documented = {
-        "recon.camera": ["Intrinsics.from_fov", "Intrinsics.resize", "Intrinsics.to_half_pixel"],
-        "recon.conventions": ["convert_normals"],
-        "recon.normals": ["normals_from_depth", "angular_error_deg"],
-        "recon.checks": ["check_shape"],
+        "recon.core.camera": ["Intrinsics.from_fov", "Intrinsics.resize", "Intrinsics.to_half_pixel"],
+        "recon.core.conventions": ["convert_normals"],
+        "recon.core.normals": ["normals_from_depth", "angular_error_deg"],
+        "recon.core.checks": ["check_shape"],
     }
     finder = doctest.DocTestFinder()
     for module_name, qualnames in documented.items():

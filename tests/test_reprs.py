@@ -6,8 +6,8 @@ import pytest
 import recon
 from geowizard.output import Prediction
 from recon.cues.frames import CueFrame, CueScene
-from recon.io import BiniInput
-from recon.synthetic import Sphere, render
+from recon.io.maps import BiniInput
+from recon.testing.synthetic import Sphere, render
 
 K = recon.Intrinsics.from_fov(width=40, height=30, fov_x_deg=50.0)
 

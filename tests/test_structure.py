@@ -13,68 +13,29 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CORE = [
-    "camera",
-    "conventions",
-    "checks",
-    "config",
-    "errors",
-    "normals",
-    "scale_shift",
-    "_scale_shift_kernels",
-    "bini",
-    "_bini_kernels",
-    "_bini_torch",
-    "fusion",
-    "plausibility",
-    "metrics",
-    "synthetic",
-]
-EDGE = [
-    "recon.io",
-    "recon.outputs",
-    "recon.export",
-    "recon.cli",
-    "recon.cli_common",
-    "recon.cues",
-    "recon.predictor",
-    "recon.reconstruction",
-    "recon.reconstruct",
-    "recon.preview",
-    "geowizard",
-]
-# The modules of recon that may load the predictor (the command-line tools and the library's edge).
-RECON_TO_GEOWIZARD = {
-    "recon.cli",
-    "recon.cues.cli",
-    "recon.predictor",
-    "recon.evaluation.cli",
-    # recon-app is an edge like the command lines: its page lists the domains, its pictures use GeoWizard's colours.
-    "recon.app.cli",
-    "recon.app.page",
-    "recon.app.job",
+
+#: The layers of recon, bottom up, and what each may import from the project. ``recon.errors``, ``recon.argtypes``
+#: and ``recon._lazy`` are the base every layer uses.
+BASE = ["recon.errors", "recon.argtypes", "recon._lazy"]
+LAYERS = {
+    "recon.core": ["recon.core", *BASE],
+    "recon.io": ["recon.io", "recon.core", *BASE],
+    "recon.pipeline": ["recon.pipeline", "recon.io", "recon.core", *BASE],
+    # the subsystems: many frames, many samples, many items; each may use the ones listed before it
+    "recon.batch": ["recon.batch", "recon.io", "recon.core", *BASE],
+    "recon.cues": ["recon.cues", "recon.batch", "recon.pipeline", "recon.io", "recon.core", *BASE],
+    "recon.evaluation": ["recon.evaluation", "recon.batch", "recon.pipeline", "recon.io", "recon.core", *BASE],
+    # scenes with known answers: miniature benchmarks open with the benchmarks' own readers
+    "recon.testing": ["recon.testing", "recon.evaluation", "recon.pipeline", "recon.io", "recon.core", *BASE],
 }
-# What of recon the predictor package may use: conventions, readers, errors, the CLI helpers and the batch runner.
-GEOWIZARD_TO_RECON = {
-    "recon",
-    "recon.conventions",
-    "recon.io",
-    "recon.errors",
-    "recon.outputs",
-    "recon.cli_common",
-    "recon.checks",
-    "recon.config",
-    "recon.batch",
-    # Training derives missing normals with the toolkit's fitter, at the datasets' cameras (issue 17).
-    "recon.camera",
-    "recon.normals",
-    # Validation during training scores with the toolkit's metrics (spec R7), which import only the above.
-    "recon.metrics",
-    # The one bounded reader of JSON and YAML (run files, manifests, trainer states, model_index.json), and the
-    # plausibility rule for depth and cameras that training shares with recon-cues and recon-eval (issue 34).
-    "recon.structured",
-    "recon.plausibility",
-}
+#: The faces: command lines and the app. Nothing below them imports one.
+FACES = ["recon.cli", "recon.app", "recon.cues.cli", "recon.evaluation.cli", "geowizard.cli", "geowizard.training.cli"]
+#: The modules of recon that may load the predictor: the faces and the main job's one hand-off (``as_predictor``).
+RECON_TO_GEOWIZARD = {"recon.pipeline", "recon.cli", "recon.app", "recon.cues.cli", "recon.evaluation.cli"}
+#: What of recon the predictor package may use: the core, the readers and writers, the base, the public top level, and
+#: the batch runner its folder mode runs on. Its command lines also take the tools' shared helpers.
+GEOWIZARD_TO_RECON = ["recon.core", "recon.io", "recon.batch", *BASE]
+GEOWIZARD_FACES_TO_RECON = [*GEOWIZARD_TO_RECON, "recon.cli.common"]
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -119,38 +80,73 @@ def under(module: str, prefixes) -> bool:
     return any(module == p or module.startswith(p + ".") for p in prefixes)
 
 
-@pytest.mark.parametrize("name", CORE)
-def test_the_numerical_core_imports_no_edge_module(name):
-    offending = {m for m in imported_modules(ROOT / "recon" / f"{name}.py") if under(m, EDGE)}
-    assert not offending, f"recon.{name} imports {sorted(offending)}"
+def project_modules(folder: str):
+    """(module name, path) of every module under ``folder`` of the project."""
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        yield module_name(path), path
+
+
+def project_imports(path: Path) -> set[str]:
+    return {m for m in imported_modules(path) if under(m, ["recon", "geowizard"])}
+
+
+@pytest.mark.parametrize("layer", sorted(LAYERS))
+def test_each_layer_imports_only_the_layers_below_it(layer):
+    for name, path in project_modules("recon"):
+        if under(name, [layer]) and not under(name, FACES):
+            offending = {m for m in project_imports(path) if m != "recon" and not under(m, LAYERS[layer])}
+            if name == "recon.pipeline":  # the one hand-off to the predictor
+                offending -= {m for m in offending if under(m, ["geowizard.config"])}
+            assert not offending, f"{name} imports {sorted(offending)}"
+
+
+def test_nothing_below_the_faces_imports_one():
+    for folder in ("recon", "geowizard"):
+        for name, path in project_modules(folder):
+            if under(name, FACES) or name.endswith("__main__"):
+                continue
+            offending = {m for m in project_imports(path) if under(m, FACES)}
+            assert not offending, f"{name} imports {sorted(offending)}"
 
 
 def test_recon_reaches_geowizard_only_at_its_edges():
-    for path in (ROOT / "recon").rglob("*.py"):
-        if module_name(path) in RECON_TO_GEOWIZARD:
+    for name, path in project_modules("recon"):
+        if under(name, RECON_TO_GEOWIZARD):
             continue
         offending = {m for m in imported_modules(path) if under(m, ["geowizard"])}
-        assert not offending, f"{module_name(path)} imports {sorted(offending)}"
+        assert not offending, f"{name} imports {sorted(offending)}"
 
 
-def test_geowizard_never_imports_the_reconstruction_chain():
-    for path in (ROOT / "geowizard").rglob("*.py"):
-        recon_modules = {m for m in imported_modules(path) if under(m, ["recon"])}
-        offending = {
-            m
-            for m in recon_modules
-            if not any(m == allowed or m.startswith(allowed + ".") for allowed in GEOWIZARD_TO_RECON - {"recon"})
-            and m != "recon"
-        }
-        assert not offending, f"{module_name(path)} imports {sorted(offending)}"
+def test_geowizard_uses_only_the_core_the_readers_and_the_top_level_of_recon():
+    for name, path in project_modules("geowizard"):
+        allowed = GEOWIZARD_FACES_TO_RECON if under(name, FACES) else GEOWIZARD_TO_RECON
+        offending = {m for m in project_imports(path) if under(m, ["recon"]) and m != "recon" and not under(m, allowed)}
+        assert not offending, f"{name} imports {sorted(offending)}"
+
+
+#: Module names that mean the same in every package: its command line and its configuration.
+SHARED_MEANINGS = {"cli", "config"}
+
+
+def test_no_two_modules_share_a_name_unless_they_mean_the_same():
+    for folder in ("recon", "geowizard"):
+        found = {}
+        for name, path in project_modules(folder):
+            if path.name != "__init__.py" and path.stem not in SHARED_MEANINGS:
+                found.setdefault(path.stem, []).append(name)
+        twins = {stem: names for stem, names in found.items() if len(names) > 1}
+        assert not twins, twins
 
 
 @pytest.mark.parametrize(
     "code, absent",
     [
-        ("import recon.camera", ["torch", "numba", "scipy"]),
+        ("import recon.core.camera", ["torch", "numba", "scipy"]),
         ("import recon; recon.Intrinsics", ["torch", "numba"]),
-        ("from recon.cli import build_parser; build_parser().format_help()", ["torch", "numba", "numpy", "diffusers"]),
+        (
+            "from recon.cli.recon_mesh import build_parser; build_parser().format_help()",
+            ["torch", "numba", "numpy", "diffusers"],
+        ),
         ("from recon.cues.cli import build_parser; build_parser().format_help()", ["torch", "numba", "diffusers"]),
         ("from geowizard.cli import build_parser; build_parser().format_help()", ["torch", "numba", "diffusers"]),
         ("from recon.evaluation.cli import build_parser; build_parser().format_help()", ["torch", "numba", "scipy"]),
@@ -168,7 +164,7 @@ def test_the_top_level_api():
     # In a fresh interpreter the name is the function (this one may have imported the old module path already).
     fresh = "import recon; print(recon.reconstruct.__module__, recon.reconstruct.__name__)"
     found = subprocess.run([sys.executable, "-c", fresh], capture_output=True, text=True, check=True, cwd=ROOT)
-    assert found.stdout.split() == ["recon.reconstruction", "reconstruct"]
+    assert found.stdout.split() == ["recon.pipeline", "reconstruct"]
     for name in (
         "Reconstruction",
         "ReconstructionConfig",
@@ -187,10 +183,6 @@ def test_the_top_level_api():
     for name in recon.__all__:  # every exported name resolves, to the object of its defining module
         value = getattr(recon, name)
         assert name == "__version__" or getattr(value, "__module__", "recon").startswith("recon"), name
-    import recon.reconstruct  # the old module path: still there, and still callable as the function
-
-    assert callable(recon.reconstruct)
-    from recon.reconstruct import ReconstructionConfig, reconstruct  # noqa: F401
 
 
 def test_the_evaluation_readers_and_metrics_import_neither_diffusers_nor_geowizard():

@@ -64,7 +64,7 @@ def read_trainer_state(checkpoint: Path) -> dict:
         Naming the file and the field: missing, damaged, of the wrong type, a negative step, losses that
         are not numbers.
     """
-    from recon.structured import field, read_json
+    from recon.io.structured import field, read_json
 
     path = Path(checkpoint) / "trainer_state.json"
     try:

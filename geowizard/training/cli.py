@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from geowizard.loading import disable_loading_bars
-from recon.cli_common import positive_float
+from recon.argtypes import positive_float
 from recon.errors import InputError
 
 __all__ = ["add_commands", "run_command"]
@@ -27,7 +27,7 @@ __all__ = ["add_commands", "run_command"]
 def add_commands(commands) -> dict:
     """Add the training commands to ``geowizard``'s sub-parsers; returns them by name."""
     from geowizard.config import DOMAINS
-    from recon.conventions import CONVENTIONS
+    from recon.core.conventions import CONVENTIONS
 
     train = commands.add_parser("train", help="train or fine-tune GeoWizard from a YAML run file")
     train.add_argument("--config", type=Path, required=True, help="the run file (preset: reference or paper)")
@@ -151,7 +151,7 @@ def make_manifest(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from geowizard.training.data.folder import MANIFEST, FolderDataset, FolderManifest
-    from recon.io import write_json_atomic
+    from recon.io.atomic import write_json_atomic
 
     path = args.folder / MANIFEST
     if path.exists() and not args.overwrite:

@@ -216,7 +216,7 @@ def load_config(path: "str | os.PathLike[str]") -> TrainConfig:
     there (otherwise they are Hub ids).
     """
     from recon.errors import InputError
-    from recon.structured import read_yaml
+    from recon.io.structured import read_yaml
 
     path = Path(path)
     try:
@@ -266,7 +266,7 @@ def save_config(config: TrainConfig, path: "str | os.PathLike[str]") -> Path:
     """Write every field of ``config`` (resolved: no preset, so the file alone reproduces the run), atomically."""
     import yaml
 
-    from recon.io import write_bytes_atomic
+    from recon.io.atomic import write_bytes_atomic
 
     values = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
     write_bytes_atomic(path, yaml.safe_dump(values, sort_keys=False).encode())

@@ -16,7 +16,7 @@ from pathlib import Path
 from geowizard.loading import write_model_index
 from geowizard.training.model import RELEASED_UNET
 from recon.errors import InputError
-from recon.outputs import atomic_folder
+from recon.io.outputs import atomic_folder
 
 __all__ = ["export_release", "make_ema", "trained_parameters"]
 

@@ -50,7 +50,7 @@ from geowizard.training.step import (
 )
 from recon.batch.state import RunLock
 from recon.errors import InputError, one_line
-from recon.outputs import atomic_folder, make_folder
+from recon.io.outputs import atomic_folder, make_folder
 
 __all__ = ["Trainer", "config_hash", "make_accelerator", "settings_differences", "weight_settings"]
 

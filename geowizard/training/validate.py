@@ -1,7 +1,7 @@
 """Validation during training (spec R7): the held-out samples predicted by the code path that predicts
 after export (:class:`geowizard.GeoWizardPipeline`), scored per domain, with an image grid.
 
-Depth is scored after least-squares scale and shift (``recon.metrics.depth_metrics``: AbsRel, δ1),
+Depth is scored after least-squares scale and shift (``recon.core.metrics.depth_metrics``: AbsRel, δ1),
 normals by their mean angle to the ground truth, and, where the sample has a camera, the geometric
 consistency of the two predictions (the paper's GC). The prediction settings are fixed (ensemble 1, one
 seed), so that successive validations differ only by the weights.
@@ -48,7 +48,7 @@ def validate(
     seed: int = 0,
 ) -> tuple[list[DomainScores], list]:
     """Predict and score ``samples``; returns the scores per domain (sorted by name) and the predictions."""
-    from recon.metrics import depth_metrics, geometric_consistency, normal_metrics
+    from recon.core.metrics import depth_metrics, geometric_consistency, normal_metrics
 
     rows: dict[str, list[tuple[float, float, float, float]]] = {}
     predictions = []
@@ -70,7 +70,9 @@ def validate(
             normal = normal_metrics(prediction.normal, sample.normal, sample.valid).mean
         gc = np.nan
         if sample.intrinsics is not None:
-            gc = geometric_consistency(prediction.depth, prediction.normal, depth_gt, sample.intrinsics, sample.valid)
+            aligned = depth.scale * np.asarray(prediction.depth, np.float64) + depth.shift
+            scored = sample.valid & (depth_gt > 0) & np.isfinite(aligned)
+            gc = geometric_consistency(aligned, prediction.normal, sample.intrinsics, scored)
         rows.setdefault(sample.domain, []).append((depth.abs_rel, depth.delta1, normal, gc))
     scores = [
         DomainScores(domain, len(values), *(float(np.mean(column)) for column in zip(*values)))

@@ -2,7 +2,7 @@
 
 The page runs the same functions as ``recon-mesh`` (:mod:`recon.app.job`),
 one request at a time in a worker process with a time limit
-(:mod:`recon.app.worker`); :mod:`recon.app.page` lays the page out and
+(:mod:`recon.app.pool`); :mod:`recon.app.page` lays the page out and
 :mod:`recon.app.cli` starts the server. Install with
 ``pip install "geowizard-recon[app]"``.
 """

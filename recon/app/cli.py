@@ -25,7 +25,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from recon.cli_common import ArgumentParser, positive_float, positive_int, run_cli
+from recon.argtypes import positive_float, positive_int
+from recon.cli.common import ArgumentParser, run_cli
 from recon.errors import InputError
 
 PROG = "recon-app"
@@ -115,7 +116,7 @@ def serve(args: argparse.Namespace) -> int:
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     import_gradio()
     from recon.app.page import AppSettings, build_page, page_theme
-    from recon.app.worker import WorkerPool
+    from recon.app.pool import WorkerPool
 
     config = PredictorConfig.from_args(args)
     settings = AppSettings(
@@ -153,7 +154,7 @@ def serve(args: argparse.Namespace) -> int:
 
 
 def main(argv: "list[str] | None" = None) -> int:
-    from recon.cli_common import configure_logging
+    from recon.cli.common import configure_logging
 
     args = build_parser().parse_args(argv)
     configure_logging(PROG, args.quiet)

@@ -1,6 +1,6 @@
 """One reconstruction asked for on recon-app's page: the form's values in, the files to show and download out.
 
-The request becomes a ``recon-mesh`` command line that :mod:`recon.cli`'s
+The request becomes a ``recon-mesh`` command line that :mod:`recon.cli.recon_mesh`'s
 own functions plan, read, check and reconstruct, so the page and the
 command accept the same inputs, refuse the same ones with the same
 messages, and give the same mesh. What the page adds is written beside
@@ -209,7 +209,7 @@ def input_view(vertices: np.ndarray) -> tuple[float, float, float]:
 
 def parse_args(argv: Sequence[str]):
     """recon-mesh's arguments, with a refused option raised as :class:`InputError` instead of an exit."""
-    from recon.cli import build_parser
+    from recon.cli.recon_mesh import build_parser
 
     parser = build_parser()
 
@@ -244,10 +244,10 @@ def run_request(
         Called as soon as the mesh and the pictures are written, before the downloads (no downloads yet),
         so the page can show them while the other formats are written.
     get_predictor : callable, optional
-        ``get_predictor(args, required)`` as :func:`recon.cli.make_predictor` (which is the default).
+        ``get_predictor(args, required)`` as :func:`recon.cli.recon_mesh.make_predictor` (which is the default).
     """
-    from recon.cli import job_inputs, make_jobs, output_mesh, reconstruct_job, reconstruction_config
-    from recon.export import export_mesh
+    from recon.cli.recon_mesh import job_inputs, make_jobs, output_mesh, reconstruct_job, reconstruction_config
+    from recon.io.meshes import export_mesh
 
     folder = Path(folder)
     stage = stage or (lambda name: None)
@@ -290,8 +290,8 @@ class _collected_warnings:
 
 def write_other_formats(mesh, texture, metadata: dict, folder: Path) -> list[Path]:
     """``mesh.ply`` and ``mesh_obj.zip`` (the OBJ, its material and its texture) beside the GLB."""
-    from recon.export import export_mesh
-    from recon.outputs import make_folder
+    from recon.io.meshes import export_mesh
+    from recon.io.outputs import make_folder
 
     ply = export_mesh(mesh, folder / MESH_PLY, texture=texture, metadata=metadata)[-1]
     obj_files = export_mesh(mesh, make_folder(folder / "obj") / "mesh.obj", texture=texture, metadata=metadata)
@@ -314,7 +314,7 @@ def write_cue_zips(result, folder: Path) -> list[Path]:
 
 def zip_files(target: Path, files: Sequence[Path], root: Path) -> Path:
     """Write ``files`` (named relative to ``root``) into the zip file ``target``, atomically; returns it."""
-    from recon.outputs import atomic_output
+    from recon.io.outputs import atomic_output
 
     with atomic_output(target) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
         for path in files:
@@ -325,7 +325,8 @@ def zip_files(target: Path, files: Sequence[Path], root: Path) -> Path:
 def write_pictures(result, folder: Path) -> tuple[Path, ...]:
     """The photo, the depth (near warm, far cool: GeoWizard's colours) and the normals (OpenGL colours) as PNGs."""
     from geowizard.output import colorize_depth
-    from recon.io import write_normals, write_png_atomic
+    from recon.io.atomic import write_png_atomic
+    from recon.io.maps import write_normals
 
     photo, depth, normals = (folder / name for name in PICTURES)
     write_png_atomic(photo, result.image)

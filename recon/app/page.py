@@ -2,7 +2,7 @@
 
 The handlers only translate between the page and :mod:`recon.app.job`:
 the form becomes an :class:`~recon.app.job.AppRequest`, a
-:class:`~recon.app.worker.WorkerPool` runs it, and its files fill the
+:class:`~recon.app.pool.WorkerPool` runs it, and its files fill the
 outputs. Each browser session gets a folder under the server's temporary
 root; a new run replaces the session's previous files, and closing the
 page removes them.
@@ -20,7 +20,7 @@ from pathlib import Path
 import gradio as gr  # this module is the app's Gradio edge: recon.app.cli checks that Gradio is installed first
 
 from recon.app.job import CAMERA_MODES, PAGE_LABELS, AppRequest, AppResult, page_number
-from recon.app.worker import RunFailed, WorkerPool
+from recon.app.pool import RunFailed, WorkerPool
 from recon.errors import InputError, one_line
 
 __all__ = ["AppSettings", "build_page", "page_theme"]
@@ -92,8 +92,8 @@ def _safe(session: str) -> str:
 def build_page(settings: AppSettings, workers: WorkerPool):
     """The Gradio ``Blocks`` of the app (not launched)."""
     from geowizard.config import DOMAINS
-    from recon.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT
-    from recon.conventions import CONVENTIONS
+    from recon.core.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT
+    from recon.core.conventions import CONVENTIONS
 
     sessions = Sessions(settings.root)
 

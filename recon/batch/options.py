@@ -70,7 +70,7 @@ class BatchOptions:
 
 def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
     """The option group every multi-item command shares (a group titled "many inputs")."""
-    from recon.cli_common import nonnegative_float, positive_int
+    from recon.argtypes import nonnegative_float, positive_int
 
     group = parser.add_argument_group("many inputs (resume, Ray)")
     group.add_argument("--ray", action="store_true", help='run on Ray (pip install "geowizard-recon[ray]")')

@@ -110,7 +110,7 @@ def run_batch(
         Duplicate keys; a folder made with other options (without ``overwrite``); a folder owned by a live run.
     """
     from recon.batch.state import state_folder
-    from recon.outputs import sweep_temporaries
+    from recon.io.outputs import sweep_temporaries
 
     options = options or BatchOptions()
     check_unique_keys(items)
@@ -201,7 +201,7 @@ class _Manifest:
 
     def write(self) -> None:
         from recon import __version__
-        from recon.io import write_json_atomic
+        from recon.io.atomic import write_json_atomic
 
         options = self.task.options()
         summary = self.summary

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from recon.errors import InputError, one_line
-from recon.outputs import make_folder
+from recon.io.outputs import make_folder
 
 STATE_FOLDER = ".batch"
 log = logging.getLogger("recon")

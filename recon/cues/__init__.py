@@ -39,7 +39,7 @@ def export_cues(scene: CueScene, out: "str | Path", format: str, **options) -> t
     """Write ``scene`` to ``out`` in ``format`` (a key of :data:`WRITERS`); options go to the writer."""
     if format not in WRITERS:
         raise ValueError(f"format must be one of {', '.join(WRITERS)}, got {format!r}")
-    from recon.outputs import output_set
+    from recon.io.outputs import output_set
 
     with output_set():  # the export appears complete or not at all
         return WRITERS[format](scene, out, **options)

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.io import write_bytes_atomic
-from recon.outputs import make_folder
+from recon.io.atomic import write_bytes_atomic
+from recon.io.outputs import make_folder
 
 log = logging.getLogger("recon")
 

@@ -8,23 +8,19 @@ and ``rigB/view_a.png`` are different images.
 
 from __future__ import annotations
 
-import contextlib
 import math
-from array import array
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from recon.camera import Intrinsics
-from recon.colmap import read_colmap_model
-from recon.cues.frames import FrameView, ViewTable
+from recon.core.camera import Intrinsics
+from recon.core.plausibility import is_rigid
 from recon.cues.nerfstudio import opengl_c2w
 from recon.errors import InputError
-from recon.plausibility import is_rigid
-from recon.spill import first_repeat
-from recon.streamed_json import iter_json_items, read_json_members
+from recon.io.colmap import read_colmap_model
+from recon.io.structured import read_json
 
 
 @dataclass(frozen=True)
@@ -34,57 +30,6 @@ class CameraView:
     intrinsics: Intrinsics
     c2w: np.ndarray
     points: np.ndarray | None = None
-
-
-class CameraTable(Mapping):
-    """Views without observed points by image path, kept on disk in a :class:`~recon.cues.frames.ViewTable`.
-
-    In memory a view costs some 32 bytes (its record's end, its name's hash, and the sorted index's hash and
-    row): names are looked up through the sorted hashes, each match confirmed against the stored name.
-    """
-
-    def __init__(self) -> None:
-        self._table = ViewTable()
-        self._hashes = array("q")
-        self._index: tuple[np.ndarray, np.ndarray] | None = None  # sorted hashes and their rows
-
-    def add(self, name: str, view: CameraView) -> None:
-        self._table.append(FrameView(name, view.intrinsics, view.c2w, has_mask=False))
-        self._hashes.append(hash(name))
-        self._index = None
-
-    def __getitem__(self, name: str) -> CameraView:
-        for row in self._rows_hashed_as(name):
-            view = self._table[row]
-            if view.name == name:
-                return CameraView(view.intrinsics, view.c2w)
-        raise KeyError(name)
-
-    def repeated(self) -> str | None:
-        """A name added twice (the one whose second addition comes first), or None."""
-        twice = first_repeat(lambda: ((name, name) for name in self), np.array(self._hashes, np.int64))
-        return None if twice is None else twice[0]
-
-    def _rows_hashed_as(self, name: str) -> np.ndarray:
-        hashes, rows = self._sorted()
-        digest = hash(name)
-        return rows[np.searchsorted(hashes, digest, "left") : np.searchsorted(hashes, digest, "right")]
-
-    def _sorted(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._index is None:
-            hashes = np.frombuffer(self._hashes, np.int64)
-            rows = np.argsort(hashes, kind="stable")
-            self._index = hashes[rows], rows
-        return self._index
-
-    def __iter__(self) -> Iterator[str]:
-        return (view.name for view in self._table)
-
-    def __len__(self) -> int:
-        return len(self._table)
-
-    def __repr__(self) -> str:
-        return f"CameraTable({len(self)} views)"
 
 
 @dataclass(frozen=True)
@@ -124,17 +69,18 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
     path = Path(path)
     base = path.parent.resolve()
     images = Path(images).resolve() if images is not None else base
-    meta, n_frames = _read_transforms(path)
+    meta = _read_transforms(path)
     model = meta.get("camera_model", "OPENCV")
     distortion = [meta.get(k, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2")]
     if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE") or any(distortion):
         raise InputError(
             f"camera model {model} with distortion {distortion} is not supported; undistort the images first", path
         )
-    if not n_frames:
+    frames = meta.get("frames")
+    if not isinstance(frames, list) or not frames:
         raise InputError("no 'frames' list", path)
-    views = CameraTable()
-    for index, frame in enumerate(_frames(path)):
+    views: dict[str, CameraView] = {}
+    for index, frame in enumerate(frames):
         if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
             raise InputError(f"frame {index} has no 'file_path'", path)
         name = _relative_name(base / frame["file_path"], images, path, frame["file_path"])
@@ -165,49 +111,32 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
         if not is_rigid(c2w):
             raise InputError(f"{where} needs a finite rigid 4x4 'transform_matrix'", path)
         _check_camera(K, c2w, where, path)
-        views.add(name, CameraView(K, opengl_c2w(c2w)))
-    repeated = views.repeated()
-    if repeated is not None:
-        raise InputError(f"two frames are the image {repeated!r}", path)
+        if name in views:
+            raise InputError(f"two frames are the image {name!r}", path)
+        views[name] = CameraView(K, opengl_c2w(c2w))
     return CameraSource(views)
 
 
 def _check_camera(K: Intrinsics, c2w: np.ndarray, where: str, path) -> None:
-    from recon.plausibility import camera_problem
+    from recon.core.plausibility import camera_problem
 
     problem = camera_problem(K, c2w)
     if problem is not None:
         raise InputError(f"{where} has {problem}: no camera a photo comes from", path)
 
 
-#: A transforms.json larger than this is refused (a million frames take about 500 MB).
+#: A transforms.json larger than this is refused (10,000 frames take about 5 MB, 12 MB once parsed).
 MAX_JSON_BYTES = 1 << 30
 
 
-def _read_transforms(path: Path) -> tuple[dict, int | None]:
-    """The members of a transforms.json but its frames, and how many frames it lists (one pass)."""
+def _read_transforms(path: Path) -> dict:
+    """The top-level object of a transforms.json (:func:`recon.io.structured.read_json`)."""
     if not path.is_file():
         raise InputError("no such transforms.json" if not path.exists() else "not a regular file", path)
-    if path.stat().st_size > MAX_JSON_BYTES:
-        raise InputError(f"{path.stat().st_size} bytes is too large for a transforms.json", path)
-    with _refused_unless_json(path):
-        return read_json_members(path, "frames")
-
-
-def _frames(path: Path) -> Iterator:
-    """The frames of a transforms.json, parsed one at a time (a second pass): a long video's are never all held."""
-    with _refused_unless_json(path):
-        yield from iter_json_items(path, "frames")
-
-
-@contextlib.contextmanager
-def _refused_unless_json(path: Path) -> Iterator[None]:
-    try:
-        yield
-    except (OSError, ValueError, RecursionError) as error:  # UnicodeDecodeError is a ValueError
-        raise InputError(
-            f"not a readable JSON file ({type(error).__name__}: {' '.join(str(error).split())[:120]})", path
-        ) from None
+    meta = read_json(path, max_bytes=MAX_JSON_BYTES)
+    if not isinstance(meta, dict):
+        raise InputError(f"a transforms.json holds an object, not {type(meta).__name__}", path)
+    return meta
 
 
 def _relative_name(target: Path, images: Path, path: Path, raw: str) -> str:

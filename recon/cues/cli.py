@@ -19,30 +19,29 @@ Exit status: 0 done, 1 failed, 2 bad input or options, 130 interrupted.
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import math
 import os
 import sys
-from collections.abc import ItemsView, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from recon.cli_common import (
-    IMAGE_SUFFIXES,
+from recon.argtypes import positive_int
+from recon.cli.common import (
     ArgumentParser,
     add_common_arguments,
     add_normal_convention_argument,
     configure_logging,
     convention_error,
-    positive_int,
     run_cli,
 )
+from recon.cues.frames import first_repeat
 from recon.errors import InputError
-from recon.spill import SpilledRecords, first_repeat
-from recon.structured import read_json
+from recon.io import IMAGE_SUFFIXES
+from recon.io.structured import read_json
 
 PROG = "recon-cues"
 CACHE_FOLDER = ".cue_cache"
@@ -108,23 +107,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class ImageFolder(Mapping):
-    """Images by relative path ('/' separators), in folder order; each path is made when asked.
-
-    The names are kept on disk (:class:`~recon.spill.SpilledRecords`): a video's folder of 10,000
-    frames costs 8 bytes a frame of memory, not 10,000 path objects.
-    """
+    """Images by relative path ('/' separators), in folder order; each path is made when asked."""
 
     def __init__(self, folder: Path, names: list[str]) -> None:
         self.folder = folder
-        ordered = sorted(names, key=_folder_order)
-        self._names = SpilledRecords(name.encode("utf-8", "surrogatepass") for name in ordered)
-
-    def _name(self, index: int) -> str:
-        return self._names[index].decode("utf-8", "surrogatepass")
+        self._names = dict.fromkeys(sorted(names, key=_folder_order))  # a set that keeps the folder order
 
     def __getitem__(self, name: str) -> Path:
-        at = bisect.bisect_left(range(len(self)), _folder_order(name), key=lambda i: _folder_order(self._name(i)))
-        if at == len(self) or self._name(at) != name:
+        if name not in self._names:
             raise KeyError(name)
         return self.path(name)
 
@@ -132,24 +122,14 @@ class ImageFolder(Mapping):
         """The path of ``name``, one of the folder's own names (not looked up)."""
         return self.folder / name
 
-    def items(self) -> ItemsView[str, Path]:
-        return _FolderItems(self)
-
     def __iter__(self) -> Iterator[str]:
-        return (record.decode("utf-8", "surrogatepass") for record in self._names)
+        return iter(self._names)
 
     def __len__(self) -> int:
         return len(self._names)
 
     def __repr__(self) -> str:
         return f"ImageFolder({str(self.folder)!r}, {len(self)} images)"
-
-
-class _FolderItems(ItemsView):
-    """(name, path) in folder order, each path made from its name: no lookup (a bisection) per image."""
-
-    def __iter__(self) -> Iterator[tuple[str, Path]]:
-        return ((name, self._mapping.path(name)) for name in self._mapping)
 
 
 def _folder_order(name: str) -> str:
@@ -252,7 +232,7 @@ def cue_folders(args, images: ImageFolder) -> CueFolders:
             raise InputError(f"no such {label} folder", folder)
     if labelled:
         label, folder = labelled[0]
-        twice = first_repeat(lambda: ((folders.cue_name(name), name) for name in images))
+        twice = first_repeat((folders.cue_name(name), name) for name in images)
         if twice is not None:
             cue = folders.cue_name(twice[1])
             raise InputError(
@@ -266,7 +246,7 @@ def cue_folders(args, images: ImageFolder) -> CueFolders:
 def check_plan(args, images: ImageFolder, cues: CueFolders) -> None:
     """Every file the export may write, checked against every input before any work."""
     from recon.cues import planned_files
-    from recon.outputs import FileWalk, check_outputs
+    from recon.io.outputs import check_outputs
 
     def inputs() -> Iterator[Path]:
         for name, path in images.items():
@@ -277,8 +257,7 @@ def check_plan(args, images: ImageFolder, cues: CueFolders) -> None:
                 yield from [model] if model.is_file() else [p for p in model.glob("*") if p.is_file()]
 
     options = writer_options(args)
-    plan = FileWalk(lambda: planned_files(args.format, args.out, len(images), **options))
-    check_outputs(plan, FileWalk(inputs))  # walked as made: a long video's paths are never all held
+    check_outputs(planned_files(args.format, args.out, len(images), **options), inputs())
 
 
 def writer_options(args) -> dict:
@@ -323,7 +302,7 @@ class Predictor:
         cached = self.cache.load(path, shape)
         if cached is not None:
             return cached
-        from recon.io import open_image
+        from recon.io.images import open_image
 
         if self.predict is None:  # the model loads only when an image is not in the cache
             self.predict = self.loaded.load_predictor(progress=not self.quiet)
@@ -362,12 +341,12 @@ class CacheFillTask:
         return [self.cache().path(self.images / key)]
 
     def check(self, item) -> None:
-        from recon.io import image_size
+        from recon.io.images import image_size
 
         image_size(item.path, max_pixels=self.max_pixels)
 
     def open(self):
-        from recon.io import open_image
+        from recon.io.images import open_image
 
         predict, cache = self.config.load_predictor(progress=False), self.cache()
 
@@ -402,7 +381,8 @@ class FramesFailed(Exception):
 
 def frame_cues(args, name: str, path: Path, shape, files: dict, predict) -> tuple[np.ndarray, np.ndarray]:
     """(depth, normals_cv) of one frame: from the cue folders, the cache, or the predictor."""
-    from recon.io import read_normals, read_npy
+    from recon.io.files import read_npy
+    from recon.io.maps import read_normals
 
     depth = normal = None
     if "depth" in files:
@@ -424,8 +404,8 @@ def frame_cues(args, name: str, path: Path, shape, files: dict, predict) -> tupl
 
 def read_frame_arrays(args, name: str, path: Path, files: dict, predict, *, check: bool):
     """(image, depth, normals_cv, mask or None) of one frame; ``check``: test the normal cue's convention."""
-    from recon.io import read_image
-    from recon.plausibility import depth_problem, diagnose_normals, normalize_normals
+    from recon.core.plausibility import depth_problem, diagnose_normals, normalize_normals
+    from recon.io.images import read_image
 
     image, alpha = read_image(path, max_pixels=args.max_pixels)
     depth, normal = frame_cues(args, name, path, image.shape[:2], files, predict)
@@ -444,7 +424,7 @@ def read_frame_arrays(args, name: str, path: Path, files: dict, predict, *, chec
 
 def frame_camera(args, name: str, path: Path, image, depth, normal, mask, source):
     """(intrinsics, c2w, observed world points or None) of a frame: its view, or a focal fitted to its cues."""
-    from recon.scale_shift import fit_depth_geometry
+    from recon.core.scale_shift import fit_depth_geometry
 
     if source is not None:
         view = source.views[name]
@@ -472,14 +452,15 @@ def build_frames(args, images: ImageFolder, source, cues: CueFolders):
     from tqdm import tqdm
 
     from recon.cues.align import align_depth_to_points
-    from recon.cues.frames import CueFrame, FrameStore, FrameView, ViewTable
+    from recon.cues.frames import CueFrame, FrameStore, FrameView
 
     needs_prediction = args.depth_dir is None or args.normal_dir is None
     predict = Predictor(args) if needs_prediction else None
     if predict is not None:
         fill_cache(args, images, predict)
     depth_kind = args.depth_kind if args.depth_dir else "affine"
-    views, alignments = ViewTable(), []
+    views: list[FrameView] = []
+    alignments = []
     for name, path in tqdm(images.items(), desc=PROG, disable=args.quiet):
         image, depth, normal, mask = read_frame_arrays(args, name, path, cues.of(name), predict, check=True)
         intrinsics, c2w, observed = frame_camera(args, name, path, image, depth, normal, mask, source)
@@ -518,8 +499,8 @@ def remove_unless_cached(out: Path) -> None:
 
 def check_alignments(fits: dict[str, tuple[float, float]], colmap: "Path | None") -> None:
     """Refuse alignments to the COLMAP points that cannot be right: a scale that is not positive and finite, or
-    a shift beyond :data:`recon.plausibility.MAX_DEPTH_MAGNITUDE` (points behind the cameras, another scene)."""
-    from recon.plausibility import MAX_DEPTH_MAGNITUDE
+    a shift beyond :data:`recon.core.plausibility.MAX_DEPTH_MAGNITUDE` (points behind the cameras, another scene)."""
+    from recon.core.plausibility import MAX_DEPTH_MAGNITUDE
 
     for name, (scale, shift) in fits.items():
         if not (math.isfinite(scale) and 0 < scale < MAX_DEPTH_MAGNITUDE and abs(shift) < MAX_DEPTH_MAGNITUDE):

@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import os
 import re
-import struct
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -20,9 +19,8 @@ from typing import Literal
 import numpy as np
 from PIL import Image
 
-from recon.camera import Intrinsics, backproject
-from recon.checks import ShapeError, check_intrinsics, check_shape
-from recon.spill import SpilledRecords, first_repeat
+from recon.core.camera import Intrinsics, backproject
+from recon.core.checks import ShapeError, check_intrinsics, check_shape
 
 DepthKind = Literal["affine", "metric"]
 
@@ -93,46 +91,6 @@ class FrameView:
         return cls(frame.name, frame.intrinsics, frame.c2w, frame.mask is not None)
 
 
-class ViewTable(Sequence):
-    """Frame views kept on disk (:class:`~recon.spill.SpilledRecords`): 8 bytes of memory a frame.
-
-    A scene holds one view per frame for the whole export; as :class:`FrameView` objects a long
-    video's would cost some 700 bytes each. A record is 23 float64 (fx fy cx cy width height
-    has_mask, then c2w's 16) and the name's UTF-8 (lone surrogates kept, as ``surrogatepass``).
-    """
-
-    _NUMBERS = struct.Struct("<23d")
-
-    def __init__(self, views: Iterable[FrameView] = ()) -> None:
-        self._records = SpilledRecords()
-        for view in views:
-            self.append(view)
-
-    def append(self, view: FrameView) -> None:
-        K = view.intrinsics
-        c2w = np.asarray(view.c2w, dtype=np.float64).ravel().tolist()
-        numbers = self._NUMBERS.pack(K.fx, K.fy, K.cx, K.cy, K.width, K.height, view.has_mask, *c2w)
-        self._records.append(numbers + view.name.encode("utf-8", "surrogatepass"))
-
-    def __len__(self) -> int:
-        return len(self._records)
-
-    def __getitem__(self, index: int) -> FrameView:
-        record = self._records[index]
-        fx, fy, cx, cy, width, height, has_mask, *c2w = self._NUMBERS.unpack_from(record)
-        name = record[self._NUMBERS.size :].decode("utf-8", "surrogatepass")
-        intrinsics = Intrinsics(fx, fy, cx, cy, int(width), int(height))
-        return FrameView(name, intrinsics, np.array(c2w).reshape(4, 4), bool(has_mask))
-
-    def reordered(self, order: Iterable[int]) -> "ViewTable":
-        table = ViewTable()
-        table._records.extend(self._records[i] for i in order)
-        return table
-
-    def __repr__(self) -> str:
-        return f"ViewTable({len(self)} views)"
-
-
 class FrameStore(Sequence):
     """Frames kept on disk: ``store[i]`` loads frame ``i`` when asked, so a scene of any length fits in memory.
 
@@ -142,13 +100,13 @@ class FrameStore(Sequence):
     Parameters
     ----------
     views : sequence of FrameView
-        One per frame, in the store's order (kept as a :class:`ViewTable`).
+        One per frame, in the store's order.
     load : callable
         ``load(view) -> CueFrame``, the frame of a view (its name, camera and mask agreeing with the view).
     """
 
     def __init__(self, views: Iterable[FrameView], load: Callable[[FrameView], CueFrame]) -> None:
-        self.views = views if isinstance(views, ViewTable) else ViewTable(views)
+        self.views = list(views)
         self.load = load
 
     def __len__(self) -> int:
@@ -160,7 +118,7 @@ class FrameStore(Sequence):
         return self.load(self.views[index])
 
     def reordered(self, order: Sequence[int]) -> "FrameStore":
-        return FrameStore(self.views.reordered(order), self.load)
+        return FrameStore([self.views[i] for i in order], self.load)
 
     def __repr__(self) -> str:
         return f"FrameStore({len(self)} frames)"
@@ -211,7 +169,7 @@ class CueScene:
         if not len(frames):
             raise ValueError("no frames to export")
         views = frame_views(frames)
-        twice = first_repeat(lambda: ((view.name, view.name) for view in views))
+        twice = first_repeat((view.name, view.name) for view in views)
         if twice is not None:
             raise ValueError(f"frame names must be unique ({twice[0]!r} appears twice)")
         if points is not None and point_colors is not None and len(points) != len(point_colors):
@@ -229,6 +187,16 @@ class CueScene:
     def __repr__(self) -> str:
         points = "" if self.points is None else f", {len(self.points)} points"
         return f"CueScene({len(self.frames)} frames, {self.depth_kind} depth{points})"
+
+
+def first_repeat(pairs: Iterable[tuple[Hashable, object]]) -> tuple | None:
+    """The first two items of (key, item) ``pairs`` whose keys are equal, as (earlier, later), or None."""
+    first_with: dict = {}
+    for key, item in pairs:
+        if key in first_with:
+            return first_with[key], item
+        first_with[key] = item
+    return None
 
 
 def natural_key(name: str) -> str:
@@ -256,10 +224,10 @@ def natural_key(name: str) -> str:
 
 def write_frame_names(folder: "str | os.PathLike[str]", scene: CueScene, stem: Callable[[int], str]) -> Path:
     """``frames.json``: each written frame's stem (``stem(index)``) with the name it came from (the user's image)."""
-    from recon.io import write_json_streamed
+    from recon.io.atomic import write_json_atomic
 
     entries = ({"index": i, "frame": stem(i), "source": view.name} for i, view in enumerate(scene.views))
-    return write_json_streamed(Path(folder) / FRAME_NAMES_FILE, {}, "frames", entries)
+    return write_json_atomic(Path(folder) / FRAME_NAMES_FILE, {"frames": list(entries)})
 
 
 #: The file, in every export, that maps the toolkit's frame names back to the user's names.
@@ -419,7 +387,7 @@ def write_monosdf_style_cues(folder, stem: str, frame: CueFrame, depth_unit: flo
     """``<stem>_rgb.png``, ``<stem>_depth.npy`` (H, W; depth / depth_unit) and ``<stem>_normal.npy``
     ((3, H, W), (n + 1) / 2, OpenCV camera frame): the cue files MonoSDF and SDFStudio share."""
     from recon.cues._io import write_npy
-    from recon.io import write_png_atomic
+    from recon.io.atomic import write_png_atomic
 
     rgb, depth, normal = (folder / f"{stem}{tail}" for tail in MONOSDF_STYLE_TAILS)
     return [

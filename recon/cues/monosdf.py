@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.cues._io import FileList, npz_writer, write_npy, write_text
+from recon.cues._io import npz_writer, write_npy, write_text
 from recon.cues.frames import (
     FRAME_NAMES_FILE,
     MONOSDF_STYLE_TAILS,
@@ -32,7 +32,7 @@ from recon.cues.frames import (
     write_frame_names,
     write_monosdf_style_cues,
 )
-from recon.outputs import make_folder
+from recon.io.outputs import make_folder
 
 #: MonoSDF's customary size (Omnidata's 384×384 centre crop).
 DEFAULT_SIZE = (384, 384)
@@ -49,7 +49,7 @@ def write_monosdf(
     prepared = normalised_frames(scene, size, "MonoSDF")
     frames, width, height = prepared.frames, prepared.width, prepared.height
     scale_mat = normalisation_matrix(prepared.centre, prepared.radius)
-    written = FileList()
+    written: list[Path] = []
     with npz_writer(folder / "cameras.npz") as add_camera:
         for i, frame in enumerate(frames):
             stem = frame_stem(i)

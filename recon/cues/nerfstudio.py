@@ -28,10 +28,10 @@ from typing import Literal
 
 import numpy as np
 
-from recon.cues._io import FileList, write_npy
+from recon.cues._io import write_npy
 from recon.cues.frames import FRAME_NAMES_FILE, CueScene, encode_unit, frame_stem, write_frame_names
-from recon.io import write_bytes_atomic, write_json_streamed, write_png_atomic
-from recon.outputs import make_folder
+from recon.io.atomic import write_bytes_atomic, write_json_atomic, write_png_atomic
+from recon.io.outputs import make_folder
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])
 
@@ -119,7 +119,7 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], fl
         if millimetres
         else ("metres (float32 .npy)" if scene.depth_kind == "metric" else "affine-invariant, no unit (float32 .npy)"),
     }
-    written = FileList()
+    written: list[Path] = []
     if _has_points(scene):
         write_bytes_atomic(folder / POINTS_FILE, _points_ply(scene))
         written.append(folder / POINTS_FILE)
@@ -152,7 +152,7 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], fl
                 "h": K.height,
             }
 
-    written.append(write_json_streamed(folder / "transforms.json", meta, "frames", entries()))
+    written.append(write_json_atomic(folder / "transforms.json", {**meta, "frames": list(entries())}))
     written.append(write_frame_names(folder, scene, nerfstudio_stem))
     return written, 1e-3 if millimetres else 1.0
 

@@ -18,7 +18,6 @@ from typing import Literal
 
 import numpy as np
 
-from recon.cues._io import FileList
 from recon.cues.frames import (
     FRAME_NAMES_FILE,
     MONOSDF_STYLE_TAILS,
@@ -30,8 +29,8 @@ from recon.cues.frames import (
     write_frame_names,
     write_monosdf_style_cues,
 )
-from recon.io import write_json_streamed, write_png_atomic
-from recon.outputs import make_folder
+from recon.io.atomic import write_json_atomic, write_png_atomic
+from recon.io.outputs import make_folder
 
 SceneType = Literal["indoor", "object"]
 
@@ -61,7 +60,7 @@ def write_sdfstudio(
         "worldtogt": normalisation_matrix(centre, radius).tolist(),
         "scene_box": box,
     }
-    written = FileList()
+    written: list[Path] = []
 
     def entries():  # each frame's files, then its entry in meta_data.json
         for i, frame in enumerate(frames):
@@ -86,7 +85,7 @@ def write_sdfstudio(
                 entry["foreground_mask"] = f"{stem}_foreground_mask.png"
             yield entry
 
-    written.append(write_json_streamed(folder / "meta_data.json", meta, "frames", entries()))
+    written.append(write_json_atomic(folder / "meta_data.json", {**meta, "frames": list(entries())}))
     written.append(write_frame_names(folder, scene, frame_stem))
     inside = "True" if scene_type == "indoor" else "False"
     next_step = (

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recon.core.metrics import least_squares_fit
+
 ALIGNMENTS: tuple[str, ...] = ("least_square", "least_square_disparity", "polyfit", "median", "none")
 #: Smallest depth a clipped prediction may take, so logarithms and ratios stay finite.
 DEPTH_FLOOR = 1e-6
@@ -76,33 +78,6 @@ def subsample_columns(array: np.ndarray, max_resolution: int) -> np.ndarray:
     return array[:, source]
 
 
-def least_squares_fit(pred: np.ndarray, target: np.ndarray, fit_mask: np.ndarray) -> tuple[float, float]:
-    """(s, t) minimising Σ (s·pred + t − target)² over ``fit_mask``, in float64.
-
-    The closed form on mean-centred values (as accurate as ``np.linalg.lstsq``,
-    which Marigold calls), summed by a compiled kernel without masked copies;
-    a single pixel or a constant prediction (an underdetermined fit) gets
-    ``lstsq``'s minimum-norm solution, as Marigold does.
-
-    Raises
-    ------
-    ValueError
-        No pixel to fit.
-    """
-    from recon.evaluation._metric_kernels import moments
-
-    pred, target = np.asarray(pred, dtype=np.float64), np.asarray(target, dtype=np.float64)
-    count, p_mean, g_mean, spread, cross = moments(pred, target, np.asarray(fit_mask, dtype=np.bool_))
-    if count == 0:
-        raise ValueError("alignment needs at least 1 valid pixel, got none")
-    if count < 2 or spread == 0.0:
-        p, g = pred[fit_mask], target[fit_mask]
-        (scale, shift), *_ = np.linalg.lstsq(np.stack([p, np.ones_like(p)], axis=1), g, rcond=None)
-        return float(scale), float(shift)
-    scale = cross / spread
-    return scale, float(g_mean - scale * p_mean)
-
-
 def _fit_least_square(pred, gt, valid, max_resolution):
     if max_resolution is not None:
         pred, gt = subsample_columns(pred, max_resolution), subsample_columns(gt, max_resolution)
@@ -119,7 +94,7 @@ def _fit_polyfit(pred, gt, valid, max_depth):
 
 
 def _fit_median(pred, gt, valid):
-    from recon.metrics import align_median_ratio  # here: recon.metrics loads torch, listing ALIGNMENTS must not
+    from recon.core.metrics import align_median_ratio
 
     return align_median_ratio(pred, gt, valid & (pred > 0)), 0.0
 

@@ -37,11 +37,8 @@ import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
-
-from recon.cli_common import ArgumentParser, add_common_arguments, configure_logging, run_cli
-from recon.errors import InputError, one_line, shown
-from recon.structured import field, read_json
+from recon.cli.common import ArgumentParser, add_common_arguments, configure_logging, run_cli
+from recon.errors import InputError
 
 PROG = "recon-eval"
 PROTOCOL_BENCHMARKS = ("diligent-bini", "diligent-scale-shift")
@@ -60,10 +57,10 @@ def build_parser() -> ArgumentParser:
     from geowizard.config import PredictorConfig
     from recon import __version__
     from recon.batch.options import add_batch_arguments
-    from recon.conventions import CONVENTIONS
+    from recon.core.conventions import CONVENTIONS
     from recon.evaluation.alignment import ALIGNMENTS
-    from recon.evaluation.benchmarks import BENCHMARKS
     from recon.evaluation.predictions import DEPTH_KINDS, LAYOUTS
+    from recon.evaluation.protocols import BENCHMARKS
 
     parser = ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].split(": ", 1)[1])
     parser.add_argument("--version", action="version", version=f"%(prog)s (geowizard-recon) {__version__}")
@@ -165,7 +162,7 @@ def build_parser() -> ArgumentParser:
 
 
 def list_benchmarks(args) -> int:
-    from recon.evaluation.benchmarks import BENCHMARKS
+    from recon.evaluation.protocols import BENCHMARKS
 
     for benchmark in BENCHMARKS.values():
         paper = "; ".join(
@@ -179,7 +176,7 @@ def list_benchmarks(args) -> int:
 
 def _source(args, info_overrides: dict):
     from recon.evaluation.predictions import CallablePredictions, PredictionFolder, PredictionInfo, read_prediction_info
-    from recon.evaluation.runner import Source
+    from recon.evaluation.runs import Source
 
     if args.predictions is not None:
         base = read_prediction_info(args.predictions) if args.predictions.is_dir() else PredictionInfo()
@@ -196,32 +193,16 @@ def _source(args, info_overrides: dict):
     raise InputError("give --predictions DIR, --predictor MODULE:FUNCTION or --geowizard")
 
 
-def _reader_and_split(args, benchmark):
-    from recon.evaluation.benchmarks import Split, load_split
-    from recon.evaluation.datasets.archive import DataRoot
+def _open_benchmark(args, benchmark):
+    from recon.evaluation.protocols import open_benchmark
 
-    if args.data.suffix == ".mat":
-        import hashlib
-
-        from recon.evaluation.datasets.nyuv2 import NyuMat, read_mat_split
-
-        if benchmark.id != "nyuv2-depth" or args.split_file is None:
-            raise InputError(
-                "a .mat dataset is NYUv2's: use --benchmark nyuv2-depth --split-file splits.mat", args.data
-            )
-        lines = read_mat_split(args.split_file)
-        digest = hashlib.sha256(args.split_file.read_bytes()).hexdigest()
-        return NyuMat(args.data), Split(tuple(lines), digest, str(args.split_file), published=len(lines) == 654), None
-    root = DataRoot(args.data, max_pixels=args.max_pixels)
-    reader = benchmark.make_reader(root)
-    split = load_split(benchmark, root, args.split_file, custom=args.custom_split)
-    depth_range = getattr(reader, "depth_range", None)
-    return reader, split, depth_range
+    options = {"split_file": args.split_file, "custom_split": args.custom_split, "max_pixels": args.max_pixels}
+    return open_benchmark(benchmark, args.data, **options)
 
 
 def run_benchmark(args) -> int:
-    from recon.evaluation.benchmarks import get_benchmark
-    from recon.evaluation.runner import evaluate
+    from recon.evaluation.protocols import get_benchmark
+    from recon.evaluation.runs import evaluate
     from recon.evaluation.scoring import EvalSettings
     from recon.evaluation.summary import markdown_table
 
@@ -259,7 +240,7 @@ def run_benchmark(args) -> int:
         raise InputError("--out must not be the predictions folder", args.out)
     if _same(args.data, args.out):
         raise InputError("--out must not be the dataset root", args.out)
-    reader, split, depth_range = _reader_and_split(args, benchmark)
+    reader, split, depth_range = _open_benchmark(args, benchmark)
     _check_run_outputs(args)
     if args.gpus:
         if args.ray or args.address:
@@ -303,6 +284,8 @@ def run_benchmark(args) -> int:
             print(markdown_table(summary), end="")
         status = max(status, _unscored_status(summary, out))
     if len(runs) > 1 and not args.quiet:
+        from recon.evaluation.summary import seed_table
+
         print(seed_table([out for out, _, _ in runs]), end="")
     return status
 
@@ -367,11 +350,11 @@ class LivePredictTask:
         """Nothing to read on the driver: the worker decodes the sample itself."""
 
     def open(self):
-        from recon.evaluation.benchmarks import get_benchmark
         from recon.evaluation.live import geowizard_predictor
-        from recon.evaluation.runner import run_samples, save_maps
+        from recon.evaluation.protocols import get_benchmark
+        from recon.evaluation.runs import run_samples, save_maps
 
-        reader, split, _ = _reader_and_split(self.args, get_benchmark(self.args.benchmark))
+        reader, split, _ = _open_benchmark(self.args, get_benchmark(self.args.benchmark))
         line_of = dict(zip(*run_samples(reader, split, shard=self.shard)))
         predict, saved = geowizard_predictor(self.loaded), self.saved()
 
@@ -388,9 +371,9 @@ def predict_live(args, reader, split, shard, config, out: Path):
     """
     from recon.batch import BatchItem, BatchOptions, run_batch
     from recon.evaluation.predictions import MANIFEST
-    from recon.evaluation.runner import Source, run_samples
-    from recon.io import write_json_atomic
-    from recon.outputs import make_folder
+    from recon.evaluation.runs import Source, run_samples
+    from recon.io.atomic import write_json_atomic
+    from recon.io.outputs import make_folder
 
     loaded, identity = config.resolved()  # a missing checkpoint: run_cli's one line, exit 2
     task = LivePredictTask(args, config, loaded, identity, out / "predictions", shard)
@@ -415,8 +398,8 @@ def predict_live(args, reader, split, shard, config, out: Path):
 def _check_run_outputs(args) -> None:
     """No file a run writes may be one it reads: the split file, an archive or .mat root, the prediction manifest."""
     from recon.evaluation.predictions import MANIFEST
-    from recon.evaluation.runner import RUN_FILES
-    from recon.outputs import check_outputs
+    from recon.evaluation.runs import RUN_FILES
+    from recon.io.outputs import check_outputs
 
     inputs = [p for p in (args.split_file, args.data) if p is not None and not p.is_dir()]
     if args.predictions is not None:
@@ -454,7 +437,7 @@ def run_on_devices(args) -> int:
     import os
     import subprocess
 
-    from recon.evaluation.runner import merge_runs
+    from recon.evaluation.runs import merge_runs
     from recon.evaluation.summary import markdown_table
 
     devices = [d for d in args.gpus.split(",") if d]
@@ -487,6 +470,8 @@ def run_on_devices(args) -> int:
         if not args.quiet:
             print(markdown_table(summary), end="")
     if len(folders) > 1 and not args.quiet:
+        from recon.evaluation.summary import seed_table
+
         print(seed_table(folders), end="")
     return 0
 
@@ -528,7 +513,7 @@ def run_diligent(args) -> int:
         rows = score_scale_shift(args.data)
         table = scale_shift_table(rows)
     if args.out is not None:
-        from recon.io import write_bytes_atomic
+        from recon.io.atomic import write_bytes_atomic
 
         args.out.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(
@@ -541,46 +526,23 @@ def run_diligent(args) -> int:
     return 0
 
 
-def _read_mesh(path: Path):
-    import trimesh
-
-    try:
-        mesh = trimesh.load(path, force="mesh")
-    except Exception as error:  # trimesh raises many types for unreadable files
-        raise InputError(f"not a readable mesh ({one_line(error)})", path) from None
-    if len(mesh.vertices) == 0:
-        raise InputError("the mesh has no vertices", path)
-    return mesh
-
-
 def score_mesh(args) -> int:
     """The MonoSDF protocol on each (--pred-mesh, --gt-mesh, --scene) triple, and their mean (the paper's number)."""
-    from recon.evaluation.monosdf import PAPER, read_scene, score_scene
+    from recon.evaluation.mesh_protocol import PAPER, read_mesh, read_scene, score_scene, scores_table
 
     if not len(args.pred_mesh) == len(args.gt_mesh) == len(args.scene):
         raise InputError("give --pred-mesh, --gt-mesh and --scene once per scene, in the same order")
     if args.out is not None:
-        from recon.outputs import check_outputs
+        from recon.io.outputs import check_outputs
 
         check_outputs([args.out / "summary.json", args.out / "summary.md"], [*args.pred_mesh, *args.gt_mesh])
     rows = {}
     for pred, gt, scene in zip(args.pred_mesh, args.gt_mesh, args.scene):
-        scores = score_scene(_read_mesh(pred), _read_mesh(gt), read_scene(scene), refuse_mesh=not args.no_refuse)
+        scores = score_scene(read_mesh(pred), read_mesh(gt), read_scene(scene), refuse_mesh=not args.no_refuse)
         rows[scene.name] = scores.as_dict()
-    names = list(next(iter(rows.values())))
-    table_value = lambda name, value: 100 * value if name in ("precision", "recall", "fscore") else value
-    mean = {name: float(np.mean([row[name] for row in rows.values()])) for name in names}
-    lines = ["| cues | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    label = "" if not args.no_refuse else ", not re-fused"
-    for scene, row in [*rows.items(), (f"mean of {len(rows)}", mean)]:
-        lines.append(f"| {scene}{label} | " + " | ".join(f"{table_value(n, row[n]):.3f}" for n in names) + " |")
-    lines += [
-        f"| {method} (paper, mean of 4 scenes) | " + " | ".join(f"{values[n]}" for n in names) + " |"
-        for method, values in PAPER.items()
-    ]
-    table = "\n".join(lines) + "\n"
+    mean, table = scores_table(rows, refused=not args.no_refuse)
     if args.out is not None:
-        from recon.io import write_bytes_atomic
+        from recon.io.atomic import write_bytes_atomic
 
         args.out.mkdir(parents=True, exist_ok=True)
         record = {"refused": not args.no_refuse, "scenes": rows, "mean": mean, "paper": PAPER}
@@ -591,52 +553,8 @@ def score_mesh(args) -> int:
     return 0
 
 
-def _read_summary(folder: Path) -> dict:
-    """A run's ``summary.json``, every field the tables read checked for its type."""
-    path = folder / "summary.json"
-    try:
-        summary = read_json(path)
-    except InputError as error:
-        raise InputError(f"not a finished recon-eval run ({error.what})", path) from None
-    field(summary, "benchmark", str, path)
-    if field(summary, "task", str, path) not in ("depth", "normal"):
-        raise InputError(f"the field task must be depth or normal, got {shown(summary['task'])}", path)
-    for name in ("n", "n_scored", "n_missing", "n_failed"):
-        field(summary, name, int, path, low=0)
-    for name in field(summary, "metrics", dict, path):
-        field(summary["metrics"], name, (float, type(None)), path)
-    return summary
-
-
-def seed_table(folders: list[Path]) -> str:
-    """Runs of one benchmark with several seeds: per seed, mean ± std, and the best seed (the paper's protocol)."""
-    summaries = [_read_summary(f) for f in folders]
-    if len({s["benchmark"] for s in summaries}) != 1:
-        raise InputError("summarize combines runs of one benchmark; these differ", folders[0])
-    task = summaries[0]["task"]
-    key = "abs_rel" if task == "depth" else "mean"  # lower is better for both
-    names = [n for n in summaries[0]["metrics"] if summaries[0]["metrics"][n] is not None]
-    # A metric a later run lacks (or could not compute) is NaN in the table, never a formatting error.
-    values = {n: np.array([s["metrics"].get(n) for s in summaries], dtype=float) for n in names}
-    lines = ["| run | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for i, folder in enumerate(folders):
-        lines.append(f"| {folder.name} | " + " | ".join(f"{values[n][i]:.4f}" for n in names) + " |")
-    lines.append(
-        "| mean ± std | " + " | ".join(f"{v.mean():.4f} ± {v.std(ddof=0):.4f}" for v in values.values()) + " |"
-    )
-    if key not in values or np.all(np.isnan(values[key])):
-        raise InputError(f"no run has a {key} to rank the seeds by", folders[0] / "summary.json")
-    best = int(np.nanargmin(values[key]))
-    lines.append(
-        f"| best-of-seeds by {key} ({folders[best].name}) | "
-        + " | ".join(f"{values[n][best]:.4f}" for n in names)
-        + " |"
-    )
-    return "\n".join(lines) + "\n"
-
-
 def merge_shards(args) -> int:
-    from recon.evaluation.runner import merge_runs
+    from recon.evaluation.runs import merge_runs
     from recon.evaluation.summary import markdown_table
 
     summary = merge_runs(args.shards, args.out)
@@ -646,12 +564,12 @@ def merge_shards(args) -> int:
 
 
 def summarize(args) -> int:
-    from recon.evaluation.summary import markdown_table
+    from recon.evaluation.summary import markdown_table, read_summary, seed_table
 
     if len(args.runs) > 1:
         print(seed_table(args.runs), end="")
     else:
-        print(markdown_table(_read_summary(args.runs[0])), end="")
+        print(markdown_table(read_summary(args.runs[0])), end="")
     return 0
 
 

@@ -10,7 +10,7 @@ numbers are those of the BiNI reference code on the same data.
 ``diligent-scale-shift``: each object's real normals are paired with its
 ground-truth depth made affine, (d − min)/(max − min) over the mask, so the
 true t/s is min/(max − min) and the true field of view that of ``K.txt``;
-:func:`recon.scale_shift.fit_depth_geometry` recovers t/s with the known
+:func:`recon.core.scale_shift.fit_depth_geometry` recovers t/s with the known
 camera, and t/s and the field of view without it.
 """
 
@@ -33,7 +33,7 @@ REFERENCE_ITERATIONS = dict(zip(OBJECTS, (13, 55, 11, 16, 16, 55, 28, 31, 19)))
 
 def made(depth: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float:
     """Mean absolute depth error after median-ratio scaling, over ``mask`` where both are finite."""
-    from recon.metrics import align_median_ratio
+    from recon.core.metrics import align_median_ratio
 
     valid = mask & np.isfinite(depth) & np.isfinite(gt) & (depth != 0)
     scale = align_median_ratio(depth, gt, valid)
@@ -62,7 +62,7 @@ class DiligentObject:
 
 def read_object(root: "str | os.PathLike[str]", name: str) -> DiligentObject:
     """``<root>/<name>/``: BiNI's files (:func:`recon.io.read_bini_folder`) and ``depth_gt.npz``."""
-    from recon.io import read_bini_folder
+    from recon.io.maps import read_bini_folder
 
     folder = Path(root) / name
     gt_path = folder / "depth_gt.npz"
@@ -78,7 +78,7 @@ def read_object(root: "str | os.PathLike[str]", name: str) -> DiligentObject:
 
 def score_diligent(root: "str | os.PathLike[str]", *, mode: str = "fast") -> list[dict]:
     """One row per object: pixels, iterations, MADE, the reference's MADE and their ratio, seconds."""
-    from recon.bini import integrate
+    from recon.core.bini import integrate
 
     rows = []
     for name in OBJECTS:
@@ -120,7 +120,7 @@ def diligent_table(rows: list[dict]) -> str:
 
 def score_scale_shift(root: "str | os.PathLike[str]") -> list[dict]:
     """One row per object: true t/s; known-camera and unknown-camera t/s errors (%); FOV estimate, error, interval."""
-    from recon.scale_shift import fit_depth_geometry
+    from recon.core.scale_shift import fit_depth_geometry
 
     rows = []
     for name in OBJECTS:

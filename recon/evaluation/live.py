@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import replace
 
 from recon.evaluation.predictions import Maps, PredictionInfo
-from recon.evaluation.runner import Source
+from recon.evaluation.runs import Source
 from recon.evaluation.samples import Sample
 
 #: The paper's settings (authors, GeoWizard issues #14, #17, #36): 50 steps, ensemble 10, 768 px, seeds 0–4.
@@ -29,7 +29,7 @@ def paper_config(config):
 
 
 def geowizard_sources(config, seeds: tuple[int, ...]) -> list[Source]:
-    """One :class:`~recon.evaluation.runner.Source` per seed, predicting with GeoWizard as ``config`` describes.
+    """One :class:`~recon.evaluation.runs.Source` per seed, predicting with GeoWizard as ``config`` describes.
 
     Parameters
     ----------

@@ -10,7 +10,7 @@ A prediction folder holds one file per sample and map, and a
     ``depth`` (affine-invariant depth, aligned by least squares),
     ``disparity`` (aligned in disparity) or ``metric`` (not aligned).
 ``normal_convention``
-    A name of :mod:`recon.conventions`.
+    A name of :mod:`recon.core.conventions`.
 ``layout``
     ========================  ============================================================
     ``toolkit`` (default)     ``<id>_depth.npy`` (H, W), ``<id>_normal.npy`` (H, W, 3)
@@ -35,10 +35,11 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from recon.conventions import check_convention, convert_normals
+from recon.core.config import DEFAULT_MAX_PIXELS
+from recon.core.conventions import check_convention, convert_normals
 from recon.errors import InputError
-from recon.io import DEFAULT_MAX_PIXELS, read_npy
-from recon.structured import field, read_json
+from recon.io.files import read_npy
+from recon.io.structured import field, read_json
 
 MANIFEST = "predictions.json"
 DEPTH_KINDS = ("depth", "disparity", "metric")

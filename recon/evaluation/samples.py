@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recon.camera import Intrinsics
+from recon.core.camera import Intrinsics
 
 
 @dataclass(frozen=True, repr=False)

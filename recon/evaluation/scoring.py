@@ -2,7 +2,7 @@
 
 Pure functions of the decoded ground truth and prediction: align, clip and
 measure depth; measure normals; GC when asked. The run loop
-(:mod:`recon.evaluation.runner`) calls them and writes what they return.
+(:mod:`recon.evaluation.runs`) calls them and writes what they return.
 """
 
 from __future__ import annotations
@@ -11,13 +11,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recon.conventions import CONVENTIONS, convert_normals, encodes_unit_range
+from recon.core._metric_kernels import count_undefined
+from recon.core.conventions import CONVENTIONS, convert_normals, encodes_unit_range
+from recon.core.metrics import depth_errors, geometric_consistency, normal_error_map, normal_stats
 from recon.errors import InputError
-from recon.evaluation._metric_kernels import count_undefined
 from recon.evaluation.alignment import ALIGNMENTS, align_depth
-from recon.evaluation.benchmarks import Benchmark
-from recon.evaluation.metrics import depth_errors, geometric_consistency, normal_error_map, normal_stats
 from recon.evaluation.predictions import ALIGNMENT_OF_KIND, Maps, PredictionInfo
+from recon.evaluation.protocols import Benchmark
 from recon.evaluation.resize import resize_depth, resize_normals
 from recon.evaluation.samples import Sample
 

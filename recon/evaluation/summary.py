@@ -5,12 +5,15 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 
-from recon.evaluation.benchmarks import Benchmark, Split
-from recon.evaluation.metrics import DEPTH_METRICS, NORMAL_METRICS, PooledNormalErrors
+from recon.core.metrics import DEPTH_METRICS, NORMAL_METRICS, PooledNormalErrors
+from recon.errors import InputError, shown
+from recon.evaluation.protocols import Benchmark, Split
 from recon.evaluation.scoring import EvalSettings
+from recon.io.structured import field, read_json
 
 #: Share of images with a negative fitted scale above which a depth file is probably disparity.
 NEGATIVE_SCALE_SHARE = 0.05
@@ -106,4 +109,48 @@ def markdown_table(summary: dict) -> str:
         notes.append("custom split")
     if notes:
         lines += ["", "Not comparable: " + ", ".join(notes) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def read_summary(folder: Path) -> dict:
+    """A run's ``summary.json``, every field the tables read checked for its type."""
+    path = folder / "summary.json"
+    try:
+        summary = read_json(path)
+    except InputError as error:
+        raise InputError(f"not a finished recon-eval run ({error.what})", path) from None
+    field(summary, "benchmark", str, path)
+    if field(summary, "task", str, path) not in ("depth", "normal"):
+        raise InputError(f"the field task must be depth or normal, got {shown(summary['task'])}", path)
+    for name in ("n", "n_scored", "n_missing", "n_failed"):
+        field(summary, name, int, path, low=0)
+    for name in field(summary, "metrics", dict, path):
+        field(summary["metrics"], name, (float, type(None)), path)
+    return summary
+
+
+def seed_table(folders: list[Path]) -> str:
+    """Runs of one benchmark with several seeds: per seed, mean ± std, and the best seed (the paper's protocol)."""
+    summaries = [read_summary(f) for f in folders]
+    if len({s["benchmark"] for s in summaries}) != 1:
+        raise InputError("summarize combines runs of one benchmark; these differ", folders[0])
+    task = summaries[0]["task"]
+    key = "abs_rel" if task == "depth" else "mean"  # lower is better for both
+    names = [n for n in summaries[0]["metrics"] if summaries[0]["metrics"][n] is not None]
+    # A metric a later run lacks (or could not compute) is NaN in the table, never a formatting error.
+    values = {n: np.array([s["metrics"].get(n) for s in summaries], dtype=float) for n in names}
+    lines = ["| run | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for i, folder in enumerate(folders):
+        lines.append(f"| {folder.name} | " + " | ".join(f"{values[n][i]:.4f}" for n in names) + " |")
+    lines.append(
+        "| mean ± std | " + " | ".join(f"{v.mean():.4f} ± {v.std(ddof=0):.4f}" for v in values.values()) + " |"
+    )
+    if key not in values or np.all(np.isnan(values[key])):
+        raise InputError(f"no run has a {key} to rank the seeds by", folders[0] / "summary.json")
+    best = int(np.nanargmin(values[key]))
+    lines.append(
+        f"| best-of-seeds by {key} ({folders[best].name}) | "
+        + " | ".join(f"{values[n][best]:.4f}" for n in names)
+        + " |"
+    )
     return "\n".join(lines) + "\n"

@@ -3,7 +3,7 @@ import pytest
 from PIL import Image
 
 from geowizard.cli import main
-from recon.io import read_normals
+from recon.io.maps import read_normals
 from tests.conftest import tiny_predictor_options
 
 

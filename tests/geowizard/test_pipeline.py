@@ -6,7 +6,7 @@ from PIL import Image
 
 from geowizard.conditioning import class_labels, domain_embedding, geometry_embedding
 from geowizard.pipeline import LATENT_SCALE, GeoWizardPipeline
-from recon.conventions import convert_normals
+from recon.core.conventions import convert_normals
 
 
 def random_image(width, height, mode="RGB", seed=0):

@@ -1,7 +1,7 @@
 """A second, deliberately plain BiNI implementation: scipy.sparse matrices and scipy's CG.
 
 Written from the algorithm description in ``../shared/specs/bini-reference.md``
-(§2), independently of ``recon.bini``'s stencil kernels: the four difference
+(§2), independently of ``recon.core.bini``'s stencil kernels: the four difference
 operators are explicit sparse matrices over the mask pixels (row-major),
 the normal equations are formed by sparse products, and each step is
 solved by ``scipy.sparse.linalg.cg`` with a Jacobi preconditioner. It is

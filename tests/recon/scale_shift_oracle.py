@@ -1,9 +1,9 @@
-"""A plain torch implementation of the consistency loss of recon.scale_shift, as a test oracle.
+"""A plain torch implementation of the consistency loss of recon.core.scale_shift, as a test oracle.
 
 Built from whole-image tensor operations on the library's own plane fit
-(:class:`recon.normals.ShiftedPlaneFit`, :func:`recon.normals.planes_to_normals_torch`)
+(:class:`recon.core.normals.ShiftedPlaneFit`, :func:`recon.core.normals.planes_to_normals_torch`)
 rather than per-pixel loops, so it shares no code with the compiled kernels
-it checks (``recon._scale_shift_kernels``).
+it checks (``recon.core._scale_shift_kernels``).
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import math
 
 import torch
 
-from recon.normals import ShiftedPlaneFit, planes_to_normals_torch
+from recon.core.normals import ShiftedPlaneFit, planes_to_normals_torch
 
 
 def mean_loss_deg2(problem, ratio: float, focal: float) -> float:
-    """Mean Cauchy loss (degrees²) of ``problem`` (a ``recon.scale_shift._Problem``) at (ρ, full-resolution f)."""
+    """Mean Cauchy loss (degrees²) of ``problem`` (a ``_scale_shift_search._Problem``) at (ρ, full-resolution f)."""
     fit = ShiftedPlaneFit(torch.from_numpy(problem.depth), problem.config.window, torch.from_numpy(problem.mask))
     planes, valid = fit.planes(torch.tensor([ratio], dtype=torch.float64))
     fx, fy, cx, cy = problem.camera(focal)

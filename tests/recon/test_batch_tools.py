@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from recon.cli import main as recon_mesh
+from recon.cli.recon_mesh import main as recon_mesh
 from recon.cues.cli import main as recon_cues
 from tests.conftest import tiny_predictor_options
 from tests.recon.test_cues import save_images_and_cues, scene, write_colmap_text  # noqa: F401

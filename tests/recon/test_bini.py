@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_erosion
 
-from recon.bini import integrate, read_bini_folder
-from recon.camera import Intrinsics
-from recon.io import write_normals
-from recon.synthetic import Plane, Sphere, render
+from recon import integrate, read_bini_folder
+from recon.core.camera import Intrinsics
+from recon.io.maps import write_normals
+from recon.testing.synthetic import Plane, Sphere, render
 from tests.conftest import shared_path
 from tests.recon.bini_oracle import integrate_oracle
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from recon.camera import Intrinsics, backproject, pixel_rays
+from recon.core.camera import Intrinsics, backproject, pixel_rays
 
 
 def test_from_fov_matches_definition():

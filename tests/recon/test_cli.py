@@ -6,7 +6,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from recon.cli import main
+from recon.cli.recon_mesh import main
 from tests.conftest import shared_path, tiny_predictor_options
 
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from recon.cli import main
-from recon.conventions import convert_normals
-from recon.example import example_scene
+from recon.cli.recon_mesh import main
+from recon.core.conventions import convert_normals
+from recon.testing.example import example_scene
 
 
 @pytest.fixture(scope="module")
@@ -107,12 +107,12 @@ def test_an_obj_and_its_preview_are_separate_files(files):
 
 
 def test_the_outputs_appear_as_a_set_or_not_at_all(files, monkeypatch):
-    import recon.preview
+    import recon.cli.preview
 
     def fail(*args, **kwargs):
         raise RuntimeError("renderer crashed")
 
-    monkeypatch.setattr(recon.preview, "save_preview", fail)
+    monkeypatch.setattr(recon.cli.preview, "save_preview", fail)
     before = snapshot(files)
     assert (
         main(args(files, files / "m.obj", "--save-cues", str(files / "cues"), "--preview", str(files / "m.png"))) == 1
@@ -138,7 +138,7 @@ def _interrupt_during_cleanup():
 
 @pytest.mark.parametrize("interrupt", ["plain", "numba", "cleanup"])
 def test_ctrl_c_exits_130_quietly_with_nothing_written(files, capsys, monkeypatch, interrupt):
-    import recon.bini
+    import recon.core.bini
 
     def interrupted(*args, **kwargs):
         if interrupt == "numba":
@@ -147,20 +147,20 @@ def test_ctrl_c_exits_130_quietly_with_nothing_written(files, capsys, monkeypatc
             _interrupt_during_cleanup()
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(recon.bini, "_irls", interrupted)
+    monkeypatch.setattr(recon.core.bini, "_irls", interrupted)
     before = snapshot(files)
     assert main(args(files, files / "m.ply", "--save-cues", str(files / "cues"))) == 130
     assert capsys.readouterr().err == "" and snapshot(files) == before
 
 
 def test_ctrl_c_in_a_kernel_in_folder_mode_exits_130(files, tmp_path, capsys, monkeypatch):
-    import recon.bini
+    import recon.core.bini
 
     for kind, source in (("photos", "photo.png"), ("depths", "depth.npy"), ("normals", "normal.npy")):
         (tmp_path / kind).mkdir()
         for stem in ("a", "b"):
             (tmp_path / kind / f"{stem}{Path(source).suffix}").write_bytes((files / source).read_bytes())
-    monkeypatch.setattr(recon.bini, "_irls", lambda *a, **k: _numba_interrupt())
+    monkeypatch.setattr(recon.core.bini, "_irls", lambda *a, **k: _numba_interrupt())
     cues = ["--depth-dir", str(tmp_path / "depths"), "--normal-dir", str(tmp_path / "normals")]
     options = [*cues, "--normal-convention", "opencv", "--domain", "object", "--quiet"]
     assert main([str(tmp_path / "photos"), str(tmp_path / "meshes"), *options]) == 130
@@ -171,7 +171,7 @@ def test_sigterm_unwinds_as_ctrl_c_does_and_exits_143(capsys):
     import os
     import signal
 
-    from recon.cli_common import run_cli
+    from recon.cli.common import run_cli
 
     unwound = []
 
@@ -190,9 +190,9 @@ def test_sigterm_unwinds_as_ctrl_c_does_and_exits_143(capsys):
 
 
 def test_unexpected_errors_are_one_line_with_exit_1_and_debug_shows_the_traceback(files, capsys, monkeypatch):
-    import recon.mesh
+    import recon.core.mesh
 
-    monkeypatch.setattr(recon.mesh, "_grid_faces", lambda *a: 1 / 0)
+    monkeypatch.setattr(recon.core.mesh, "_grid_faces", lambda *a: 1 / 0)
     assert main(args(files, files / "m.ply")) == 1
     one_error_line(capsys, "unexpected ZeroDivisionError", "--debug")
     assert main(args(files, files / "m.ply", "--debug")) == 1
@@ -331,7 +331,7 @@ def test_absurd_exif_focals_are_ignored_with_a_warning(files, scene, capsys, tag
 
 
 def test_an_exif_focal_stored_as_text_is_read(tmp_path):
-    from recon.camera import Intrinsics
+    from recon.core.camera import Intrinsics
 
     exif_photo(tmp_path / "text.jpg", np.zeros((30, 40, 3), np.uint8), {0x920A: "4.5 mm", 0xA20E: "1000", 0xA210: 3})
     K = Intrinsics.from_exif(tmp_path / "text.jpg")
@@ -380,8 +380,8 @@ def test_glb_is_matte_textured_with_the_input_camera_and_metadata(files):
 def test_vertex_coloured_glb_gets_a_matte_material_too(scene, tmp_path):
     import pygltflib
 
-    from recon.export import export_mesh
-    from recon.mesh import depth_to_mesh
+    from recon.core.mesh import depth_to_mesh
+    from recon.io.meshes import export_mesh
 
     mesh = depth_to_mesh(scene.depth_true, scene.intrinsics, colors=scene.image)
     export_mesh(mesh, tmp_path / "v.glb")

@@ -6,8 +6,8 @@ import struct
 import numpy as np
 import pytest
 
-from recon.colmap import read_colmap_model
 from recon.errors import InputError
+from recon.io.colmap import read_colmap_model
 
 CAMERA_TXT = "1 PINHOLE 64 48 70 72 32 24\n"
 POSE = "1 1 0 0 0 5 6 7"  # image id, quaternion (w, x, y, z), translation

@@ -3,7 +3,7 @@ import itertools
 import numpy as np
 import pytest
 
-from recon.conventions import CONVENTIONS, convert_normals
+from recon.core.conventions import CONVENTIONS, convert_normals
 
 
 def _unit_normals(n=64, seed=0):

@@ -10,11 +10,11 @@ import scipy.linalg
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from recon.camera import Intrinsics, backproject
+from recon.core.camera import Intrinsics, backproject
 from recon.cues import CueFrame, CueScene, export_cues
 from recon.cues.cameras import cameras_from_colmap, cameras_from_transforms
 from recon.cues.cli import main as recon_cues
-from recon.synthetic import Plane, Sphere, render
+from recon.testing.synthetic import Plane, Sphere, render
 from tests.conftest import tiny_predictor_options
 
 WIDTH, HEIGHT = 64, 48
@@ -466,7 +466,7 @@ def test_colmap_binary_model_reads_like_the_text_one(scene, tmp_path):
 
 
 def test_distorted_colmap_cameras_are_refused(tmp_path):
-    from recon.colmap import read_colmap_model
+    from recon.io.colmap import read_colmap_model
 
     (tmp_path / "cameras.txt").write_text("1 OPENCV 64 48 70 72 32 24 0.1 0 0 0\n")
     (tmp_path / "images.txt").write_text("")
@@ -636,37 +636,11 @@ def test_the_one_string_natural_key_orders_as_the_tuple_key():
     assert sorted(names, key=natural_key) == sorted(names, key=tuple_key)
 
 
-def test_compact_view_and_camera_tables_give_back_what_they_were_given():
-    from recon.cues.cameras import CameraTable, CameraView
-    from recon.cues.frames import FrameView, ViewTable
+def test_first_repeat_names_the_earliest_second_occurrence():
+    from recon.cues.frames import first_repeat
 
-    rng = np.random.default_rng(3)
-    views = []
-    for i in range(5):
-        c2w = np.eye(4)
-        c2w[:3, :3], c2w[:3, 3] = Rotation.random(random_state=i).as_matrix(), rng.normal(size=3)
-        K = Intrinsics(100.0 + i, 101.5, 31.5 + i / 3, 23.25, 64 + i, 48)
-        views.append(FrameView(f"f{i}.png", K, c2w, has_mask=bool(i % 2)))
-    table = ViewTable(views)
-    for got, given in zip(table, views):  # iterates by index until IndexError
-        assert (got.name, got.intrinsics, got.has_mask) == (given.name, given.intrinsics, given.has_mask)
-        np.testing.assert_array_equal(got.c2w, given.c2w)
-    assert len(table) == 5 and table[-1].name == "f4.png"
-    with pytest.raises(IndexError):
-        table[5]
-    assert [v.name for v in table.reordered([4, 0, 2])] == ["f4.png", "f0.png", "f2.png"]
-    np.testing.assert_array_equal(table.reordered([4, 0])[0].c2w, views[4].c2w)
-    cameras = CameraTable()
-    for view in views:
-        cameras.add(view.name, CameraView(view.intrinsics, view.c2w))
-    assert list(cameras) == [v.name for v in views] and "f9.png" not in cameras
-    assert cameras["f3.png"].intrinsics == views[3].intrinsics
-    np.testing.assert_array_equal(cameras["f3.png"].c2w, views[3].c2w)
-    assert cameras.repeated() is None
-    cameras.add("f1.png", CameraView(views[0].intrinsics, views[0].c2w))
-    assert cameras.repeated() == "f1.png" and cameras["f1.png"].intrinsics == views[1].intrinsics  # the first kept
-    odd = FrameView("rig/\udcff-ünï.png", views[0].intrinsics, views[0].c2w, has_mask=False)  # undecodable byte
-    assert ViewTable([odd])[0].name == odd.name
+    assert first_repeat(zip("abcbad", range(6))) == (1, 3)  # "b" repeats at 3, before "a" at 4
+    assert first_repeat(zip("abcd", range(4))) is None
 
 
 def test_the_image_folder_orders_by_path_parts_and_finds_each_name(tmp_path):
@@ -682,49 +656,8 @@ def test_the_image_folder_orders_by_path_parts_and_finds_each_name(tmp_path):
         assert missing not in folder
 
 
-def test_per_frame_tables_hold_a_few_bytes_a_frame():
-    """Python's traced memory of each per-frame table of a 4,000-frame export, against its stated cost."""
-    import tracemalloc
-
-    from recon.cues._io import FileList
-    from recon.cues.cameras import CameraTable, CameraView
-    from recon.cues.cli import ImageFolder
-    from recon.cues.frames import FrameView, ViewTable
-
-    n = 4000
-    K = Intrinsics(100.0, 100.0, 31.5, 23.5, 64, 48)
-    names = [f"video/frame_{i:06d}.png" for i in range(n)]
-
-    def traced(build) -> float:  # bytes per frame the built table still holds
-        tracemalloc.start()
-        try:
-            table = build()
-            held = tracemalloc.get_traced_memory()[0]
-        finally:
-            tracemalloc.stop()
-        assert len(table) >= n
-        return held / n
-
-    def cameras():
-        table = CameraTable()
-        for name in names:
-            table.add(name, CameraView(K, np.eye(4)))
-        table["video/frame_000007.png"]  # the sorted index is built too
-        return table
-
-    def files():
-        written = FileList()
-        written.extend(f"/out/images/{i:06d}.png" for i in range(n))
-        return written
-
-    assert traced(lambda: ViewTable(FrameView(name, K, np.eye(4), False) for name in names)) < 12
-    assert traced(cameras) < 40
-    assert traced(files) < 12
-    assert traced(lambda: ImageFolder(Path("/x"), [f"video/frame_{i:06d}.png" for i in range(n)])) < 12
-
-
-def test_the_streamed_npz_and_the_file_list(tmp_path):
-    from recon.cues._io import FileList, npz_writer
+def test_the_streamed_npz_is_read_as_np_savez_files_are(tmp_path):
+    from recon.cues._io import npz_writer
 
     arrays = {f"world_mat_{i}": np.random.default_rng(i).normal(size=(4, 4)) for i in range(3)}
     with npz_writer(tmp_path / "cameras.npz") as add:
@@ -734,11 +667,6 @@ def test_the_streamed_npz_and_the_file_list(tmp_path):
         assert sorted(loaded.files) == sorted(arrays)
         for name, array in arrays.items():
             np.testing.assert_array_equal(loaded[name], array)
-    files = FileList()
-    files.append(tmp_path / "a.png")
-    files += [tmp_path / "b.npy", str(tmp_path / "ünïcode.png")]
-    assert list(files) == [tmp_path / "a.png", tmp_path / "b.npy", tmp_path / "ünïcode.png"]
-    assert files[-1] == tmp_path / "ünïcode.png" and len(files) == 3
 
 
 def test_a_scene_orders_its_frames_naturally_and_refuses_a_name_twice(scene):

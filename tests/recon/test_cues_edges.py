@@ -140,7 +140,7 @@ def test_bad_transforms_json(workspace, capsys, edit, message):
     one_error_line(capsys, message, "transforms.json")
     (workspace / "transforms.json").write_text("{not json")
     assert recon_cues(argv) == 2
-    one_error_line(capsys, "not a readable JSON file")
+    one_error_line(capsys, "not valid JSON")
     (workspace / "transforms.json").write_text(json.dumps({**meta, "camera_model": "x" * 5_000_000}))
     assert recon_cues(argv) == 2  # a value quoted from a hostile file is cut, the file named whole
     line = one_error_line(capsys, "camera model xxx", "transforms.json")

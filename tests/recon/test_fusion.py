@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from recon.bini import integrate
-from recon.camera import Intrinsics
-from recon.fusion import NOISY_CUE_RATIO, cue_noise_ratio, fuse
-from recon.normals import angular_error_deg, normals_from_depth
-from recon.synthetic import SCENES, render, tilt_normals
+from recon.core.bini import integrate
+from recon.core.camera import Intrinsics
+from recon.core.fusion import NOISY_CUE_RATIO, cue_noise_ratio, fuse
+from recon.core.normals import angular_error_deg, normals_from_depth
+from recon.testing.synthetic import SCENES, render, tilt_normals
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_auto_follows_the_cleaner_cue(room):
 
 
 def diligent(name, warp, noise):
-    from recon.io import read_bini_folder
+    from recon.io.maps import read_bini_folder
     from tests.conftest import shared_path
 
     folder = shared_path("diligent", name)
@@ -110,7 +110,7 @@ def made(depth, truth):
 
 
 def reconstruct_diligent(cue, normals, mask, K, **config):
-    from recon.reconstruction import ReconstructionConfig, reconstruct
+    from recon.pipeline import ReconstructionConfig, reconstruct
 
     return reconstruct(
         np.zeros(mask.shape + (3,), np.uint8),
@@ -148,8 +148,8 @@ def test_accurate_normals_and_an_exact_cue_keep_the_cue(name):
 
 
 def test_noisy_normals_and_a_good_cue_beat_the_old_default():
-    from recon.example import example_scene
-    from recon.reconstruction import ReconstructionConfig, reconstruct
+    from recon.pipeline import ReconstructionConfig, reconstruct
+    from recon.testing.example import example_scene
 
     scene = example_scene(192, 144, scene="floor")
     hit = np.isfinite(scene.depth_true)

@@ -2,9 +2,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from recon.conventions import CONVENTIONS, convert_normals
+from recon.core.conventions import CONVENTIONS, convert_normals
 from recon.errors import InputError
-from recon.io import atomic_output, read_depth, read_normals, write_bytes_atomic, write_depth, write_normals
+from recon.io.atomic import write_bytes_atomic
+from recon.io.maps import read_depth, read_normals, write_depth, write_normals
+from recon.io.outputs import atomic_output
 from tests.conftest import shared_path
 
 
@@ -40,7 +42,7 @@ def test_png_encoding_is_plus_one_over_two(tmp_path):
     n = np.zeros((2, 2, 3), np.float32)
     n[..., 2] = -1.0  # camera-facing wall, OpenCV
     write_normals(tmp_path / "w.png", n, "opengl", bits=8)
-    from recon.io import _read_png_array
+    from recon.io.images import _read_png_array
 
     stored = _read_png_array(tmp_path / "w.png")
     assert stored.dtype == np.uint8
@@ -118,7 +120,7 @@ def test_atomic_writes_get_the_usual_permissions(tmp_path):
     import os
     import stat
 
-    from recon.io import write_bytes_atomic
+    from recon.io.atomic import write_bytes_atomic
 
     write_bytes_atomic(tmp_path / "f.bin", b"x")
     mask = os.umask(0)
@@ -157,7 +159,7 @@ def npy_header_only(path, shape, dtype="<f4"):
 @pytest.mark.parametrize("size", [(10000, 10000), (30000, 30000)])
 def test_image_pixel_limit_is_checked_from_the_header(tmp_path, size):
     from recon.errors import InputError
-    from recon.io import image_size, read_image
+    from recon.io.images import image_size, read_image
 
     path = png_header_only(tmp_path / "bomb.png", *size)
     assert path.stat().st_size < 200
@@ -172,7 +174,7 @@ def test_image_pixel_limit_is_checked_from_the_header(tmp_path, size):
 
 def test_npy_headers_are_checked_against_the_file_before_reading(tmp_path):
     from recon.errors import InputError
-    from recon.io import read_npy
+    from recon.io.files import read_npy
 
     with pytest.raises(InputError, match=r"claims \(100000, 100000\) float32 \(40000000000 bytes\).*holds 0 bytes"):
         read_npy(npy_header_only(tmp_path / "huge.npy", (100000, 100000)))
@@ -222,7 +224,7 @@ def test_damaged_pngs_and_exrs_are_one_line_errors(tmp_path, capfd):
 
 
 def test_images_are_read_upright_by_their_exif_orientation(tmp_path):
-    from recon.io import image_size, read_image
+    from recon.io.images import image_size, read_image
 
     stored = np.zeros((30, 40, 3), np.uint8)
     stored[0, 0] = (255, 0, 0)  # top-left pixel as stored
@@ -236,32 +238,6 @@ def test_images_are_read_upright_by_their_exif_orientation(tmp_path):
     assert image_size(tmp_path / "portrait.jpg", upright=False) == (40, 30)
 
 
-@pytest.mark.parametrize(
-    ("head", "items"),
-    [
-        ({"camera_model": "OPENCV", "k1": 0.0, "box": {"aabb": [[-1, -1], [1, 1]], "none": None}}, [{"a": [[1.5]]}]),
-        ({}, []),
-        ({"a": 1}, []),
-        ({}, [1, "two", [], {}, {"n": {"m": []}}]),
-    ],
-)
-def test_a_streamed_json_is_what_json_dumps_writes(tmp_path, head, items):
-    import json
-
-    from recon.io import write_json_streamed
-
-    consumed = []
-
-    def generated():  # the items are encoded as they come, not gathered first
-        for item in items:
-            consumed.append(item)
-            yield item
-
-    path = write_json_streamed(tmp_path / "meta.json", head, "frames", generated())
-    assert consumed == items
-    assert path.read_text() == json.dumps({**head, "frames": items}, indent=2) + "\n"
-
-
 @pytest.mark.parametrize("suffix, orientation", [(".png", 6), (".png", None), (".jpg", 6), (".webp", None)])
 def test_image_size_reads_the_header_and_exif_block_without_decoding_a_pixel(
     tmp_path, monkeypatch, suffix, orientation
@@ -269,7 +245,7 @@ def test_image_size_reads_the_header_and_exif_block_without_decoding_a_pixel(
     """Pillow's PNG reader decodes the whole image to look for EXIF when the header has none."""
     from PIL import Image, ImageFile
 
-    from recon.io import image_size
+    from recon.io.images import image_size
 
     exif = Image.Exif()
     exif[0x0112] = orientation  # 6: rotated, the upright image is 30 wide, 40 high

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon.camera import Intrinsics, backproject
-from recon.export import export_mesh, export_points
-from recon.mesh import MeshConfig, depth_to_mesh, poisson_mesh
-from recon.synthetic import Plane, Sphere, render
+from recon.core.camera import Intrinsics, backproject
+from recon.core.mesh import MeshConfig, depth_to_mesh, poisson_mesh
+from recon.io.meshes import export_mesh, export_points
+from recon.testing.synthetic import Plane, Sphere, render
 
 
 def plane_scene(width=20, height=16):

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from recon.camera import Intrinsics
-from recon.metrics import depth_metrics, geometric_consistency, normal_metrics
-from recon.synthetic import Paraboloid, render
+from recon.core.camera import Intrinsics
+from recon.core.metrics import depth_metrics, geometric_consistency, normal_metrics
+from recon.testing.synthetic import Paraboloid, render
 
 K = Intrinsics.from_fov(96, 72, 60.0)
 
@@ -64,11 +64,12 @@ def test_normal_metrics_for_known_rotation():
 def test_geometric_consistency_zero_for_consistent_and_angle_for_tilted():
     depth, normals, hit = render(K, [Paraboloid((0.0, 0.0, 2.0), 0.3)])
     affine = (depth - 1.0) / 2.5
-    gc = geometric_consistency(affine, normals, depth, K, hit)
+    aligned = depth_metrics(affine, depth, hit).scale * affine + depth_metrics(affine, depth, hit).shift
+    gc = geometric_consistency(aligned, normals, K, hit)
     assert gc < 0.2
     c, s = np.cos(np.radians(8.0)), np.sin(np.radians(8.0))
     rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
     tilted = normals @ rot.T
     expected = np.degrees(np.arccos(np.clip(np.sum(normals * tilted, -1), -1, 1)))[hit].mean()
     assert 5.0 < expected < 8.0  # vectors off the rotation plane tilt less than 8°
-    assert geometric_consistency(affine, tilted, depth, K, hit) == pytest.approx(expected, abs=0.2)
+    assert geometric_consistency(aligned, tilted, K, hit) == pytest.approx(expected, abs=0.2)

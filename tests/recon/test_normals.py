@@ -6,11 +6,11 @@ import torch
 from PIL import Image
 from scipy.ndimage import binary_dilation, binary_erosion
 
-from recon.camera import Intrinsics
-from recon.checks import ShapeError
-from recon.conventions import convert_normals
-from recon.normals import angular_error_deg, normals_from_depth, normals_from_depth_torch, orient_toward_camera
-from recon.synthetic import Paraboloid, Plane, Sphere, render
+from recon.core.camera import Intrinsics
+from recon.core.checks import ShapeError
+from recon.core.conventions import convert_normals
+from recon.core.normals import angular_error_deg, normals_from_depth, normals_from_depth_torch, orient_toward_camera
+from recon.testing.synthetic import Paraboloid, Plane, Sphere, render
 from tests.conftest import shared_path
 
 K = Intrinsics(300.0, 310.0, 95.3, 70.6, 192, 144)  # off-centre principal point, fx != fy
@@ -109,7 +109,7 @@ def test_orientation_faces_camera():
     # A plane whose analytic normal is given facing away must come out facing the camera.
     depth, _, _ = render(K, [Plane((-0.2, 0.3, 1.0), 2.0)])
     normals, valid = normals_from_depth(depth, K, 5)
-    from recon.camera import pixel_rays
+    from recon.core.camera import pixel_rays
 
     assert (np.einsum("hwc,hwc->hw", normals, pixel_rays(K))[valid] < 0).all()
     flipped = orient_toward_camera(-normals, K)
@@ -182,7 +182,7 @@ def test_geowizard_sample_convention_is_opencv_after_conversion():
 def test_shifted_plane_fit_equals_a_fresh_fit_for_every_shift():
     import torch
 
-    from recon.normals import ShiftedPlaneFit, depth_planes_torch
+    from recon.core.normals import ShiftedPlaneFit, depth_planes_torch
 
     rng = np.random.default_rng(3)
     depth = torch.tensor(rng.random((30, 41)))

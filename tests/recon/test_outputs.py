@@ -7,8 +7,8 @@ import sys
 import pytest
 
 from recon.errors import InputError
-from recon.io import write_bytes_atomic
-from recon.outputs import atomic_output, check_outputs, make_folder, output_set, remove_stale_temporaries
+from recon.io.atomic import write_bytes_atomic
+from recon.io.outputs import atomic_output, check_outputs, make_folder, output_set, remove_stale_temporaries
 
 
 def test_a_set_appears_only_when_every_file_is_complete(tmp_path):
@@ -79,7 +79,7 @@ def test_atomic_output_refuses_a_folder_target(tmp_path):
 
 
 def test_an_atomic_folder_appears_whole_or_not_at_all(tmp_path):
-    from recon.outputs import atomic_folder
+    from recon.io.outputs import atomic_folder
 
     target = tmp_path / "model"
     with pytest.raises(RuntimeError), atomic_folder(target) as staging:
@@ -113,25 +113,16 @@ def test_a_large_output_set_appears_whole_or_not_at_all(tmp_path):
     assert list(failed.iterdir()) == []  # no target and no temporary
 
 
-def test_a_file_walk_plan_names_both_files_of_a_clash(tmp_path):
-    from recon.outputs import FileWalk
-
+def test_a_clash_names_both_files_and_generators_are_walked_once(tmp_path):
     photo = tmp_path / "photo.png"
     photo.write_bytes(b"png")
     (tmp_path / "link.png").symlink_to(photo)
-    walks = []
-
-    def inputs():
-        walks.append(1)
-        yield from [tmp_path / "other.png", photo]
-
+    inputs = lambda: (p for p in [tmp_path / "other.png", photo])
     with pytest.raises(InputError, match=f"refusing to overwrite the input {photo}, .*link.png$"):
-        check_outputs(FileWalk(lambda: [tmp_path / "a.ply", tmp_path / "link.png"]), FileWalk(inputs))
-    assert len(walks) == 2  # once for the hashes, once to name the input
-    plan = FileWalk(lambda: (tmp_path / name for name in ("a.ply", "b.ply", "sub/../a.ply")))
+        check_outputs((p for p in [tmp_path / "a.ply", tmp_path / "link.png"]), inputs())
+    plan = (tmp_path / name for name in ("a.ply", "b.ply", "sub/../a.ply"))
     with pytest.raises(InputError, match=r"two outputs would be the same file \(.*/a\.ply and .*/sub/\.\./a\.ply\)"):
         check_outputs(plan, [])
-    gen = (p for p in [tmp_path / "c.ply", tmp_path / "c.ply"])  # a generator is listed, so it is named too
     with pytest.raises(InputError, match=r"\(.*/c\.ply and .*/c\.ply\)"):
-        check_outputs(gen, (p for p in [photo]))
-    check_outputs(FileWalk(lambda: [tmp_path / "d.ply"]), FileWalk(inputs))  # no clash: nothing raised
+        check_outputs([tmp_path / "c.ply", tmp_path / "c.ply"], inputs())
+    check_outputs(iter([tmp_path / "d.ply"]), inputs())  # no clash: nothing raised

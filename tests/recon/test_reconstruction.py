@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from recon.checks import ShapeError
-from recon.example import example_scene
-from recon.quality import mesh_fscore
-from recon.reconstruction import ReconstructionConfig, reconstruct, sky_mask
-from recon.synthetic import tilt_normals
+from recon.core.checks import ShapeError
+from recon.pipeline import ReconstructionConfig, reconstruct, sky_mask
+from recon.testing.example import example_scene
+from recon.testing.quality import mesh_fscore
+from recon.testing.synthetic import tilt_normals
 
 
 @pytest.fixture(scope="module", params=["room", "floor", "object"])
@@ -26,8 +26,8 @@ def test_exact_cues_fscore_at_least_095(scene):
 
 
 def test_degraded_cues_fscore_at_least_080_and_better_than_naive(scene):
-    from recon.camera import Intrinsics
-    from recon.mesh import depth_to_mesh
+    from recon.core.camera import Intrinsics
+    from recon.core.mesh import depth_to_mesh
 
     noisy = tilt_normals(scene.normals_cv.astype(np.float64), 3.0, seed=1).astype(np.float32)
     noisy[~np.isfinite(scene.depth_true)] = 0
@@ -75,7 +75,7 @@ def test_mismatched_cue_sizes_fail_before_any_work():
 
 @pytest.mark.slow
 def test_crab_sample_reconstructs():
-    from recon.conventions import convert_normals
+    from recon.core.conventions import convert_normals
     from tests.conftest import shared_path
 
     folder = shared_path("geowizard_samples", "crab")

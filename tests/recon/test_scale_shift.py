@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 
-from recon._scale_shift_kernels import _squared_error, block_means, fit_errors, kernel_target, smooth_windows
-from recon.camera import Intrinsics
-from recon.normals import angular_error_deg, normals_from_depth
-from recon.scale_shift import DOMAIN_MEDIAN_DEPTH_M, ScaleShiftConfig, _Camera, _Problem, fit_depth_geometry
-from recon.synthetic import SCENES, Sphere, render, tilt_normals
+from recon.core._scale_shift_kernels import _squared_error, block_means, fit_errors, kernel_target, smooth_windows
+from recon.core._scale_shift_search import _Camera, _Problem
+from recon.core.camera import Intrinsics
+from recon.core.normals import angular_error_deg, normals_from_depth
+from recon.core.scale_shift import DOMAIN_MEDIAN_DEPTH_M, ScaleShiftConfig, fit_depth_geometry
+from recon.testing.synthetic import SCENES, Sphere, render, tilt_normals
 from tests.recon.scale_shift_oracle import mean_loss_deg2
 
 
@@ -219,7 +220,7 @@ DILIGENT = ["bear", "buddha", "cat", "cow", "goblet", "harvest", "pot1", "pot2",
 
 def diligent_affine(name):
     """Real photometric-stereo normals with the object's ground-truth depth made affine, and the true t/s."""
-    from recon.io import read_bini_folder
+    from recon.io.maps import read_bini_folder
     from tests.conftest import shared_path
 
     folder = shared_path("diligent", name)

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from recon.errors import InputError, shown
-from recon.structured import MAX_DEPTH, check_bounded, parse_json, read_json, read_yaml
+from recon.io.structured import MAX_DEPTH, check_bounded, parse_json, read_json, read_yaml
 
 BOMB = "a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
     f"{name}: &{name} [{', '.join([f'*{previous}'] * 10)}]\n" for previous, name in zip("abcdefgh", "bcdefghi")

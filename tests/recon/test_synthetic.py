@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from recon.camera import Intrinsics, backproject
-from recon.normals import angular_error_deg
-from recon.synthetic import SCENES, Box, Sphere, render, tilt_normals
+from recon.core.camera import Intrinsics, backproject
+from recon.core.normals import angular_error_deg
+from recon.testing.synthetic import SCENES, Box, Sphere, render, tilt_normals
 
 K = Intrinsics.from_focal(65, 49, 60.0)  # odd size: the centre pixel looks along the optical axis
 
@@ -21,7 +21,7 @@ def test_room_seen_from_inside_hits_everywhere_and_faces_camera():
     depth, normals, hit = render(K, [Box((-2, -1, -1), (2, 1, 5))])
     assert hit.all()
     assert depth[24, 32] == pytest.approx(5.0)
-    from recon.camera import pixel_rays
+    from recon.core.camera import pixel_rays
 
     assert (np.einsum("hwc,hwc->hw", normals, pixel_rays(K)) < 0).all()
 

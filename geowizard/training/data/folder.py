@@ -17,7 +17,7 @@ Manifest keys: ``domain`` (required), ``depth_type`` ("planar" z-depth, or "ray"
 (the dataset's share in a weighted mixture, :class:`geowizard.training.data.mixture.MixtureDataset`).
 
 Without ``normal/`` the normals are derived from the depth by the least-squares fit
-(:func:`recon.normals.normals_from_depth`, 5×5 windows, fits across depth jumps over 5 % left out),
+(:func:`recon.core.normals.normals_from_depth`, 5×5 windows, fits across depth jumps over 5 % left out),
 which needs the camera, and cached in ``.derived_normals/`` beside the data. Normals that face away
 from the camera are turned around and counted (:attr:`FolderDataset.flipped`).
 """
@@ -34,9 +34,9 @@ import numpy as np
 
 from geowizard.config import DOMAINS
 from geowizard.training.data.sample import Sample
-from recon.cli_common import IMAGE_SUFFIXES
 from recon.errors import InputError, shown
-from recon.structured import field, read_json
+from recon.io import IMAGE_SUFFIXES
+from recon.io.structured import field, read_json
 
 __all__ = ["MANIFEST", "FolderDataset", "FolderManifest"]
 
@@ -68,7 +68,7 @@ class FolderManifest:
     @classmethod
     def from_values(cls, values, path: Path) -> "FolderManifest":
         """The manifest of parsed JSON ``values``; errors name ``path``."""
-        from recon.conventions import CONVENTIONS
+        from recon.core.conventions import CONVENTIONS
 
         values = dict(values) if isinstance(values, dict) else values
         if not isinstance(values, dict):
@@ -143,9 +143,10 @@ class FolderDataset(Sequence):
         return len(self.stems)
 
     def __getitem__(self, index: int) -> Sample:
-        from recon.camera import pixel_rays
-        from recon.io import read_depth, read_image, read_mask, read_normals
-        from recon.plausibility import MIN_USABLE_SPARSE_FRACTION, camera_problem, depth_problem
+        from recon.core.camera import pixel_rays
+        from recon.core.plausibility import MIN_USABLE_SPARSE_FRACTION, camera_problem, depth_problem
+        from recon.io.images import read_image, read_mask
+        from recon.io.maps import read_depth, read_normals
 
         stem = self.stems[index]
         files = self.files[stem]
@@ -183,8 +184,8 @@ class FolderDataset(Sequence):
         )
 
     def camera(self, stem: str, size: tuple[int, int]):
-        """The sample's :class:`recon.camera.Intrinsics`: its camera file, the manifest's, or the assumed view angle."""
-        from recon.camera import Intrinsics
+        """The sample's :class:`~recon.core.camera.Intrinsics`: its camera file, the manifest's, or the view angle."""
+        from recon.core.camera import Intrinsics
 
         height, width = size
         path = self.root / "camera" / f"{stem}.json"
@@ -214,8 +215,9 @@ class FolderDataset(Sequence):
 
     def _derived_normals(self, stem: str, depth: np.ndarray, valid: np.ndarray, K):
         """Normals fitted to the depth (:data:`DERIVE`), cached per sample and fit settings."""
-        from recon.io import read_npy, save_npy_atomic
-        from recon.normals import normals_from_depth
+        from recon.core.normals import normals_from_depth
+        from recon.io.atomic import save_npy_atomic
+        from recon.io.files import read_npy
 
         key = "w{window}_j{max_rel_depth_jump:g}".format(**DERIVE)
         cache = self.root / ".derived_normals" / f"{stem}.{key}.npy"

@@ -27,7 +27,7 @@ import numpy as np
 
 from geowizard.training.data.sample import Sample
 from recon.errors import InputError, one_line
-from recon.structured import read_json
+from recon.io.structured import read_json
 
 __all__ = ["BACKGROUND_DEPTH", "GObjaverseDataset", "decode_normals"]
 
@@ -84,8 +84,9 @@ class GObjaverseDataset:
         return len(self.views)
 
     def __getitem__(self, index: int) -> Sample:
-        from recon.camera import Intrinsics, pixel_rays
-        from recon.io import read_exr_channels, read_image
+        from recon.core.camera import Intrinsics, pixel_rays
+        from recon.io.images import read_image
+        from recon.io.maps import read_exr_channels
 
         view = self.views[index]
         camera = self._camera(view / f"{view.name}.json")

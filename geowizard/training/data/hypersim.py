@@ -42,9 +42,9 @@ _CAMERA_KEYS = [f"M_cam_from_uv_{i}{j}" for i in range(3) for j in range(3)]
 
 
 def hypersim_intrinsics(row: dict[str, str]):
-    """The :class:`recon.camera.Intrinsics` of a ``metadata_camera_parameters.csv`` row, or None for a
+    """The :class:`recon.core.camera.Intrinsics` of a ``metadata_camera_parameters.csv`` row, or None for a
     tilt-shift camera (a ``M_cam_from_uv`` that is not diag(a, b, -1))."""
-    from recon.camera import Intrinsics
+    from recon.core.camera import Intrinsics
 
     matrix = np.array([float(row[key]) for key in _CAMERA_KEYS]).reshape(3, 3)
     width, height = int(float(row["settings_output_img_width"])), int(float(row["settings_output_img_height"]))
@@ -129,9 +129,9 @@ class HypersimDataset:
         return len(self.frames)
 
     def __getitem__(self, index: int) -> Sample:
-        from recon.camera import pixel_rays
-        from recon.conventions import convert_normals
-        from recon.io import read_image
+        from recon.core.camera import pixel_rays
+        from recon.core.conventions import convert_normals
+        from recon.io.images import read_image
 
         frame = self.frames[index]
         files, K = self.files(frame), self.intrinsics[frame[0]]

@@ -33,7 +33,7 @@ import numpy as np
 
 from geowizard.training.data.sample import Sample
 from recon.errors import InputError, one_line
-from recon.structured import read_json
+from recon.io.structured import read_json
 
 __all__ = ["REFERENCE_DATASETS", "ReferenceDataset", "read_metadata", "reference_datasets"]
 
@@ -127,7 +127,7 @@ class ReferenceDataset(Sequence):
         return read_metadata(self.root / entry)
 
     def __getitem__(self, index: int) -> Sample:
-        from recon.camera import Intrinsics
+        from recon.core.camera import Intrinsics
 
         meta, name = self.metadata(index)
         right = self.views[index % len(self.views)] == "right"
@@ -161,7 +161,7 @@ class ReferenceDataset(Sequence):
         from dataclasses import replace
 
         from geowizard.training.data.transforms import turned_to_camera
-        from recon.camera import pixel_rays
+        from recon.core.camera import pixel_rays
 
         normal, away = turned_to_camera(sample.normal, sample.valid, pixel_rays(sample.intrinsics))
         if sample.valid.any() and away.sum() > 0.5 * sample.valid.sum():
@@ -200,8 +200,8 @@ def reference_datasets(root: "str | os.PathLike[str]", kinds: Sequence[str] | No
 
 def _hypersim(root: Path, rgb_file, depth_file, normal_file):
     from geowizard.training.data.hypersim import read_hdf5
-    from recon.conventions import convert_normals
-    from recon.io import read_image
+    from recon.core.conventions import convert_normals
+    from recon.io.images import read_image
 
     rgb, _ = read_image(root / rgb_file)
     depth = read_hdf5(root / depth_file, rgb.shape[:2])
@@ -210,7 +210,8 @@ def _hypersim(root: Path, rgb_file, depth_file, normal_file):
 
 
 def _replica(root: Path, rgb_file, depth_file, normal_file):
-    from recon.io import read_depth, read_image
+    from recon.io.images import read_image
+    from recon.io.maps import read_depth
 
     rgb, _ = read_image(root / rgb_file)
     depth = read_depth(root / depth_file, scale=512.0)
@@ -220,7 +221,9 @@ def _replica(root: Path, rgb_file, depth_file, normal_file):
 
 
 def _ken_burns(root: Path, rgb_file, depth_file, normal_file):
-    from recon.io import read_depth, read_exr_channels, read_image, read_npy
+    from recon.io.files import read_npy
+    from recon.io.images import read_image
+    from recon.io.maps import read_depth, read_exr_channels
 
     rgb, _ = read_image(root / rgb_file)
     path = root / depth_file
@@ -237,7 +240,8 @@ def _ken_burns(root: Path, rgb_file, depth_file, normal_file):
 
 
 def _city(root: Path, rgb_file, depth_file, normal_file):
-    from recon.io import read_depth, read_image
+    from recon.io.images import read_image
+    from recon.io.maps import read_depth
 
     rgb, _ = read_image(root / rgb_file)
     depth = read_depth(root / depth_file, scale=128.0)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geowizard.config import DOMAINS
-from recon.camera import Intrinsics
+from recon.core.camera import Intrinsics
 
 __all__ = ["FAR_NORMAL", "Sample"]
 
@@ -31,7 +31,7 @@ class Sample:
     domain : {'indoor', 'outdoor', 'object'}
     name : str
         Where the sample came from, for messages.
-    intrinsics : recon.camera.Intrinsics, optional
+    intrinsics : recon.core.camera.Intrinsics, optional
         The camera, where known (validation scores geometric consistency with it).
     far_plane : float, optional
         The depth its invalid pixels are trained as (the dataset's "far background", e.g. 5 for the

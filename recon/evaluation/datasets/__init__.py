@@ -15,8 +15,8 @@ reader             layout                                                 module
 ``eth3d``          raw float32 depth named ``.JPG``                       :mod:`.eth3d`
 ``scannet``        ``color/*.jpg`` + ``depth/*.png`` (mm)                 :mod:`.scannet`
 ``diode``          ``_depth.npy`` + ``_depth_mask.npy`` (+ ``_normal.npy``) :mod:`.diode`
-``dsine``          DSINE's normal sets (PNG or iBims EXR, ``_intrins``)   :mod:`.normals`
-``marigold``       Marigold's copy of them (HWC ``_normal.npy``)          :mod:`.normals`
+``dsine``          DSINE's normal sets (PNG or iBims EXR, ``_intrins``)   :mod:`.dsine`
+``marigold``       Marigold's copy of them (HWC ``_normal.npy``)          :mod:`.dsine`
 ``omniobject3d``   Blender renders: RGBA, depth EXR, world normals        :mod:`.omniobject3d`
 ``folder``         any folder of RGB + ``_depth.npy`` / ``_normal.npy``   :mod:`.folder`
 =================  =====================================================  =================

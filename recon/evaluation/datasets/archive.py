@@ -17,10 +17,12 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from recon.core.config import DEFAULT_MAX_PIXELS
 from recon.errors import InputError, one_line
-from recon.io import DEFAULT_MAX_PIXELS, check_pixel_count, pillow_pixel_limit_lifted
 
 #: The most bytes a pixel takes in any file a benchmark holds (four float32 channels, uncompressed): a member
+from recon.io.files import check_pixel_count, pillow_pixel_limit_lifted
+
 #: or file declaring more than this times the pixel limit cannot be a map the decoders accept.
 MAX_BYTES_PER_PIXEL = 16
 #: What a file may hold beyond its pixels (headers, metadata, a JSON listing).
@@ -200,7 +202,7 @@ def decode_float32_raw(data: bytes, where: str, shape: tuple[int, int]) -> np.nd
 
 def decode_exr_rgb(data: bytes, where: str, *, what: str = "image", max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """(H, W, 3) float64 of an EXR's R, G, B channels (:func:`recon.io.decode_exr_channels`)."""
-    from recon.io import decode_exr_channels
+    from recon.io.maps import decode_exr_channels
 
     return exr_rgb(decode_exr_channels(data, where, what=what, max_pixels=max_pixels), where)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon.conventions import convert_normals
+from recon.core.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
 from recon.evaluation.datasets.archive import DataRoot, decode_npy

@@ -20,14 +20,14 @@ from pathlib import PurePosixPath
 
 import numpy as np
 
-from recon.camera import Intrinsics
-from recon.cli_common import IMAGE_SUFFIXES
-from recon.conventions import check_convention, convert_normals
+from recon.core.camera import Intrinsics
+from recon.core.conventions import check_convention, convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
 from recon.evaluation.datasets.archive import DataRoot, decode_npy
 from recon.evaluation.samples import Sample
-from recon.structured import parse_json
+from recon.io import IMAGE_SUFFIXES
+from recon.io.structured import parse_json
 
 SETTINGS_FILE = "eval.json"
 DEFAULTS = {"domain": "indoor", "min_depth": 1e-3, "max_depth": float("inf"), "normal_convention": "opencv"}

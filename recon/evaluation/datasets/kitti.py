@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from recon.camera import Intrinsics
+from recon.core.camera import Intrinsics
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
 from recon.evaluation.datasets.archive import DataRoot

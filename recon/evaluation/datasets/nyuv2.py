@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.camera import Intrinsics
+from recon.core.camera import Intrinsics
 from recon.errors import InputError, one_line
 from recon.evaluation.datasets import RootReader, strip_suffix
 from recon.evaluation.samples import Sample, eigen_crop

@@ -35,14 +35,14 @@ from pathlib import PurePosixPath
 
 import numpy as np
 
-from recon.camera import Intrinsics
-from recon.conventions import convert_normals
+from recon.core.camera import Intrinsics
+from recon.core.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader
 from recon.evaluation.datasets.archive import DataRoot, decode_image, exr_rgb
 from recon.evaluation.samples import Sample
-from recon.io import decode_exr_channels
-from recon.structured import parse_json
+from recon.io.maps import decode_exr_channels
+from recon.io.structured import parse_json
 
 #: Half-float's largest value: what the Depth pass holds where no surface is.
 BACKGROUND_DEPTH = 65504.0
@@ -199,7 +199,7 @@ def camera_normals(world: np.ndarray, c2w: np.ndarray, intrinsics: Intrinsics) -
     rotation is re-orthonormalised, so a matrix written with float rounding
     or a uniform scale rotates exactly.
     """
-    from recon.normals import orient_toward_camera
+    from recon.core.normals import orient_toward_camera
 
     u, _, vt = np.linalg.svd(c2w[:3, :3])
     rotation = u @ vt
@@ -268,7 +268,7 @@ def _likely_decoding(
 
 
 def _depth_normals(depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    from recon.normals import normals_from_depth
+    from recon.core.normals import normals_from_depth
 
     # Off-object pixels are masked out; the few fits across self-occlusions move the median little, and
     # ungated fits cost a fifth of gated ones.
@@ -276,7 +276,7 @@ def _depth_normals(depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics)
 
 
 def _median_angle(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    from recon.normals import angular_error_deg
+    from recon.core.normals import angular_error_deg
 
     return float(np.median(angular_error_deg(a[mask], b[mask])))
 

@@ -6,7 +6,7 @@ import pytest
 from geowizard.testing import save_tiny_checkpoint, save_tiny_sd2_base
 from geowizard.training.config import TrainConfig
 from geowizard.training.data.sample import Sample
-from recon.example import example_scene
+from recon.testing.example import example_scene
 
 
 @pytest.fixture(scope="session")

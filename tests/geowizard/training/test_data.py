@@ -5,8 +5,8 @@ import pytest
 
 from geowizard.training.data.sample import Sample
 from geowizard.training.data.transforms import depth_target, fill_invalid, flip, normal_target, random_crop
-from recon.camera import Intrinsics, pixel_rays
-from recon.example import example_scene
+from recon.core.camera import Intrinsics, pixel_rays
+from recon.testing.example import example_scene
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +120,7 @@ def test_photometric_hue_and_saturation_keep_grey_pixels_grey():
 
 def test_the_camera_follows_crops_and_flips():
     """Every pixel back-projects to the same 3-D point after a crop, and to its mirror image after a flip."""
-    from recon.camera import backproject
+    from recon.core.camera import backproject
 
     scene = example_scene(64, 48, scene="room")
     rows, columns = np.indices((48, 64))

@@ -9,11 +9,11 @@ import torch
 from PIL import Image
 
 from geowizard.training.data.folder import FolderDataset
-from recon.camera import pixel_rays
-from recon.conventions import convert_normals
+from recon.core.camera import pixel_rays
+from recon.core.conventions import convert_normals
 from recon.errors import InputError
-from recon.example import example_scene
-from recon.io import write_depth
+from recon.io.maps import write_depth
+from recon.testing.example import example_scene
 
 SCENES = ("floor", "room")
 

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from geowizard.training.data.gobjaverse import BACKGROUND_DEPTH, GObjaverseDataset
 from recon.errors import InputError
-from recon.example import example_scene
+from recon.testing.example import example_scene
 
 #: The camera's axes (x right, y down, z forward) in world coordinates, as the view JSON's rows.
 AXES = Rotation.from_euler("xyz", [20, -35, 10], degrees=True).as_matrix().T

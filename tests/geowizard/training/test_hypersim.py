@@ -9,10 +9,10 @@ import pytest
 from PIL import Image
 
 from geowizard.training.data.hypersim import HypersimDataset, hypersim_intrinsics
-from recon.camera import pixel_rays
-from recon.conventions import convert_normals
+from recon.core.camera import pixel_rays
+from recon.core.conventions import convert_normals
 from recon.errors import InputError
-from recon.example import example_scene
+from recon.testing.example import example_scene
 
 CAMERA = [f"M_cam_from_uv_{i}{j}" for i in range(3) for j in range(3)]
 

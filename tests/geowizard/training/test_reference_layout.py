@@ -11,10 +11,10 @@ from PIL import Image
 
 from geowizard.training.data.mixture import open_dataset
 from geowizard.training.data.reference_layout import ReferenceDataset, read_metadata, reference_datasets
-from recon.camera import pixel_rays
-from recon.conventions import convert_normals
+from recon.core.camera import pixel_rays
+from recon.core.conventions import convert_normals
 from recon.errors import InputError
-from recon.example import example_scene
+from recon.testing.example import example_scene
 from tests.geowizard.training.test_gobjaverse import write_view
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from geowizard.output import Prediction
 from geowizard.training.validate import image_grid, validate
-from recon.conventions import convert_normals
+from recon.core.conventions import convert_normals
 from tests.geowizard.training.conftest import scene_samples
 
 

@@ -18,7 +18,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from recon.example import example_scene
+from recon.testing.example import example_scene
 from tests.conftest import tiny_predictor_options
 from tests.recon.app.test_job import load_mesh, vertex_colors
 
@@ -310,8 +310,8 @@ def give_file(page, field: str, path, attempts: int = 3) -> None:
 
 def test_a_user_opens_every_panel_uploads_cues_and_changes_each_option(browser, served, tmp_path):
     """The whole form, as a user fills it: the mesh is the one recon-mesh makes of the same files and options."""
-    from recon.cli import main
-    from recon.io import write_depth
+    from recon.cli.recon_mesh import main
+    from recon.io.maps import write_depth
 
     scene = example_scene(128, 96)
     Image.fromarray(scene.image).save(tmp_path / "photo.png")

@@ -10,10 +10,10 @@ import trimesh
 from PIL import Image
 
 from recon.app.job import AppRequest, run_request
-from recon.app.worker import RunFailed, Worker, page_message
-from recon.cli import build_parser, main
+from recon.app.pool import RunFailed, Worker, page_message
+from recon.cli.recon_mesh import build_parser, main
 from recon.errors import InputError
-from recon.example import example_scene
+from recon.testing.example import example_scene
 
 
 @pytest.fixture(scope="module")

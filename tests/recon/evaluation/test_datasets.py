@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from recon.errors import InputError
-from recon.evaluation import fixtures
-from recon.evaluation.benchmarks import get_benchmark, load_split
 from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.datasets.kitti import KB_HEIGHT, KB_WIDTH
 from recon.evaluation.datasets.nyuv2 import NyuMat, read_mat_split
 from recon.evaluation.predictions import PredictionFolder
-from recon.evaluation.runner import Source, evaluate
+from recon.evaluation.protocols import get_benchmark, load_split
+from recon.evaluation.runs import Source, evaluate
 from recon.evaluation.scoring import EvalSettings
+from recon.testing import miniatures as fixtures
 
 
 def planted_score(tmp_path, benchmark, reader, split, samples, **settings):
@@ -158,7 +158,7 @@ def test_marigold_normals_layout_and_chw_predictions(tmp_path):
     # a Marigold-layout prediction: <id>.npy in CHW order, OpenGL frame
     pred = tmp_path / "marigold_pred"
     (pred / "test").mkdir(parents=True)
-    from recon.conventions import convert_normals
+    from recon.core.conventions import convert_normals
 
     np.save(pred / "test/000000_img.npy", convert_normals(sample.normal_gt, "opencv", "opengl").transpose(2, 0, 1))
     (pred / "predictions.json").write_text('{"layout": "marigold", "normal_convention": "opengl"}')
@@ -199,8 +199,8 @@ def test_generic_folder(tmp_path):
 
 
 def test_png_normal_lookup_equals_decoding_then_converting():
-    from recon.conventions import convert_normals
-    from recon.evaluation.datasets.normals import png_normals
+    from recon.core.conventions import convert_normals
+    from recon.evaluation.datasets.dsine import png_normals
 
     raw = np.random.default_rng(4).integers(0, 256, (7, 9, 3), dtype=np.uint8)
     expected = convert_normals(raw.astype(np.float64) / 255.0 * 2.0 - 1.0, "dsine", "opencv")

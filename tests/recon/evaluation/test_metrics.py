@@ -5,18 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recon.camera import Intrinsics
-from recon.evaluation.alignment import align_depth, subsample_columns
-from recon.evaluation.metrics import (
+from recon.core.camera import Intrinsics
+from recon.core.metrics import (
     DEPTH_METRICS,
     NORMAL_METRICS,
     PooledNormalErrors,
     depth_errors,
+    depth_metrics,
     geometric_consistency,
     normal_error_map,
     normal_stats,
 )
-from recon.metrics import depth_metrics
+from recon.evaluation.alignment import align_depth, subsample_columns
 from tests.conftest import shared_path
 from tests.recon.evaluation import oracle
 
@@ -108,7 +108,7 @@ def test_subsampling_is_marigolds_columns_only_nearest():
 
 
 def test_clipping_after_alignment_and_the_known_non_parity_of_recon_metrics():
-    """recon.metrics does not clip to the benchmark range; the protocol does, so above-cap pixels change AbsRel."""
+    """recon.core.metrics does not clip to the benchmark range; the protocol does, so above-cap pixels change AbsRel."""
     rng = np.random.default_rng(7)
     gt = rng.uniform(0.5, 10, (48, 64))
     valid = np.ones_like(gt, dtype=bool)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon.evaluation.monosdf import read_scene, refuse, render_depth, score_scene, vertex_metrics
+from recon.evaluation.mesh_protocol import read_scene, refuse, render_depth, score_scene, vertex_metrics
 from tests.recon.test_cues import look_at  # OpenCV camera-to-world (world y down)
 
 
@@ -79,7 +79,7 @@ def dense_box(size):
 @pytest.fixture
 def small_renders(monkeypatch):
     """The protocol at 120x90 instead of ScanNet's 1296x968, so the tests run in seconds."""
-    import recon.evaluation.monosdf as monosdf
+    import recon.evaluation.mesh_protocol as monosdf
 
     original = monosdf.refuse
     monkeypatch.setattr(monosdf, "refuse", lambda v, f, poses, K, **kw: original(v, f, poses, K, width=120, height=90))

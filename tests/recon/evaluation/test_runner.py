@@ -8,15 +8,15 @@ import json
 import numpy as np
 import pytest
 
-from recon.conventions import convert_normals
+from recon.core.conventions import convert_normals
 from recon.errors import InputError
-from recon.evaluation import fixtures
-from recon.evaluation.benchmarks import get_benchmark
 from recon.evaluation.cli import main
 from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.predictions import CallablePredictions, PredictionFolder, PredictionInfo
-from recon.evaluation.runner import Source, evaluate
+from recon.evaluation.protocols import get_benchmark
+from recon.evaluation.runs import Source, evaluate
 from recon.evaluation.scoring import EvalSettings
+from recon.testing import miniatures as fixtures
 from tests.conftest import tiny_predictor_options
 
 

@@ -1,0 +1,91 @@
+"""Options of the main job, as frozen dataclasses with a docstring under each field.
+
+Kept free of numpy and of the numerical modules, so that the command-line
+tools read their defaults (and print ``--help``) without starting them.
+:class:`ReconstructionConfig` is re-exported by :mod:`recon.pipeline`
+and :class:`MeshConfig` by :mod:`recon.core.mesh`, where they are used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+DepthKind = Literal["affine", "metric"]
+Frame = Literal["opencv", "opengl"]
+Fusion = Literal["auto", "normals", "cue", "prior", "none"]
+#: The fusion regimes of :func:`recon.core.fusion.fuse`.
+FUSIONS: tuple[str, ...] = ("auto", "normals", "cue", "prior", "none")
+
+#: Largest image or map (height × width) a reader accepts unless told otherwise: 64 megapixels.
+DEFAULT_MAX_PIXELS = 64_000_000
+
+#: The scale-free BiNI prior weight of ``fusion="prior"`` (the toolkit's former default): the
+#: normals decide the shape over about 10 pixels, the prior the depth at larger scales.
+RECOMMENDED_PRIOR_WEIGHT = 1e-2
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Discontinuity thresholds and cleaning of :func:`recon.core.mesh.depth_to_mesh`."""
+
+    max_rel_depth_jump: float = 0.08
+    """Cut a face when (max - min) / min of its corner depths exceeds this."""
+    max_normal_jump_deg: float = 60.0
+    """Cut a face when two of its corners' normals differ by more than this (degrees)."""
+    min_bini_weight: float = 0.005
+    """Cut a face with a grid edge whose BiNI row weight is below this (0.5 = smooth, 0 = switched off) ..."""
+    bini_min_rel_depth_jump: float = 0.03
+    """... when its relative depth range also exceeds this (BiNI switches off many edges of thin
+    structures with only a small step; cutting those fragments them)."""
+    min_component_fraction: float = 0.002
+    """Drop connected pieces with fewer faces than this fraction of all faces (and fewer than 10 faces)."""
+    face_fraction: float = 1.0
+    """Fraction of the faces kept by quadric decimation (recon.core.mesh.decimate); 1 keeps every grid face."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.face_fraction <= 1:
+            raise ValueError(f"face_fraction must lie in (0, 1], got {self.face_fraction}")
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig:
+    """Options of :func:`recon.reconstruct` (the command line's defaults come from here)."""
+
+    domain: str = "indoor"
+    """GeoWizard scene domain: 'indoor', 'outdoor' or 'object'; also picks the default median depth."""
+    depth_kind: DepthKind = "affine"
+    """Whether the depth cue is affine-invariant (GeoWizard, [0, 1], 0 near) or metric z-depth."""
+    median_depth: float | None = None
+    """Scale gauge: median depth in metres (default: per domain, see recon.core.scale_shift)."""
+    anchor: tuple[tuple[int, int], float] | None = None
+    """Scale gauge: ((row, col), metres) known distance at a pixel."""
+    fusion: Fusion = "auto"
+    """How the depth cue and the normals are combined (recon.core.fusion): 'auto' picks 'normals' or 'cue'
+    from how noisy the cue is next to the normals; 'prior' is BiNI with ``prior_weight`` from its
+    reference start (the former default); 'none' the normals alone."""
+    prior_weight: float | None = None
+    """Scale-free BiNI prior weight; None: the chosen regime's own (recon.core.fusion)."""
+    k: float = 2.0
+    """BiNI sigmoid sharpness."""
+    bini_max_iter: int = 150
+    """BiNI iteration limit."""
+    bini_tol: float | None = None
+    """BiNI relative-energy tolerance; None: the fusion regime's own."""
+    keep_background: bool = False
+    """Keep the far/sky region of outdoor scenes."""
+    sky_min_depth: float = 0.97
+    """Sky test (outdoor): affine depth above this ..."""
+    sky_max_angle_deg: float = 20.0
+    """... and normal within this many degrees of facing straight down the optical axis."""
+    sky_min_piece: float = 0.001
+    """Pieces of sky, or of scene within the sky, smaller than this fraction of the image switch sides."""
+    undetermined_focal: Literal["default", "estimate"] = "default"
+    """When the cues do not determine the focal length (recon.core.scale_shift): 'default' uses
+    ``default_fov_deg``, 'estimate' keeps the estimate (both with a warning)."""
+    default_fov_deg: float = 60.0
+    """The horizontal field of view used then: a normal lens (about 31 mm full-frame equivalent)."""
+    frame: Frame = "opengl"
+    """Output frame of the mesh: 'opengl' (y up, z toward the viewer) or 'opencv'."""
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    """Discontinuity cuts and cleaning of the mesh."""

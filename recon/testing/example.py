@@ -1,0 +1,81 @@
+"""The built-in example: a synthetic scene rendered by the toolkit, with GeoWizard-like cues.
+
+``recon-mesh --example OUT`` reconstructs it end to end. The image is
+shaded from the analytic normals (a checkerboard floor, coloured objects);
+the cues are what GeoWizard would output for it: the exact depth passed
+through an affine map and normalised to [0, 1] (0 near), and the exact
+normals. The true depth and intrinsics come along for checking.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from recon.core.camera import Intrinsics, backproject, pixel_rays
+from recon.testing.synthetic import SCENES, render
+
+
+@dataclass(frozen=True)
+class ExampleScene:
+    """image (H, W, 3) uint8; depth_affine (H, W) float32 in [0, 1]; normals_cv (H, W, 3) float32;
+    depth_true (H, W) float64 metres (NaN where nothing is hit); intrinsics; domain."""
+
+    image: np.ndarray
+    depth_affine: np.ndarray
+    normals_cv: np.ndarray
+    depth_true: np.ndarray
+    intrinsics: Intrinsics
+    domain: str
+
+
+def example_scene(
+    width: int = 768, height: int = 576, *, scene: str = "floor", fov_deg: float = 60.0, seed: int = 0
+) -> ExampleScene:
+    """Render a :data:`recon.testing.synthetic.SCENES` scene and make GeoWizard-like cues for it."""
+    K = Intrinsics.from_fov(width, height, fov_deg)
+    depth, normals, hit = render(K, SCENES[scene])
+    rng = np.random.default_rng(seed)
+    distorted = rng.uniform(0.5, 2.0) * depth + rng.uniform(-0.5, 0.5)
+    lo, hi = np.nanmin(distorted), np.nanmax(distorted)
+    depth_affine = np.where(hit, (distorted - lo) / (hi - lo), 1.0).astype(np.float32)
+    image = _shade(depth, normals, hit, K, _nearest_surface(K, SCENES[scene]))
+    return ExampleScene(
+        image, depth_affine, normals.astype(np.float32), depth, K, "object" if scene == "object" else "indoor"
+    )
+
+
+_PALETTE = np.array(
+    [
+        [0.80, 0.78, 0.72],
+        [0.55, 0.70, 0.85],
+        [0.85, 0.45, 0.35],
+        [0.45, 0.75, 0.45],
+        [0.90, 0.75, 0.35],
+        [0.65, 0.50, 0.80],
+    ]
+)
+
+
+def _nearest_surface(K: Intrinsics, surfaces) -> np.ndarray:
+    """(H, W) index of the surface each pixel sees."""
+    rays = pixel_rays(K)
+    return np.argmin(np.stack([surface.intersect(rays)[0] for surface in surfaces]), axis=0)
+
+
+def _shade(depth: np.ndarray, normals: np.ndarray, hit: np.ndarray, K: Intrinsics, surface: np.ndarray) -> np.ndarray:
+    """Lambertian shading of a colour per surface; surfaces facing up get a checkerboard."""
+    points = backproject(np.where(hit, depth, 1.0), K)
+    light = np.array([-0.4, -0.6, -0.7])
+    light /= np.linalg.norm(light)
+    shade = 0.3 + 0.7 * np.clip(normals @ light, 0, 1)
+    floor = normals[..., 1] < -0.9  # facing up (OpenCV y points down)
+    checker = (np.floor(points[..., 0] * 2) + np.floor(points[..., 2] * 2)) % 2
+    albedo = np.where(
+        floor[..., None],
+        np.where(checker[..., None] > 0, [0.85, 0.82, 0.75], [0.35, 0.32, 0.3]),
+        _PALETTE[surface % len(_PALETTE)],
+    )
+    rgb = np.where(hit[..., None], albedo * shade[..., None], [0.75, 0.85, 0.95])
+    return (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
