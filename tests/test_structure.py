@@ -90,6 +90,34 @@ def project_imports(path: Path) -> set[str]:
     return {m for m in imported_modules(path) if under(m, ["recon", "geowizard"])}
 
 
+def test_every_import_of_the_project_names_a_module_or_a_name_it_defines():
+    """A lazy import of a moved module fails only when its line runs; read from the source, it fails here."""
+    import importlib
+
+    for folder in ("recon", "geowizard", "tests", "benchmarks"):
+        for name, path in project_modules(folder):
+            tree = ast.parse(path.read_text())
+            for node in ast.walk(tree):
+                if (
+                    isinstance(node, ast.ImportFrom)
+                    and not node.level
+                    and under(node.module or "", ["recon", "geowizard"])
+                ):
+                    module = importlib.import_module(node.module)
+                    missing = [
+                        a.name
+                        for a in node.names
+                        if not hasattr(module, a.name) and not is_module(f"{node.module}.{a.name}")
+                    ]
+                    assert not missing, f"{name}:{node.lineno} imports {missing} from {node.module}, which has none"
+                elif isinstance(node, ast.Import):
+                    for alias in node.names:
+                        if under(alias.name, ["recon", "geowizard"]):
+                            assert is_module(alias.name), (
+                                f"{name}:{node.lineno} imports {alias.name}, which does not exist"
+                            )
+
+
 @pytest.mark.parametrize("layer", sorted(LAYERS))
 def test_each_layer_imports_only_the_layers_below_it(layer):
     for name, path in project_modules("recon"):

@@ -356,7 +356,7 @@ def make_predictor(args: argparse.Namespace, required: bool, *, reuse: bool = Fa
     The checkpoint is located before the model code is imported (diffusers,
     transformers: about 5 s), so a run without one stops, or falls back to
     its cues, at once. ``reuse=True`` keeps the loaded model for the next call
-    with the same settings (:func:`recon.predictor.as_predictor`; a server's worker).
+    with the same settings (:func:`recon.pipeline.as_predictor`; a server's worker).
     """
     from geowizard.config import PredictorConfig
     from geowizard.loading import CheckpointNotFoundError
@@ -369,7 +369,7 @@ def make_predictor(args: argparse.Namespace, required: bool, *, reuse: bool = Fa
             raise InputError(str(error)) from None
         return None, str(error)
     if reuse:
-        from recon.predictor import as_predictor
+        from recon.pipeline import as_predictor
 
         return as_predictor(config), None
     return config.load_predictor(progress=not args.quiet), None
