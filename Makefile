@@ -6,14 +6,19 @@ PYTHON ?= python3
 #   make install TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cpu"
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install system-deps torch demo test test-fast lint
+.PHONY: install system-deps torch demo test test-fast lint docs
 
-install: system-deps torch .installed
+install: system-deps torch .installed .node/node_modules/gltf-validator
 
 # The editable install is redone only when pyproject.toml changes (delete .installed to force it).
 .installed: pyproject.toml
-	$(PYTHON) -m pip install --quiet -e ".[test,ray,app,train]"
+	$(PYTHON) -m pip install --quiet -e ".[test,ray,app,train,docs]"
 	touch $@
+
+# The Khronos glTF-Validator for the GLB tests, when npm is there (the tests skip without it).
+.node/node_modules/gltf-validator:
+	@if command -v npm >/dev/null; then npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10; \
+	else echo "npm is missing: the glTF-Validator tests will skip"; fi
 
 # open3d needs libusb at import time; recon-app's browser tests drive Debian's Chromium.
 system-deps:
@@ -36,14 +41,19 @@ demo: install
 	mkdir -p demo
 	recon-mesh --example demo/example.ply --preview demo/example_preview.png
 
+# Every core (pytest-xdist); `pytest` alone runs the suite in one process.
 test: install
-	$(PYTHON) -m pytest -q
+	$(PYTHON) -m pytest -q -n auto --dist loadgroup
 
 # The quick tier: everything but the tests marked slow (end-to-end runs, real data).
 test-fast: install
-	$(PYTHON) -m pytest -q -m "not slow"
+	$(PYTHON) -m pytest -q -n auto --dist loadgroup -m "not slow"
 
 # The linter and the formatter, as CI and the pre-commit hooks run them (`ruff format .` fixes the format).
 lint: install
 	$(PYTHON) -m ruff check .
 	$(PYTHON) -m ruff format --check .
+
+# The documentation site (MkDocs, Material, mkdocstrings) into site/; --strict: a broken link or reference fails.
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(PYTHON) -m mkdocs build --strict --quiet

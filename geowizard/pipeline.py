@@ -111,10 +111,13 @@ class GeoWizardPipeline(DiffusionPipeline):
         device : str or torch.device, optional
             Default: cuda when available, else cpu.
 
-        ``HF_HUB_OFFLINE=1`` keeps everything local. Raises
-        :class:`geowizard.loading.CheckpointNotFoundError` with download
-        instructions when the checkpoint is missing, and
-        :class:`geowizard.loading.CheckpointError` naming a damaged piece.
+        Raises
+        ------
+        geowizard.loading.CheckpointNotFoundError
+            The checkpoint is missing (the message says how to download it;
+            ``HF_HUB_OFFLINE=1`` keeps everything local).
+        geowizard.loading.CheckpointError
+            A piece of the checkpoint is damaged (the message names it).
         """
         dtype = _one_of("torch_dtype", torch_dtype, "dtype", dtype, torch.float32)
         saved = _saved_pipeline(path_or_repo_id)

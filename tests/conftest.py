@@ -33,6 +33,19 @@ def local_ray():
 
     ray = pytest.importorskip("ray", reason="the Ray engine tests need Ray (pip install 'geowizard-recon[ray]')")
     os.environ.pop("RAY_ADDRESS", None)  # RAY_ADDRESS would send the tests to someone's cluster
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # address="local": a cluster of its own, never one another test (or another xdist worker) has started
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
+
+
+#: Tests that start a Ray cluster, a process group or a browser run one after another on one pytest-xdist worker
+#: (``make test`` runs ``--dist loadgroup``): two of them at once on a 2-core machine slow both down several-fold.
+GROUPS = {"test_batch_ray.py": "cluster", "test_distributed.py": "cluster", "test_browser.py": "browser"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        group = GROUPS.get(item.path.name) or ("cluster" if "local_ray" in item.fixturenames else None)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))

@@ -232,3 +232,11 @@ def test_a_folder_of_photos_with_one_model_load(tmp_path, monkeypatch):
     assert len(loads) == 2
     assert main(argv) == 0
     assert len(loads) == 2  # complete: resumed with nothing to do, and p1.png is not a photo
+
+
+@pytest.mark.parametrize("name", ["recon-mesh", "recon-cues", "geowizard predict", "recon-app"])
+def test_help_is_plain_text_without_restructuredtext_markup(name):
+    import re
+
+    text = parsers()[name].format_help()
+    assert "``" not in text and not re.search(r":[a-z]+:`", text) and not re.search(r"::$", text, re.M), text

@@ -35,6 +35,79 @@ def test_the_public_stages_have_examples():
     }
     finder = doctest.DocTestFinder()
     for module_name, qualnames in documented.items():
-        found = {t.name.split(".", 2)[-1]: t for t in finder.find(importlib.import_module(module_name))}
+        found = {t.name.removeprefix(f"{module_name}."): t for t in finder.find(importlib.import_module(module_name))}
         for qualname in qualnames:
             assert found.get(qualname) and found[qualname].examples, f"{module_name}.{qualname} has no example"
+
+
+def test_the_api_reference_documents_every_public_name():
+    """docs/api.md has an entry for each exported name, and each has a docstring of its own."""
+    from pathlib import Path
+
+    import recon.evaluation
+
+    reference = (Path(__file__).resolve().parents[1] / "docs" / "api.md").read_text()
+    for package in (recon, recon.evaluation, geowizard):
+        for name in package.__all__:
+            if name == "__version__" or name.isupper():  # constants are documented where they are defined
+                continue
+            value = getattr(package, name)
+            assert f"::: {value.__module__}.{name}" in reference or f".{name}\n" in reference, name
+            assert (value.__doc__ or "").strip(), f"{package.__name__}.{name} has no docstring"
+
+
+# --------------------------------------------------------------------------- the commands the pages show
+
+PARSERS = {
+    "recon-mesh": "recon.cli.recon_mesh",
+    "recon-cues": "recon.cues.cli",
+    "recon-eval": "recon.evaluation.cli",
+    "recon-app": "recon.app.cli",
+    "geowizard": "geowizard.cli",
+}
+PYTHON_M = {"mesh": "recon-mesh", "cues": "recon-cues", "eval": "recon-eval", "app": "recon-app"}
+
+
+def shown_commands() -> list[tuple[str, str]]:
+    """(page, command line) of every toolkit command in a fenced shell block of the README and the docs pages.
+
+    A line ``a && b`` (or ``;``, ``|``) is two commands; a command with a ``...`` placeholder is left out.
+    """
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    commands = []
+    for page in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        for block in re.findall(r"```(?:bash|sh|console)\n(.*?)```", page.read_text(), re.S):
+            for line in block.replace("\\\n", " ").splitlines():
+                for part in re.split(r"\s(?:&&|\|\||;|\|)\s", line):
+                    command = _toolkit_command(part)
+                    if command is not None and "..." not in command:
+                        commands.append((page.name, command))
+    return commands
+
+
+def _toolkit_command(text: str) -> str | None:
+    """``text`` as a toolkit command (``python -m recon mesh`` as ``recon-mesh``), or None for another command."""
+    import shlex
+
+    words = shlex.split(text, comments=True)
+    while words and "=" in words[0] and not words[0].startswith("-"):  # VAR=value before a command
+        words = words[1:]
+    if words[:3] in (["python", "-m", "recon"], ["python3", "-m", "recon"]) and len(words) > 3:
+        words = [PYTHON_M.get(words[3], words[3]), *words[4:]]
+    return shlex.join(words) if words and words[0] in PARSERS else None
+
+
+@pytest.mark.parametrize("page, command", shown_commands())
+def test_every_command_the_pages_show_parses(page, command, capsys):
+    """Each command's options exist and take the values shown (parsed, not run: most need a checkpoint or data)."""
+    import shlex
+
+    words = shlex.split(command)
+    parser = importlib.import_module(PARSERS[words[0]]).build_parser()
+    try:
+        parser.parse_args(words[1:])
+    except SystemExit as stop:
+        assert stop.code == 0, f"{page}: `{command}` does not parse: {capsys.readouterr().err.strip()}"

@@ -129,7 +129,8 @@ def export(args: argparse.Namespace) -> int:
         raise InputError("not a training run folder nor one of its checkpoints", checkpoint)
     run = checkpoint.parent.parent
     config = load_config(run / "config.yaml")
-    step = read_trainer_state(checkpoint)["global_step"]
+    state = read_trainer_state(checkpoint)
+    step = state["global_step"]
     torch.manual_seed(0)
     pipe = training_pipeline(config)
     weights = weights_to_export(pipe.unet, checkpoint, use_ema=not args.no_ema)
@@ -141,6 +142,8 @@ def export(args: argparse.Namespace) -> int:
         "checkpoint": str(checkpoint),
         "datasets": list(config.datasets),
     }
+    if state.get("best_score") is not None:
+        info["best_validation_abs_rel"] = state["best_score"]
     out = export_release(pipe, args.out, info=info)
     if not args.quiet:
         print(f"wrote {out} ({info['weights']} weights of step {step}); use it with --checkpoint {out}")

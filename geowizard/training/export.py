@@ -3,7 +3,8 @@
 v1: ``model_index.json``, ``unet/``, ``vae/``, ``scheduler/`` (DDIM, v-prediction), ``image_encoder/``
 and ``feature_extractor/``; v2: ``unet_v2/`` only (the Stable Diffusion 2 base supplies the rest, as
 for the release). By default the EMA weights are exported, as the released ``unet/`` is the EMA copy.
-``training_info.json`` records where the weights come from. The folder appears complete or not at all.
+``training_info.json`` records where the weights come from, and ``README.md`` is its model card (as diffusers
+and the Hugging Face Hub expect one). The folder appears complete or not at all.
 """
 
 from __future__ import annotations
@@ -75,7 +76,40 @@ def export_release(
         if ema is not None:
             record["ema_optimization_step"] = ema.optimization_step
         (staging / "training_info.json").write_text(json.dumps(record, indent=2, default=str))
+        (staging / "README.md").write_text(model_card(record))
     return out
+
+
+def model_card(record: dict) -> str:
+    """A Hub-style model card (YAML front matter, then Markdown) of an exported model and its training record."""
+    rows = "\n".join(f"| {key} | {json.dumps(value, default=str)} |" for key, value in record.items())
+    return f"""---
+library_name: diffusers
+pipeline_tag: depth-estimation
+tags: [geowizard, depth-estimation, surface-normals, geowizard-recon]
+---
+
+# GeoWizard ({record["version"]}), trained with geowizard-recon
+
+Joint depth and surface-normal prediction (Fu et al., GeoWizard, ECCV 2024), in the released layout:
+
+```python
+from geowizard import GeoWizardPipeline
+
+pipe = GeoWizardPipeline.from_pretrained("path/to/this/folder")
+prediction = pipe(image, domain="indoor")       # prediction.depth (affine, [0, 1]), prediction.normal (OpenCV)
+```
+
+or `recon-mesh photo.jpg photo.ply --checkpoint path/to/this/folder`.
+
+## Training record
+
+| field | value |
+|---|---|
+{rows}
+
+`training_info.json` holds the same record.
+"""
 
 
 def _save_unet(unet, folder: Path, ema) -> None:

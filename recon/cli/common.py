@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import re
 import signal
 import sys
 import threading
@@ -30,14 +31,26 @@ from recon.argtypes import positive_int
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse, with its errors in the toolkit's one-line form and exit status 2."""
+    """argparse, with its errors in the toolkit's one-line form and exit status 2.
+
+    The description and epilog are the tools' module docstrings: their reStructuredText markup
+    (````literal````, ``:func:`name```, a closing ``::``) is taken out for the terminal.
+    """
+
+    def __init__(self, *args, description: str | None = None, epilog: str | None = None, **kwargs) -> None:
+        super().__init__(*args, description=plain_text(description), epilog=plain_text(epilog), **kwargs)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-# --------------------------------------------------------------------------- option types
-# argparse calls these on the option's text; a bad value is refused before any work starts.
+def plain_text(text: str | None) -> str | None:
+    """``text`` without reStructuredText markup: ``x``, :role:`x` and a closing ``::`` become x and ``:``."""
+    if text is None:
+        return None
+    text = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", text)
+    text = text.replace("``", "")
+    return re.sub(r"::$", ":", text, flags=re.M)
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:

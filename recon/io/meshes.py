@@ -233,15 +233,19 @@ WRITERS: dict[str, Callable] = {".ply": _ply, ".glb": _glb, ".obj": _obj, ".stl"
 
 
 def _matte_materials(gltf: dict) -> None:
-    """Base colour factor 1, metallic 0, roughness 1 on every material; a default one where a primitive has none.
+    """Base colour factor 1, metallic 0, roughness 1, double-sided on every material; a default one where a
+    primitive has none.
 
     glTF's default material is fully metallic (metallicFactor 1), which
-    renders a vertex-coloured mesh nearly black in PBR viewers.
+    renders a vertex-coloured mesh nearly black in PBR viewers; and a surface
+    seen from one view has no back, so without ``doubleSided`` it vanishes
+    when the model is turned around.
     """
     materials = gltf.setdefault("materials", [])
     for material in materials:
         pbr = material.setdefault("pbrMetallicRoughness", {})
         pbr.update(baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0, roughnessFactor=1.0)
+        material["doubleSided"] = True
     default = None
     for gltf_mesh in gltf.get("meshes", []):
         for primitive in gltf_mesh["primitives"]:
@@ -250,6 +254,7 @@ def _matte_materials(gltf: dict) -> None:
                     materials.append(
                         {
                             "name": "matte",
+                            "doubleSided": True,
                             "pbrMetallicRoughness": {
                                 "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
                                 "metallicFactor": 0.0,
@@ -310,12 +315,21 @@ def _join_glb(document: dict, binary: bytes) -> bytes:
     return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
 
 
+#: How the symbols the toolkit's messages use are spelled in ASCII comments (PLY and OBJ headers are ASCII).
+_ASCII = str.maketrans({"°": " deg", "×": "x", "–": "-", "—": "-", "−": "-", "²": "^2", "±": "+/-", "→": "->"})
+
+
 def _comment_lines(metadata: Metadata) -> list[str]:
-    """One ``key: value`` line per entry (nested dicts as compact JSON), ASCII only."""
+    """One ``key: value`` line per entry (nested dicts as compact JSON), ASCII only.
+
+    The toolkit's symbols are spelled out (60° as "60 deg"); any other character is escaped (``\\xe9``),
+    so no text is lost.
+    """
     lines = []
     for key, value in metadata.items():
         text = json.dumps(value, separators=(",", ":")) if isinstance(value, dict) else str(value)
-        lines.append(f"{key}: {text}".encode("ascii", "replace").decode().replace("\n", " "))
+        line = f"{key}: {text}".translate(_ASCII).encode("ascii", "backslashreplace").decode()
+        lines.append(line.replace("\n", " "))
     return lines
 
 

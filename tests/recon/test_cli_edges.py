@@ -367,6 +367,7 @@ def test_glb_is_matte_textured_with_the_input_camera_and_metadata(files):
     material = gltf.materials[gltf.meshes[0].primitives[0].material]
     pbr = material.pbrMetallicRoughness
     assert pbr.baseColorFactor == [1.0, 1.0, 1.0, 1.0] and pbr.metallicFactor == 0.0
+    assert material.doubleSided  # a one-view surface has no back faces: seen from behind, it must not vanish
     assert pbr.baseColorTexture is not None and len(gltf.images) == 1
     (camera,) = gltf.cameras
     assert camera.type == "perspective"
@@ -386,8 +387,21 @@ def test_vertex_coloured_glb_gets_a_matte_material_too(scene, tmp_path):
     mesh = depth_to_mesh(scene.depth_true, scene.intrinsics, colors=scene.image)
     export_mesh(mesh, tmp_path / "v.glb")
     gltf = pygltflib.GLTF2().load(str(tmp_path / "v.glb"))
-    pbr = gltf.materials[gltf.meshes[0].primitives[0].material].pbrMetallicRoughness
-    assert pbr.metallicFactor == 0.0 and pbr.baseColorFactor == [1.0, 1.0, 1.0, 1.0]
+    material = gltf.materials[gltf.meshes[0].primitives[0].material]
+    pbr = material.pbrMetallicRoughness
+    assert pbr.metallicFactor == 0.0 and pbr.baseColorFactor == [1.0, 1.0, 1.0, 1.0] and material.doubleSided
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj"])
+def test_mesh_comments_keep_their_text_in_ascii(scene, tmp_path, suffix):
+    from recon.core.mesh import depth_to_mesh
+    from recon.io.meshes import export_mesh
+
+    mesh = depth_to_mesh(scene.depth_true, scene.intrinsics, colors=scene.image)
+    export_mesh(mesh, tmp_path / f"m{suffix}", metadata={"camera": "fov 60° (28–114°)", "note": "café"})
+    head = (tmp_path / f"m{suffix}").read_bytes().split(b"end_header")[0][:2000]  # the PLY's text header
+    head.decode("ascii")  # every comment byte is ASCII
+    assert b"camera: fov 60 deg (28-114 deg)" in head and b"note: caf\\xe9" in head and b"?" not in head
 
 
 def test_glb_refuses_the_opencv_frame_and_ply_records_its_frame(files, capsys):

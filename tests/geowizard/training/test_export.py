@@ -48,7 +48,12 @@ def test_the_export_has_the_released_layout_and_loads_as_a_pipeline(tiny_config,
         "image_encoder",
         "feature_extractor",
         "training_info.json",
+        "README.md",
     }
+    card = (out / "README.md").read_text()
+    assert (
+        card.startswith("---\nlibrary_name: diffusers\n") and "| steps | 3 |" in card and '| weights | "ema" |' in card
+    )
     config = json.loads((out / "unet" / "config.json").read_text())
     assert config["in_channels"] == 8 and config["projection_class_embeddings_input_dim"] == 10
     assert "optimization_step" not in config and "decay" not in config

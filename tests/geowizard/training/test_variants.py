@@ -56,7 +56,7 @@ def test_a_v2_step_is_text_conditioned_and_exports_as_v2(tiny_config, tmp_path):
     loss = train_micro_batch(pipe.unet, noise_scheduler(config.base), batch, micro_batch_generator(0, 0), config)
     assert torch.isfinite(loss)
     out = export_release(pipe, tmp_path / "v2")
-    assert {p.name for p in out.iterdir()} == {"unet_v2", "training_info.json"}
+    assert {p.name for p in out.iterdir()} == {"unet_v2", "training_info.json", "README.md"}
     loaded = GeoWizardPipeline.from_pretrained(out, version="v2", base_path_or_repo_id=config.base, device="cpu")
     prediction = loaded(
         samples[0].rgb, domain="indoor", num_inference_steps=2, ensemble_size=1, processing_resolution=0
