@@ -49,7 +49,7 @@ print(code, peak)
 def write_scene(folder: Path, n_frames: int, width: int = WIDTH, height: int = HEIGHT) -> None:
     """``images/``, ``depth/``, ``normal/`` and ``transforms.json`` of ``n_frames`` frames along a line."""
     K = Intrinsics.from_fov(width, height, 60.0)
-    depth, normals, _ = render(K, (Sphere((0.0, 0.0, 3.0), 0.8), Plane((0.0, 0.0, -1.0), 5.0)))
+    depth, normals, _ = render(K, (Sphere((0.0, 0.0, 3.0), 0.8), Plane((0.0, 0.0, 1.0), 5.0)))
     rng = np.random.default_rng(0)
     frames = []
     for sub in ("images", "depth", "normal"):

@@ -26,10 +26,10 @@ from geowizard.loading import (
     checkpoint_identity,
     locate_release,
 )
+from recon.core.config import DOMAINS  # noqa: F401  (GeoWizard's domains are the toolkit's)
 
 DTYPES = ("float32", "float16", "bfloat16")
 #: Scene domains of GeoWizard's decoupler, in its one-hot order (here, so that --help needs no torch).
-DOMAINS = ("indoor", "outdoor", "object")
 
 
 @dataclass(frozen=True)

@@ -51,12 +51,11 @@ log = logging.getLogger("recon")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from geowizard.config import DOMAINS, PredictorConfig
+    from geowizard.config import PredictorConfig
     from recon import __version__
     from recon.batch.options import add_batch_arguments
-    from recon.core.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT, ReconstructionConfig
+    from recon.core.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT
 
-    defaults = ReconstructionConfig()
     parser = ArgumentParser(
         prog=PROG,
         description=__doc__.split("\n\n")[0],
@@ -75,12 +74,6 @@ def build_parser() -> argparse.ArgumentParser:
     cues = parser.add_argument_group("cues (skip the prediction for what is given)")
     cues.add_argument("--depth", type=Path, help="depth cue (.npy, 16-bit .png with --depth-scale, .exr)")
     cues.add_argument("--depth-dir", type=Path, help="folder mode: depth cues <image stem>.npy")
-    cues.add_argument(
-        "--depth-kind",
-        choices=["affine", "metric"],
-        default=defaults.depth_kind,
-        help="affine-invariant (GeoWizard, 0 near) or metric z-depth (default: %(default)s)",
-    )
     cues.add_argument("--depth-scale", type=positive_float, help="16-bit depth PNGs: stored value per depth unit")
     cues.add_argument("--normal", type=Path, help="normal cue (.npy or .png)")
     cues.add_argument("--normal-dir", type=Path, help="folder mode: normal cues <image stem>.npy")
@@ -91,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="reconstruct the built-in synthetic example (GeoWizard on its image when a checkpoint "
         "is available, else its rendered cues)",
     )
-    camera = parser.add_argument_group("camera (default: EXIF, else estimated)").add_mutually_exclusive_group()
+    camera_group = parser.add_argument_group("camera (default: EXIF, else estimated)")
+    camera = camera_group.add_mutually_exclusive_group()
     camera.add_argument("--fov", type=fov_degrees, help="horizontal field of view, degrees")
     camera.add_argument("--focal", type=positive_float, help="focal length, pixels")
     camera.add_argument("--focal-35mm", type=positive_float, help="35 mm equivalent focal length, mm")
@@ -102,17 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     recon = parser.add_argument_group("reconstruction")
     recon.add_argument(
-        "--domain",
-        choices=DOMAINS,
-        default=defaults.domain,
-        help="GeoWizard scene domain; also picks the default median depth (default: %(default)s)",
-    )
-    recon.add_argument(
         "--mask",
         type=Path,
         help="foreground mask (.png nonzero or .npy bool); the alpha channel of an RGBA image is used too",
     )
-    recon.add_argument("--keep-background", action="store_true", help="outdoor: keep the sky/far region")
     recon.add_argument(
         "--fusion",
         choices=FUSIONS,
@@ -128,21 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"BiNI depth-prior weight, scale-free; alone it means --fusion prior (former default "
         f"{RECOMMENDED_PRIOR_WEIGHT:g})",
     )
-    recon.add_argument(
-        "-k", type=nonnegative_float, default=defaults.k, help="BiNI discontinuity sharpness (default: %(default)g)"
-    )
     output = parser.add_argument_group("output")
     output.add_argument(
         "--format",
         choices=[suffix[1:] for suffix in WRITERS],
         default="ply",
         help="folder mode: the mesh format (default: %(default)s)",
-    )
-    output.add_argument(
-        "--frame",
-        choices=["opengl", "opencv"],
-        default=defaults.frame,
-        help="mesh frame (default: %(default)s, y up and z toward the viewer; .glb is always opengl)",
     )
     output.add_argument(
         "--decimate",
@@ -166,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PNG",
         help="render the mesh off-screen to PNG (folder mode: a folder of <stem>.png)",
     )
+    add_declared_options({"cues": cues, "camera": camera_group, "reconstruction": recon, "output": output})
     add_common_arguments(parser)
     PredictorConfig.add_arguments(parser)
     add_batch_arguments(parser)
@@ -175,6 +154,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="IMAGES_DIR OUT_DIR: every photo of the folder (what a folder does anyway; resumable, --ray)",
     )
     return parser
+
+
+def add_declared_options(groups: dict) -> None:
+    """One argument per option :class:`~recon.core.config.ReconstructionConfig` declares (its field is its dest)."""
+    from recon.core.config import ReconstructionConfig, declared_options
+
+    for declared in declared_options(ReconstructionConfig):
+        options = dict(declared.metadata["option"])
+        flag, group = options.pop("flag") or "--" + declared.name.replace("_", "-"), options.pop("group")
+        if options.get("action") != "store_true":
+            options["help"] += " (default: %(default)s)"
+        groups[group].add_argument(flag, dest=declared.name, default=declared.default, **options)
 
 
 # --------------------------------------------------------------------------- the plan: inputs, outputs, options
@@ -376,19 +367,15 @@ def make_predictor(args: argparse.Namespace, required: bool, *, reuse: bool = Fa
 
 
 def reconstruction_config(args: argparse.Namespace):
-    from recon.core.config import MeshConfig, ReconstructionConfig
+    from recon.core.config import MeshConfig, ReconstructionConfig, declared_options
 
     fusion = args.fusion or ("prior" if args.prior_weight is not None else "auto")
     return ReconstructionConfig(
-        domain=args.domain,
-        depth_kind=args.depth_kind,
+        **{declared.name: getattr(args, declared.name) for declared in declared_options(ReconstructionConfig)},
         median_depth=args.median_depth,
         anchor=parse_anchor(args),
         fusion=fusion,
         prior_weight=args.prior_weight,
-        k=args.k,
-        keep_background=args.keep_background,
-        frame=args.frame,
         mesh=MeshConfig(face_fraction=args.decimate),
     )
 

@@ -8,8 +8,10 @@ and :class:`MeshConfig` by :mod:`recon.core.mesh`, where they are used.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import Field, dataclass, field, fields
 from typing import Literal
+
+from recon.argtypes import nonnegative_float, positive_int
 
 DepthKind = Literal["affine", "metric"]
 Frame = Literal["opencv", "opengl"]
@@ -17,12 +19,31 @@ Fusion = Literal["auto", "normals", "cue", "prior", "none"]
 #: The fusion regimes of :func:`recon.core.fusion.fuse`.
 FUSIONS: tuple[str, ...] = ("auto", "normals", "cue", "prior", "none")
 
+#: The scene domains GeoWizard is conditioned on; each has its default median depth (recon.core.scale_shift).
+DOMAINS: tuple[str, ...] = ("indoor", "outdoor", "object")
+
 #: Largest image or map (height × width) a reader accepts unless told otherwise: 64 megapixels.
 DEFAULT_MAX_PIXELS = 64_000_000
 
 #: The scale-free BiNI prior weight of ``fusion="prior"`` (the toolkit's former default): the
 #: normals decide the shape over about 10 pixels, the prior the depth at larger scales.
 RECOMMENDED_PRIOR_WEIGHT = 1e-2
+
+
+def option(default, *, help: str, group: str = "reconstruction", flag: str | None = None, **argparse_options):
+    """A field that is also a ``recon-mesh`` option, declared once: its default, its help and how it is parsed.
+
+    ``recon-mesh``'s parser adds one argument per such field (:func:`declared_options`), named
+    ``--<field-name>`` unless ``flag`` says otherwise, in the help section ``group`` ("cues", "camera",
+    "reconstruction" or "output"), with argparse's
+    ``add_argument`` keywords (``choices``, ``type``, ``action``); the parsed value fills the field.
+    """
+    return field(default=default, metadata={"option": {"flag": flag, "help": help, "group": group, **argparse_options}})
+
+
+def declared_options(config_class) -> list[Field]:
+    """The fields of ``config_class`` that are declared with :func:`option`, in declaration order."""
+    return [f for f in fields(config_class) if "option" in f.metadata]
 
 
 @dataclass(frozen=True)
@@ -52,9 +73,14 @@ class MeshConfig:
 class ReconstructionConfig:
     """Options of :func:`recon.reconstruct` (the command line's defaults come from here)."""
 
-    domain: str = "indoor"
+    domain: str = option("indoor", choices=DOMAINS, help="GeoWizard scene domain; also picks the default median depth")
     """GeoWizard scene domain: 'indoor', 'outdoor' or 'object'; also picks the default median depth."""
-    depth_kind: DepthKind = "affine"
+    depth_kind: DepthKind = option(
+        "affine",
+        choices=("affine", "metric"),
+        group="cues",
+        help="affine-invariant (GeoWizard, 0 near) or metric z-depth",
+    )
     """Whether the depth cue is affine-invariant (GeoWizard, [0, 1], 0 near) or metric z-depth."""
     median_depth: float | None = None
     """Scale gauge: median depth in metres (default: per domain, see recon.core.scale_shift)."""
@@ -66,13 +92,13 @@ class ReconstructionConfig:
     reference start (the former default); 'none' the normals alone."""
     prior_weight: float | None = None
     """Scale-free BiNI prior weight; None: the chosen regime's own (recon.core.fusion)."""
-    k: float = 2.0
+    k: float = option(2.0, flag="-k", type=nonnegative_float, help="BiNI discontinuity sharpness")
     """BiNI sigmoid sharpness."""
-    bini_max_iter: int = 150
+    bini_max_iter: int = option(150, type=positive_int, help="BiNI iteration limit")
     """BiNI iteration limit."""
     bini_tol: float | None = None
     """BiNI relative-energy tolerance; None: the fusion regime's own."""
-    keep_background: bool = False
+    keep_background: bool = option(False, action="store_true", help="outdoor: keep the sky/far region")
     """Keep the far/sky region of outdoor scenes."""
     sky_min_depth: float = 0.97
     """Sky test (outdoor): affine depth above this ..."""
@@ -80,12 +106,22 @@ class ReconstructionConfig:
     """... and normal within this many degrees of facing straight down the optical axis."""
     sky_min_piece: float = 0.001
     """Pieces of sky, or of scene within the sky, smaller than this fraction of the image switch sides."""
-    undetermined_focal: Literal["default", "estimate"] = "default"
+    undetermined_focal: Literal["default", "estimate"] = option(
+        "default",
+        choices=("default", "estimate"),
+        group="camera",
+        help="when the cues do not determine the focal length: the default field of view, or the estimate",
+    )
     """When the cues do not determine the focal length (recon.core.scale_shift): 'default' uses
     ``default_fov_deg``, 'estimate' keeps the estimate (both with a warning)."""
     default_fov_deg: float = 60.0
     """The horizontal field of view used then: a normal lens (about 31 mm full-frame equivalent)."""
-    frame: Frame = "opengl"
+    frame: Frame = option(
+        "opengl",
+        choices=("opengl", "opencv"),
+        group="output",
+        help="mesh frame (y up, z toward the viewer; .glb is always opengl)",
+    )
     """Output frame of the mesh: 'opengl' (y up, z toward the viewer) or 'opencv'."""
     mesh: MeshConfig = field(default_factory=MeshConfig)
     """Discontinuity cuts and cleaning of the mesh."""

@@ -156,3 +156,25 @@ def test_bad_input_one_line_error_nonzero_exit_nothing_written(crab, tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("recon-mesh: error: ") and message in err[0]
     assert not out.exists() and not list(tmp_path.glob("*.fbx")) and not list(tmp_path.glob(".out*"))
+
+
+def test_every_declared_option_is_a_flag_whose_value_reaches_the_configuration():
+    """An option is declared once, as a field of ReconstructionConfig (recon.core.config.option)."""
+    from recon.cli.recon_mesh import build_parser, reconstruction_config
+    from recon.core.config import ReconstructionConfig, declared_options
+
+    parser = build_parser()
+    for declared in declared_options(ReconstructionConfig):
+        spec = declared.metadata["option"]
+        flag = spec["flag"] or "--" + declared.name.replace("_", "-")
+        if spec.get("action") == "store_true":
+            words, expected = [flag], True
+        elif "choices" in spec:
+            expected = next(choice for choice in spec["choices"] if choice != declared.default)
+            words = [flag, str(expected)]
+        else:
+            expected = spec["type"](str(declared.default * 2))
+            words = [flag, str(expected)]
+        config = reconstruction_config(parser.parse_args(["photo.jpg", "out.ply", *words]))
+        assert getattr(config, declared.name) == expected != declared.default, declared.name
+    assert reconstruction_config(parser.parse_args(["photo.jpg", "out.ply"])) == ReconstructionConfig()
