@@ -43,7 +43,7 @@ demo: install
 
 # Every core (pytest-xdist); `pytest` alone runs the suite in one process.
 test: install
-	$(PYTHON) -m pytest -q -n auto --dist loadgroup
+	$(PYTHON) -m pytest -q -n auto --dist loadgroup --durations=15
 
 # The quick tier: everything but the tests marked slow (end-to-end runs, real data).
 test-fast: install

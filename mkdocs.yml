@@ -1,6 +1,5 @@
 site_name: geowizard-recon
 site_description: Single-image 3D reconstruction from GeoWizard's depth and normal cues
-repo_url: https://github.com/geowizard-recon/geowizard-recon
 docs_dir: docs
 site_dir: site
 strict: true
