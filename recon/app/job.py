@@ -312,13 +312,13 @@ def write_cue_zips(result, folder: Path) -> list[Path]:
     return zips
 
 
-def zip_files(target: Path, files: Sequence[Path], root: Path) -> Path:
+def zip_files(target: Path, files: "Sequence[str | Path]", root: Path) -> Path:
     """Write ``files`` (named relative to ``root``) into the zip file ``target``, atomically; returns it."""
     from recon.io.outputs import atomic_output
 
     with atomic_output(target) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
         for path in files:
-            archive.write(path, path.relative_to(root).as_posix())
+            archive.write(path, Path(path).relative_to(root).as_posix())
     return target
 
 

@@ -49,7 +49,7 @@ PLAUSIBLE_FOV_DEG = (3.0, 160.0)
 _log = logging.getLogger("recon")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)  # slots: a long video holds one per frame
 class Intrinsics:
     """Pinhole camera intrinsics in pixels, integer pixel centres (OpenCV).
 

@@ -16,7 +16,7 @@ from recon.cues.monosdf import planned_monosdf, write_monosdf
 from recon.cues.nerfstudio import planned_nerfstudio, write_dnsplatter, write_nerfstudio
 from recon.cues.sdfstudio import planned_sdfstudio, write_sdfstudio
 
-#: Writers by format name: each returns (the files written, a sequence of paths; the consumer's next command).
+#: Writers by format name: each returns (the files written, a list of path strings; the consumer's next command).
 WRITERS = {
     "monosdf": write_monosdf,
     "sdfstudio": write_sdfstudio,

@@ -23,7 +23,7 @@ from recon.io.colmap import read_colmap_model
 from recon.io.structured import read_json
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class CameraView:
     """intrinsics (integer pixel centres), c2w (4, 4) OpenCV, points (N, 3) world points it observes."""
 

@@ -77,7 +77,7 @@ class CueFrame:
         return f"CueFrame({self.name!r}, {width}x{height}, fx={self.intrinsics.fx:.1f}{masked})"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FrameView:
     """What the writers need of a frame without its pixels: its name, camera and whether it has a mask."""
 

@@ -16,6 +16,7 @@ written for the final image size, hence ``center_crop_type = no_crop``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -49,22 +50,22 @@ def write_monosdf(
     prepared = normalised_frames(scene, size, "MonoSDF")
     frames, width, height = prepared.frames, prepared.width, prepared.height
     scale_mat = normalisation_matrix(prepared.centre, prepared.radius)
-    written: list[Path] = []
+    written: list[str] = []  # strings: a long video's export writes 40,000 files, a Path costs 5 times more
     with npz_writer(folder / "cameras.npz") as add_camera:
         for i, frame in enumerate(frames):
             stem = frame_stem(i)
-            written += write_monosdf_style_cues(folder, stem, frame, prepared.depth_unit)
+            written += map(os.fspath, write_monosdf_style_cues(folder, stem, frame, prepared.depth_unit))
             if frame.mask is not None:
-                written.append(write_npy(folder / f"{stem}_mask.npy", frame.mask.astype(np.float32)))
+                written.append(os.fspath(write_npy(folder / f"{stem}_mask.npy", frame.mask.astype(np.float32))))
             K4 = np.eye(4)
             K4[:3, :3] = frame.intrinsics.matrix
             add_camera(f"world_mat_{i}", K4 @ frame.w2c)
             add_camera(f"scale_mat_{i}", scale_mat)
-    written.append(folder / "cameras.npz")
+    written.append(os.fspath(folder / "cameras.npz"))
     use_mask = any(view.has_mask for view in scene.views)
     config = monosdf_config(Path(out).name, scan_id, width, height, use_mask)
-    written.append(write_text(folder / "monosdf_dataset.conf", config))
-    written.append(write_frame_names(folder, scene, frame_stem))
+    written.append(os.fspath(write_text(folder / "monosdf_dataset.conf", config)))
+    written.append(os.fspath(write_frame_names(folder, scene, frame_stem)))
     next_step = (
         f"copy {Path(out)} to <monosdf>/data/{Path(out).name}, merge {folder / 'monosdf_dataset.conf'} into "
         f"a MonoSDF config (e.g. confs/replica_mlp.conf), then from <monosdf>/code run "

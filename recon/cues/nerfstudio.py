@@ -22,6 +22,7 @@ diag(1, -1, -1)·n (``--normal-format dsine``).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Literal
@@ -68,7 +69,9 @@ def write_dnsplatter(
     for i, frame in enumerate(scene.frames):
         normals = frame.normals if normal_encoding == "omnidata" else frame.normals @ OPENCV_TO_OPENGL
         pixels = np.round(encode_unit(normals) * 255).astype(np.uint8)
-        written.append(write_png_atomic(folder / "normals_from_pretrain" / f"{nerfstudio_stem(i)}.png", pixels))
+        written.append(
+            os.fspath(write_png_atomic(folder / "normals_from_pretrain" / f"{nerfstudio_stem(i)}.png", pixels))
+        )
     normal_format = "omnidata" if normal_encoding == "omnidata" else "dsine"
     points = "" if _has_points(scene) else " --load-3D-points False"
     next_step = (
@@ -119,16 +122,16 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], fl
         if millimetres
         else ("metres (float32 .npy)" if scene.depth_kind == "metric" else "affine-invariant, no unit (float32 .npy)"),
     }
-    written: list[Path] = []
+    written: list[str] = []  # strings: a long video's export writes 40,000 files, a Path costs 5 times more
     if _has_points(scene):
         write_bytes_atomic(folder / POINTS_FILE, _points_ply(scene))
-        written.append(folder / POINTS_FILE)
+        written.append(os.fspath(folder / POINTS_FILE))
         meta["ply_file_path"] = POINTS_FILE
 
     def entries():  # each frame's image and depth, then its entry in transforms.json
         for i, frame in enumerate(scene.frames):
             stem = nerfstudio_stem(i)
-            written.append(write_png_atomic(folder / "images" / f"{stem}.png", frame.image))
+            written.append(os.fspath(write_png_atomic(folder / "images" / f"{stem}.png", frame.image)))
             valid = np.isfinite(frame.depth) & (frame.depth > 0)
             if frame.mask is not None:
                 valid &= frame.mask
@@ -138,7 +141,7 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], fl
             else:
                 stored = np.where(valid, frame.depth, 0).astype(np.float32)
                 depth_file = write_npy(folder / "depths" / f"{stem}.npy", stored)
-            written.append(depth_file)
+            written.append(os.fspath(depth_file))
             K = frame.intrinsics.to_half_pixel()
             yield {
                 "file_path": f"images/{stem}.png",
@@ -152,8 +155,8 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], fl
                 "h": K.height,
             }
 
-    written.append(write_json_atomic(folder / "transforms.json", {**meta, "frames": list(entries())}))
-    written.append(write_frame_names(folder, scene, nerfstudio_stem))
+    written.append(os.fspath(write_json_atomic(folder / "transforms.json", {**meta, "frames": list(entries())})))
+    written.append(os.fspath(write_frame_names(folder, scene, nerfstudio_stem)))
     return written, 1e-3 if millimetres else 1.0
 
 

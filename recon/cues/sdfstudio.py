@@ -12,6 +12,7 @@ written with cx + 0.5, cy + 0.5 (the same rays as the toolkit's K).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Literal
@@ -60,12 +61,12 @@ def write_sdfstudio(
         "worldtogt": normalisation_matrix(centre, radius).tolist(),
         "scene_box": box,
     }
-    written: list[Path] = []
+    written: list[str] = []  # strings: a long video's export writes 40,000 files, a Path costs 5 times more
 
     def entries():  # each frame's files, then its entry in meta_data.json
         for i, frame in enumerate(frames):
             stem = frame_stem(i)
-            written.extend(write_monosdf_style_cues(folder, stem, frame, depth_unit))
+            written.extend(map(os.fspath, write_monosdf_style_cues(folder, stem, frame, depth_unit)))
             K = frame.intrinsics.to_half_pixel()
             entry = {
                 "rgb_path": f"{stem}_rgb.png",
@@ -81,12 +82,12 @@ def write_sdfstudio(
             }
             if has_mask:
                 mask = frame.mask.astype(np.uint8) * 255
-                written.append(write_png_atomic(folder / f"{stem}_foreground_mask.png", mask))
+                written.append(os.fspath(write_png_atomic(folder / f"{stem}_foreground_mask.png", mask)))
                 entry["foreground_mask"] = f"{stem}_foreground_mask.png"
             yield entry
 
-    written.append(write_json_atomic(folder / "meta_data.json", {**meta, "frames": list(entries())}))
-    written.append(write_frame_names(folder, scene, frame_stem))
+    written.append(os.fspath(write_json_atomic(folder / "meta_data.json", {**meta, "frames": list(entries())})))
+    written.append(os.fspath(write_frame_names(folder, scene, frame_stem)))
     inside = "True" if scene_type == "indoor" else "False"
     next_step = (
         f"ns-train monosdf --pipeline.model.sdf-field.inside-outside {inside} "

@@ -31,8 +31,9 @@ from pathlib import Path
 from recon.errors import InputError
 from recon.io.structured import read_json
 
-# The (temporary, target) pairs waiting in the current output_set, or None outside one.
-_STAGED: contextvars.ContextVar["list[tuple[Path, Path]] | None"] = contextvars.ContextVar("recon_staged", default=None)
+# The temporaries waiting in the current output_set, or None outside one: each names its target
+# (:func:`_target_of`), and a string costs a fifth of a Path (a long video's export stages 40,000 files).
+_STAGED: contextvars.ContextVar["list[str] | None"] = contextvars.ContextVar("recon_staged", default=None)
 # Folders created inside the current output_set (removed again, when empty, if it fails).
 _CREATED_DIRS: contextvars.ContextVar[list | None] = contextvars.ContextVar("recon_created_dirs", default=None)
 
@@ -63,7 +64,7 @@ def atomic_output(path: "str | os.PathLike[str]") -> Iterator[Path]:
         if staged is None:
             os.replace(tmp_path, path)
         else:
-            staged.append((tmp_path, path))
+            staged.append(tmp)
         done = True
     finally:
         if not done:
@@ -106,18 +107,18 @@ def output_set() -> Iterator[None]:
         yield
         return
     created: list = []
-    staged: list[tuple[Path, Path]] = []
+    staged: list[str] = []
     tokens = _STAGED.set(staged), _CREATED_DIRS.set(created)
     try:
         yield
-        for tmp, target in staged:  # a target written twice: the last version wins
-            os.replace(tmp, target)
+        for tmp in staged:  # a target written twice: the last version wins
+            os.replace(tmp, _target_of(tmp))
         staged.clear()
         created.clear()
     finally:
         _STAGED.reset(tokens[0])
         _CREATED_DIRS.reset(tokens[1])
-        for tmp, _ in staged:
+        for tmp in staged:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
         for folder in reversed(created):
@@ -182,6 +183,12 @@ def _temporary_target(name: str) -> str | None:
     if match is None or Path(match["target"]).suffix != match["suffix"]:
         return None
     return match["target"]
+
+
+def _target_of(tmp: str) -> str:
+    """The file the temporary ``tmp`` (a path :func:`atomic_output` made) is renamed onto."""
+    folder, name = os.path.split(tmp)
+    return os.path.join(folder, _temporary_target(name))
 
 
 #: The names :func:`atomic_output` gives its temporaries (``mkstemp``'s random part is [a-z0-9_]).
@@ -283,7 +290,7 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
     for item in inputs:
         for key in _file_keys(Path(item)):
             input_of.setdefault(key, os.fspath(item))
-    output_of: dict = {}
+    output_of: dict = {}  # the same for the outputs (strings: a long video's plan holds 40,000 of them)
     for item in outputs:
         path = Path(item)
         for key in _file_keys(path):
@@ -291,22 +298,24 @@ def check_outputs(outputs: Iterable["str | os.PathLike[str]"], inputs: Iterable[
                 raise InputError(f"refusing to overwrite the input {input_of[key]}", path)
             if key in output_of:
                 raise InputError(f"two outputs would be the same file ({output_of[key]} and {path})", path)
-            output_of[key] = path
+            output_of[key] = os.fspath(path)
         if path.is_dir():
             raise InputError("the output is an existing folder, not a file", path)
         _check_writable_folder(path.parent, path)
 
 
 def _file_keys(path: Path) -> list:
-    """What identifies the file ``path`` would open: its resolved path, and its inode when it exists."""
+    """What identifies the file ``path`` would open: its resolved path (a string), and (device, inode) when
+    it exists. The path is reused as its own key when it is resolved already: a long plan holds one string."""
     try:
         resolved = path.resolve()
     except (OSError, RuntimeError):  # a symlink loop: compare the path as written
         resolved = path.absolute()
-    keys: list = [("path", os.path.normcase(str(resolved)))]
+    key = os.path.normcase(str(resolved))
+    keys: list = [os.fspath(path) if key == os.fspath(path) else key]
     with contextlib.suppress(OSError):
         stat = path.stat()
-        keys.append(("inode", stat.st_dev, stat.st_ino))
+        keys.append((stat.st_dev, stat.st_ino))
     return keys
 
 

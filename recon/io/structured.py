@@ -155,7 +155,10 @@ def _read_bytes(path: Path, max_bytes: int) -> bytes:
                 f"{size / 2**20:.1f} MiB, more than a file of this kind may be ({max_bytes / 2**20:g} MiB)", path
             )
         with open(path, "rb") as file:
-            data = file.read(max_bytes + 1)  # the file may grow after the check
+            # read(n) reserves n bytes up front: ask for the size found, and for more only if the file grew.
+            data = file.read(size + 1)
+            if len(data) > size:
+                data += file.read(max_bytes + 1 - len(data))
     except FileNotFoundError:
         raise InputError("no such file", path) from None
     except IsADirectoryError:
