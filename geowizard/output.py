@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.core.colormap import colorize_depth
+
 
 @dataclass(frozen=True)
 class Prediction:
@@ -61,19 +63,6 @@ class Prediction:
             f"Prediction({width}x{height}, affine depth, normals in the opencv frame{spread}{members}, "
             f"{self.unet_evaluations} UNet calls)"
         )
-
-
-def colorize_depth(depth: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 picture of a depth map in [0, 1] (0 near): matplotlib's Spectral colormap, as GeoWizard's.
-
-    The colormap's lookup table is indexed with floor(d · 256), clamped to
-    [0, 255]; NaN (no depth) maps to index 0 like the reference's casts.
-    """
-    from matplotlib import colormaps
-
-    lut = colormaps["Spectral"](np.linspace(0, 1, 256))[:, :3]
-    index = np.clip(np.nan_to_num(depth * 256, nan=0.0), 0, 255).astype(np.int64)
-    return (lut[index] * 255).astype(np.uint8)
 
 
 #: The reference implementation's output folders, written beside the toolkit's own files.

@@ -29,6 +29,7 @@ import numpy as np
 from recon.core.bini import BiniResult
 from recon.core.camera import Intrinsics
 from recon.core.checks import ShapeError, check_intrinsics, check_shape
+from recon.core.colormap import depth_picture
 from recon.core.config import ReconstructionConfig
 from recon.core.fusion import FusionReport, fuse
 from recon.core.mesh import GridMesh, depth_to_mesh
@@ -47,6 +48,7 @@ CUE_FILES = (
     "depth.npy",
     "depth_aligned.npy",
     "depth_mm.png",
+    "depth_preview.png",
     "normal_opencv.npy",
     "normal_opengl.png",
     "mask.png",
@@ -148,6 +150,8 @@ class Reconstruction:
             "depth.npy": lambda p: save_npy_atomic(p, self.depth.astype(np.float32)),
             "depth_aligned.npy": lambda p: save_npy_atomic(p, self.depth_aligned.astype(np.float32)),
             "depth_mm.png": lambda p: write_depth(p, np.where(too_far, np.nan, depth_mm) / 1000.0, scale=1000.0),
+            # depth_mm.png looks black in an image viewer (millimetres in 16 bits): a picture to look at beside it
+            "depth_preview.png": lambda p: write_png_atomic(p, depth_picture(self.depth, self.mask)),
             "normal_opencv.npy": lambda p: save_npy_atomic(p, self.normals),
             "normal_opengl.png": lambda p: write_normals(
                 p, np.where(self.mask[..., None], self.normals, [0, 0, -1]), "opengl", bits=16

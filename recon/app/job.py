@@ -324,16 +324,13 @@ def zip_files(target: Path, files: "Sequence[str | Path]", root: Path) -> Path:
 
 def write_pictures(result, folder: Path) -> tuple[Path, ...]:
     """The photo, the depth (near warm, far cool: GeoWizard's colours) and the normals (OpenGL colours) as PNGs."""
-    from geowizard.output import colorize_depth
+    from recon.core.colormap import depth_picture
     from recon.io.atomic import write_png_atomic
     from recon.io.maps import write_normals
 
     photo, depth, normals = (folder / name for name in PICTURES)
     write_png_atomic(photo, result.image)
-    inside = result.depth[result.mask]
-    near, far = (inside.min(), inside.max()) if inside.size else (0.0, 1.0)
-    scaled = (result.depth - near) / max(far - near, 1e-12)
-    write_png_atomic(depth, np.where(result.mask[..., None], colorize_depth(scaled), 255).astype(np.uint8))
+    write_png_atomic(depth, depth_picture(result.depth, result.mask))
     write_normals(normals, np.where(result.mask[..., None], result.normals, [0.0, 0.0, -1.0]), "opengl", bits=8)
     return photo, depth, normals
 

@@ -416,3 +416,14 @@ def test_quiet_prints_nothing_on_success(files, capsys):
     assert main(args(files, files / "m.ply")) == 0
     out = capsys.readouterr()
     assert out.out == "" and out.err == ""
+
+
+def test_saved_cues_include_a_depth_picture_near_warm_far_cool(files):
+    assert main(args(files, files / "m.ply", "--save-cues", str(files / "cues"))) == 0
+    picture = np.asarray(Image.open(files / "cues" / "depth_preview.png")).astype(int)
+    depth, mask = np.load(files / "cues" / "depth.npy"), np.asarray(Image.open(files / "cues" / "mask.png")) > 0
+    assert picture.shape == (*depth.shape, 3)
+    near = np.unravel_index(np.argmin(np.where(mask, depth, np.inf)), depth.shape)
+    far = np.unravel_index(np.argmax(np.where(mask, depth, -np.inf)), depth.shape)
+    assert picture[near][0] > picture[near][2] and picture[far][2] > picture[far][0]  # Spectral: red near, blue far
+    assert (picture[~mask] == 255).all()
