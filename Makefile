@@ -41,13 +41,16 @@ demo: install
 	mkdir -p demo
 	recon-mesh --example demo/example.ply --preview demo/example_preview.png
 
-# Every core (pytest-xdist); `pytest` alone runs the suite in one process.
+# TEST_JOBS=auto runs the suite on every core (pytest-xdist). On 2 cores it is slower than one process (16.5 against
+# 14 min: the suite is CPU-bound, and clusters and browsers compete), so one process is the default here.
+TEST_JOBS ?= 0
+
 test: install
-	$(PYTHON) -m pytest -q -n auto --dist loadgroup --durations=15
+	$(PYTHON) -m pytest -q -n $(TEST_JOBS) --dist loadgroup --durations=15
 
 # The quick tier: everything but the tests marked slow (end-to-end runs, real data).
 test-fast: install
-	$(PYTHON) -m pytest -q -n auto --dist loadgroup -m "not slow"
+	$(PYTHON) -m pytest -q -n $(TEST_JOBS) --dist loadgroup -m "not slow"
 
 # The linter and the formatter, as CI and the pre-commit hooks run them (`ruff format .` fixes the format).
 lint: install
