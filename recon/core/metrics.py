@@ -304,6 +304,10 @@ class PooledNormalErrors:
         return acc
 
 
+#: Where :func:`depth_metrics` puts an aligned depth <= 0: this fraction of the nearest true depth.
+BEHIND_CAMERA = 1e-6
+
+
 def depth_metrics(
     pred: np.ndarray,
     gt: np.ndarray,
@@ -352,10 +356,6 @@ def depth_metrics(
         shift=shift,
         count=int(valid.sum()),
     )
-
-
-#: Where :func:`depth_metrics` puts an aligned depth <= 0: this fraction of the nearest true depth.
-BEHIND_CAMERA = 1e-6
 
 
 def normal_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> NormalMetrics:

@@ -311,8 +311,8 @@ def _file_keys(path: Path) -> list:
         resolved = path.resolve()
     except (OSError, RuntimeError):  # a symlink loop: compare the path as written
         resolved = path.absolute()
-    key = os.path.normcase(str(resolved))
-    keys: list = [os.fspath(path) if key == os.fspath(path) else key]
+    key, given = os.path.normcase(str(resolved)), os.fspath(path)
+    keys: list = [given if key == given else key]
     with contextlib.suppress(OSError):
         stat = path.stat()
         keys.append((stat.st_dev, stat.st_ino))
