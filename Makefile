@@ -10,9 +10,14 @@ TORCH_SPEC ?= torch==2.13.0
 
 install: system-deps torch .installed .node/node_modules/gltf-validator
 
-# The editable install is redone only when pyproject.toml changes (delete .installed to force it).
+# The editable installs are redone only when pyproject.toml changes (delete the stamp to force it):
+# .installed holds every extra and the test tools, .installed-base only what the demo needs.
 .installed: pyproject.toml
-	$(PYTHON) -m pip install --quiet -e ".[test,ray,app,train,docs]"
+	$(PYTHON) -m pip install --quiet -e ".[test,docs]"
+	touch $@ .installed-base
+
+.installed-base: pyproject.toml
+	$(PYTHON) -m pip install --quiet -e .
 	touch $@
 
 # The Khronos glTF-Validator for the GLB tests, when npm is there (the tests skip without it).
@@ -34,12 +39,11 @@ system-deps:
 torch:
 	@$(PYTHON) -c "import torch" 2>/dev/null || $(PYTHON) -m pip install --quiet $(TORCH_SPEC)
 
-# The main job on the built-in example: GeoWizard predicts its cues when the checkpoint is available
-# (downloaded on first use when there is network), otherwise its rendered cues are used and the
-# command says how to get the checkpoint.
-demo: install
+# The main job on the built-in example, with the base install only (no torch, open3d or browser): its rendered
+# cues are meshed (GeoWizard predicts them instead once `pip install -e ".[predict]"` and its checkpoint are there).
+demo: .installed-base
 	mkdir -p demo
-	recon-mesh --example demo/example.ply --preview demo/example_preview.png
+	$(PYTHON) -m recon mesh --example demo/example.glb --save-cues demo/cues
 
 # TEST_JOBS=auto runs the suite on every core (pytest-xdist). On 2 cores it is slower than one process (16.5 against
 # 14 min: the suite is CPU-bound, and clusters and browsers compete), so one process is the default here.

@@ -142,8 +142,10 @@ def predict(args: argparse.Namespace) -> int:
     from geowizard.batch import PredictTask
     from geowizard.config import PredictorConfig
     from recon.batch import BatchItem, BatchOptions, run_batch
+    from recon.extras import require
     from recon.io.outputs import check_outputs
 
+    require("predict", "geowizard predict")
     batch = BatchOptions.from_args(args)
     images, missing = collect_images(args.inputs, args.output)
     if not images:

@@ -27,6 +27,7 @@ from geowizard.loading import (
     locate_release,
 )
 from recon.core.config import DOMAINS  # noqa: F401  (GeoWizard's domains are the toolkit's)
+from recon.extras import require
 
 DTYPES = ("float32", "float16", "bfloat16")
 #: Scene domains of GeoWizard's decoupler, in its one-hot order (here, so that --help needs no torch).
@@ -95,8 +96,10 @@ class PredictorConfig:
 
         Raises :class:`geowizard.loading.CheckpointNotFoundError` (with how
         to download it) when the checkpoint is neither a folder nor cached
-        nor downloadable.
+        nor downloadable, and :class:`recon.extras.MissingExtraError` when the
+        ``predict`` extra (torch, diffusers, ...) is not installed.
         """
+        require("predict", "GeoWizard's prediction")
         root, base = locate_release(
             self.checkpoint, self.model_version, revision=self.revision, base_path_or_repo_id=self.base_checkpoint
         )
@@ -120,6 +123,7 @@ class PredictorConfig:
 
         ``progress=False`` silences the weight-loading bars of diffusers and transformers.
         """
+        require("predict", "GeoWizard's prediction")
         import torch
 
         from geowizard.pipeline import GeoWizardPipeline

@@ -43,7 +43,7 @@ _EXPORTS = {
     "CONVENTIONS": "recon.core.conventions",
     "convert_normals": "recon.core.conventions",
     "normals_from_depth": "recon.core.normals",
-    "normals_from_depth_torch": "recon.core.normals",
+    "normals_from_depth_torch": "recon.core.normals_torch",
     "angular_error_deg": "recon.core.normals",
     "fit_depth_geometry": "recon.core.scale_shift",
     "GeometryFit": "recon.core.scale_shift",

@@ -242,15 +242,24 @@ def sky_mask(depth_affine: np.ndarray, normals_cv: np.ndarray, config: Reconstru
     The test is per pixel, so a far wall seen head-on leaves specks of
     "sky" in it and the sky leaves specks of "scene": pieces of either
     smaller than ``config.sky_min_piece`` of the image are given to the
-    other side (scikit-image's morphology), instead of becoming holes in the
-    mesh and fragments floating in the sky.
+    other side, instead of becoming holes in the mesh and fragments floating
+    in the sky.
     """
-    from skimage.morphology import remove_small_holes, remove_small_objects
-
     facing = -normals_cv[..., 2] / np.maximum(np.linalg.norm(normals_cv, axis=-1), 1e-12)
     sky = (depth_affine >= config.sky_min_depth) & (facing >= np.cos(np.radians(config.sky_max_angle_deg)))
     smallest = max(1, int(config.sky_min_piece * sky.size))
-    return remove_small_holes(remove_small_objects(sky, max_size=smallest), max_size=smallest)
+    sky = _without_small_pieces(sky, smallest)
+    return ~_without_small_pieces(~sky, smallest)
+
+
+def _without_small_pieces(mask: np.ndarray, max_size: int) -> np.ndarray:
+    """``mask`` without its 4-connected pieces of at most ``max_size`` pixels (scikit-image's remove_small_objects)."""
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(mask)
+    small = np.bincount(labels.ravel()) <= max_size
+    small[0] = False  # the background
+    return mask & ~small[labels]
 
 
 def reconstruct(

@@ -14,9 +14,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: The layers of recon, bottom up, and what each may import from the project. ``recon.errors``, ``recon.argtypes``
-#: and ``recon._lazy`` are the base every layer uses.
-BASE = ["recon.errors", "recon.argtypes", "recon._lazy"]
+#: The layers of recon, bottom up, and what each may import from the project. ``recon.errors``, ``recon.extras``,
+#: ``recon.argtypes`` and ``recon._lazy`` are the base every layer uses.
+BASE = ["recon.errors", "recon.extras", "recon.argtypes", "recon._lazy"]
 LAYERS = {
     "recon.core": ["recon.core", *BASE],
     "recon.io": ["recon.io", "recon.core", *BASE],

@@ -53,6 +53,12 @@ def add_commands(commands) -> dict:
 
 
 def run_command(args: argparse.Namespace) -> int:
+    from recon.extras import require
+
+    if args.command != "make-dataset-manifest":
+        require("predict", f"geowizard {args.command}")
+    if args.command == "train":
+        require("train", "geowizard train")
     return {"train": train, "export": export, "make-dataset-manifest": make_manifest}[args.command](args)
 
 

@@ -86,20 +86,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def import_gradio():
-    """Gradio, or a one-line :class:`InputError` that says how to install it."""
-    try:
-        import gradio
-    except ImportError:
-        raise InputError('recon-app needs Gradio: pip install "geowizard-recon[app]"') from None
+    """Gradio, or a one-line :class:`recon.extras.MissingExtraError` that says how to install it."""
+    from recon.extras import require
+
+    require("app", "recon-app")
+    import gradio
+
     return gradio
 
 
 def predictor_summary(config) -> str:
     """The page's one line on what predicts missing cues (located now: fast, nothing loaded)."""
     from geowizard.loading import CheckpointNotFoundError
+    from recon.extras import MissingExtraError
 
     try:
         _, identity = config.locate()
+    except MissingExtraError as error:
+        return f"none ({error}); the built-in example uses its rendered cues, photos need depth and normal cues"
     except CheckpointNotFoundError:
         return (
             f"none (GeoWizard checkpoint {config.checkpoint} not found: start recon-app with --checkpoint DIR); "

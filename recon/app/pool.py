@@ -202,8 +202,6 @@ def _answer(send, request: AppRequest, folder: str, options: Sequence[str], get_
 
 def _warm_up(options: Sequence[str], get_predictor) -> None:
     """Import the reconstruction chain and load the predictor (when its checkpoint is found) before any request."""
-    import open3d  # noqa: F401  (recon.io's PNG writer: about 1 s to import)
-
     import recon.pipeline  # noqa: F401  (numpy, scipy, numba kernels)
     from recon.app.job import parse_args
 

@@ -55,7 +55,14 @@ class BatchOptions:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "BatchOptions":
-        """The options :func:`add_batch_arguments` describes; ``--address`` implies ``--ray``."""
+        """The options :func:`add_batch_arguments` describes; ``--address`` implies ``--ray``.
+
+        Raises :class:`recon.extras.MissingExtraError` when Ray is asked for and not installed.
+        """
+        from recon.extras import require
+
+        if args.ray or args.address:
+            require("ray", "--ray" if args.ray else "--address")
         return cls(
             engine="ray" if args.ray or args.address else "local",
             address=args.address,

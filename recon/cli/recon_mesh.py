@@ -349,6 +349,13 @@ def make_predictor(args: argparse.Namespace, required: bool, *, reuse: bool = Fa
     its cues, at once. ``reuse=True`` keeps the loaded model for the next call
     with the same settings (:func:`recon.pipeline.as_predictor`; a server's worker).
     """
+    from recon.extras import MissingExtraError, missing_extra
+
+    not_installed = missing_extra("predict", "predicting cues with GeoWizard")
+    if not_installed is not None:
+        if required:
+            raise MissingExtraError(f"{not_installed} (or give --depth and --normal)")
+        return None, not_installed
     from geowizard.config import PredictorConfig
     from geowizard.loading import CheckpointNotFoundError
 
@@ -382,6 +389,7 @@ def reconstruction_config(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     jobs = make_jobs(args)
+    _require_extras(args)
     config = reconstruction_config(args)
     folder = not args.example and Path(args.paths[0]).is_dir()  # make_jobs made one job per photo
     if folder:
@@ -389,6 +397,18 @@ def run(args: argparse.Namespace) -> int:
 
         return run_folder(jobs, args)
     return run_one(jobs[0], args, config)
+
+
+def _require_extras(args: argparse.Namespace) -> None:
+    """Stop before any work when an option's optional packages are missing (Ray: in BatchOptions.from_args)."""
+    from recon.extras import require
+
+    if args.preview is not None:
+        require("preview", "--preview")
+    if args.watertight:
+        require("open3d", "--watertight")
+    if not args.example and Path(args.paths[0]).is_dir() and not (args.depth_dir and args.normal_dir):
+        require("predict", "predicting the folder's cues with GeoWizard (or give --depth-dir and --normal-dir)")
 
 
 @dataclass

@@ -10,9 +10,9 @@ solves each pixel's fit once per shift for all focal lengths. No library
 fuses this chain. The masks, block means and error map that go with it
 are single passes too.
 
-The fit and the normals are those of :class:`recon.core.normals.ShiftedPlaneFit`
-and :func:`recon.core.normals.planes_to_normals_torch`; the tests check the
-losses against a torch implementation built on those
+The window fit and its normals are :mod:`recon.core._plane_kernels`' (those of
+:func:`recon.core.normals.normals_from_depth`); the tests check the losses
+against a torch implementation built on :mod:`recon.core.normals_torch`
 (``tests/recon/scale_shift_oracle.py``).
 
 Parallel loops run over interleaved blocks of rows (block b takes rows b,
@@ -28,96 +28,9 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from recon.core._plane_kernels import _column_sums, _normal, _solve_shifted, _window_moments
+
 _ROW_BLOCKS = 64
-
-
-@njit(cache=True)
-def _column_sums(depth, mask, i, radius, columns):
-    """Fill columns (w, 9) with Σ d̂ᵏ Δvᵐ (index 3k + m, k, m = 0..2) over the window rows of row i.
-
-    The window sums of every pixel of the row are combinations of these
-    (:func:`_window_moments`): the 2-D box sum is split into a column pass
-    and a row pass, which halves the work of a 3×3 window.
-    """
-    height, width = depth.shape
-    columns[:] = 0.0
-    for dv in range(-radius, radius + 1):
-        v = i + dv
-        if v < 0 or v >= height:
-            continue
-        for u in range(width):
-            if mask[v, u]:
-                d = depth[v, u]
-                for k, dk in enumerate((1.0, d, d * d)):
-                    columns[u, 3 * k] += dk
-                    columns[u, 3 * k + 1] += dk * dv
-                    columns[u, 3 * k + 2] += dk * dv * dv
-
-
-@njit(cache=True)
-def _window_moments(columns, j, radius, m):
-    """Fill m (18,) with the window sums of pixel j of the row: Σ aaᵀ, Σ d̂ aaᵀ, Σ d̂² aaᵀ (6 each).
-
-    a = (1, Δu, Δv) and aaᵀ is stored as (1, Δu, Δv, Δu², ΔuΔv, Δv²), so
-    the first three entries of each group are also Σ a, Σ d̂ a, Σ d̂² a.
-    These give the normal equations for any shift ρ, as in
-    :class:`recon.core.normals.ShiftedPlaneFit`.
-    """
-    width = columns.shape[0]
-    m[:] = 0.0
-    for du in range(-radius, radius + 1):
-        u = j + du
-        if u < 0 or u >= width:
-            continue
-        for k in range(3):
-            c0, c1, c2 = columns[u, 3 * k], columns[u, 3 * k + 1], columns[u, 3 * k + 2]
-            m[6 * k] += c0
-            m[6 * k + 1] += du * c0
-            m[6 * k + 2] += c1
-            m[6 * k + 3] += du * du * c0
-            m[6 * k + 4] += du * c1
-            m[6 * k + 5] += c2
-
-
-@njit(cache=True)
-def _solve_shifted(m, shift):
-    """Plane (α, β, γ) for depth d̂ + shift from :func:`_window_moments`, and whether it is well posed.
-
-    G = Σ d̂² aaᵀ + 2ρ Σ d̂ aaᵀ + ρ² Σ aaᵀ and h = Σ d̂ a + ρ Σ a; same
-    solve and "well posed" test as ``recon.core.normals._solve_sym3``.
-    """
-    r2 = shift * shift
-    g00 = m[12] + 2.0 * shift * m[6] + r2 * m[0]
-    g0u = m[13] + 2.0 * shift * m[7] + r2 * m[1]
-    g0v = m[14] + 2.0 * shift * m[8] + r2 * m[2]
-    guu = m[15] + 2.0 * shift * m[9] + r2 * m[3]
-    guv = m[16] + 2.0 * shift * m[10] + r2 * m[4]
-    gvv = m[17] + 2.0 * shift * m[11] + r2 * m[5]
-    h0 = m[6] + shift * m[0]
-    hu = m[7] + shift * m[1]
-    hv = m[8] + shift * m[2]
-    n = m[0]
-    c00, c01, c02 = guu * gvv - guv * guv, g0v * guv - g0u * gvv, g0u * guv - g0v * guu
-    c11, c12, c22 = g00 * gvv - g0v * g0v, g0u * g0v - g00 * guv, g00 * guu - g0u * g0u
-    det = g00 * c00 + g0u * c01 + g0v * c02
-    mean_d2 = g00 / max(n, 1.0)
-    if not (n > 2.5 and det > 1e-3 * mean_d2 * mean_d2 * mean_d2):
-        return 0.0, 0.0, 0.0, False
-    alpha = (c00 * h0 + c01 * hu + c02 * hv) / det
-    beta = (c01 * h0 + c11 * hu + c12 * hv) / det
-    gamma = (c02 * h0 + c12 * hu + c22 * hv) / det
-    return alpha, beta, gamma, True
-
-
-@njit(cache=True)
-def _normal(alpha, beta, gamma, fx, fy, cx, cy, i, j):
-    """Unit camera-facing normal of a plane, as ``planes_to_normals_torch``."""
-    nx = beta * fx
-    ny = gamma * fy
-    nz = alpha - beta * (j - cx) - gamma * (i - cy)
-    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
-    scale = (-1.0 if alpha > 0 else 1.0) / norm
-    return nx * scale, ny * scale, nz * scale
 
 
 @njit(cache=True)

@@ -277,6 +277,9 @@ def poisson_mesh(mesh: GridMesh, *, depth: int = 9, density_quantile: float = 0.
     extrapolated far side) are removed. UVs and pixels do not exist for the
     new vertices (zeros).
     """
+    from recon.extras import require
+
+    require("open3d", "a watertight (Poisson) mesh")
     import open3d as o3d
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(mesh.vertices))

@@ -15,7 +15,7 @@ Method (:func:`fit_depth_geometry`):
    ``fov_range_deg``, by default every plausible lens from 3° telephoto to
    160° wide angle) on a grid, on a map subsampled to ``coarse_size``.
    One plane fit per ρ serves every focal (the fit is K-independent, see
-   :func:`recon.core.normals.depth_planes_torch`).
+   :func:`recon.core.normals_torch.depth_planes_torch`).
 2. Refine from the best cell: a local grid at twice the resolution, then
    Newton steps on (log ρ, log f) (only log ρ when the focal is known),
    first on a map subsampled to ``fine_size``, then at full resolution (up

@@ -529,7 +529,9 @@ def run_diligent(args) -> int:
 def score_mesh(args) -> int:
     """The MonoSDF protocol on each (--pred-mesh, --gt-mesh, --scene) triple, and their mean (the paper's number)."""
     from recon.evaluation.mesh_protocol import PAPER, read_mesh, read_scene, score_scene, scores_table
+    from recon.extras import require
 
+    require("open3d", "recon-eval mesh (TSDF fusion and sampling)")
     if not len(args.pred_mesh) == len(args.gt_mesh) == len(args.scene):
         raise InputError("give --pred-mesh, --gt-mesh and --scene once per scene, in the same order")
     if args.out is not None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -18,8 +17,8 @@ import numpy as np
 
 from recon.core.config import DEFAULT_MAX_PIXELS
 from recon.errors import InputError
+from recon.io.atomic import write_bytes_atomic
 from recon.io.files import _existing_file, _reason, check_pixel_count, pillow_pixel_limit_lifted, read_npy
-from recon.io.outputs import atomic_output
 
 if TYPE_CHECKING:  # pragma: no cover
     from PIL import Image as PILImage
@@ -154,8 +153,11 @@ def read_mask(path: "str | os.PathLike[str]", *, max_pixels: int = DEFAULT_MAX_P
 def _read_png_array(
     path: "str | os.PathLike[str]", max_pixels: int = DEFAULT_MAX_PIXELS, name: str = "PNG"
 ) -> np.ndarray:
-    """Decode a PNG keeping its bit depth: uint8 or uint16, (H, W) or (H, W, C)."""
-    import open3d as o3d
+    """Decode a PNG keeping its bit depth: uint8 or uint16, (H, W) or (H, W, C) in RGB(A) order.
+
+    OpenCV decodes it: Pillow reads 16-bit colour PNGs (normal maps) as 8 bits.
+    """
+    import cv2
     from PIL import Image
 
     path = _existing_file(path, name)
@@ -164,37 +166,32 @@ def _read_png_array(
             size, kind = header.size, header.format
             check_pixel_count(*size, max_pixels, path)
             if kind == "PNG":
-                header.verify()  # every chunk's CRC: open3d decodes a truncated file without failing
+                header.verify()  # every chunk's CRC, before any pixel is decoded
     except InputError:
         raise
     except Exception as error:  # as in open_image
         raise InputError(f"not a readable PNG ({_reason(error, path)})", path) from None
     if kind != "PNG":
         raise InputError(f"the {name} is a {kind or 'non-PNG'} file with a .png name", path)
-    with _open3d_quiet():
-        array = np.array(o3d.io.read_image(str(path)))
-    if array.size == 0:
+    # imdecode from bytes rather than imread: OpenCV's file functions reject some non-ASCII paths.
+    array = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if array is None or array.size == 0:
         raise InputError(f"not a readable PNG (damaged or truncated {name})", path)
+    return _swap_red_blue(array)
+
+
+def _swap_red_blue(array: np.ndarray) -> np.ndarray:
+    """OpenCV's BGR(A) order to RGB(A) and back; single-channel arrays pass unchanged."""
+    if array.ndim == 3 and array.shape[2] >= 3:
+        return np.concatenate([array[..., 2::-1], array[..., 3:]], axis=2)
     return array
-
-
-@contextlib.contextmanager
-def _open3d_quiet() -> Iterator[None]:
-    """open3d prints its own warnings for damaged files; the toolkit reports them in one line instead."""
-    import open3d as o3d
-
-    previous = o3d.utility.get_verbosity_level()
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    try:
-        yield
-    finally:
-        o3d.utility.set_verbosity_level(previous)
 
 
 def _write_png_array(path: Path, array: np.ndarray) -> None:
     """Encode uint8/uint16 (H, W) or (H, W, 3) as PNG, atomically."""
-    import open3d as o3d
+    import cv2
 
-    with atomic_output(path) as tmp:
-        if not o3d.io.write_image(str(tmp), o3d.geometry.Image(np.ascontiguousarray(array))):
-            raise OSError(f"{path}: could not write PNG")
+    encoded, png = cv2.imencode(".png", np.ascontiguousarray(_swap_red_blue(array)))
+    if not encoded:
+        raise OSError(f"{path}: could not encode PNG")
+    write_bytes_atomic(path, png.tobytes())

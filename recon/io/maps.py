@@ -277,10 +277,11 @@ def read_bini_folder(folder: "str | os.PathLike[str]") -> BiniInput:
 
 
 def _import_openexr():
-    try:
-        import OpenEXR
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("EXR support needs the 'openexr' package: pip install 'geowizard-recon[exr]'") from exc
+    from recon.extras import require
+
+    require("exr", "reading and writing EXR files")
+    import OpenEXR
+
     return OpenEXR
 
 

@@ -1,7 +1,7 @@
 """A plain torch implementation of the consistency loss of recon.core.scale_shift, as a test oracle.
 
 Built from whole-image tensor operations on the library's own plane fit
-(:class:`recon.core.normals.ShiftedPlaneFit`, :func:`recon.core.normals.planes_to_normals_torch`)
+(:class:`recon.core.normals_torch.ShiftedPlaneFit`, :func:`recon.core.normals_torch.planes_to_normals_torch`)
 rather than per-pixel loops, so it shares no code with the compiled kernels
 it checks (``recon.core._scale_shift_kernels``).
 """
@@ -12,7 +12,7 @@ import math
 
 import torch
 
-from recon.core.normals import ShiftedPlaneFit, planes_to_normals_torch
+from recon.core.normals_torch import ShiftedPlaneFit, planes_to_normals_torch
 
 
 def mean_loss_deg2(problem, ratio: float, focal: float) -> float:

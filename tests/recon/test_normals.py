@@ -9,7 +9,8 @@ from scipy.ndimage import binary_dilation, binary_erosion
 from recon.core.camera import Intrinsics
 from recon.core.checks import ShapeError
 from recon.core.conventions import convert_normals
-from recon.core.normals import angular_error_deg, normals_from_depth, normals_from_depth_torch, orient_toward_camera
+from recon.core.normals import angular_error_deg, normals_from_depth, orient_toward_camera
+from recon.core.normals_torch import normals_from_depth_torch
 from recon.testing.synthetic import Paraboloid, Plane, Sphere, render
 from tests.conftest import shared_path
 
@@ -143,6 +144,25 @@ def test_torch_batched_matches_numpy_and_is_differentiable():
         np.testing.assert_allclose(normals[i].numpy(), ref, atol=1e-6)
 
 
+@pytest.mark.parametrize("max_rel_depth_jump", [None, 0.05])
+def test_compiled_fitter_equals_the_torch_twin_with_holes_masks_and_edges(max_rel_depth_jump):
+    """Two implementations of one fit: numba loops over window sums against torch box sums (and the gated loop)."""
+    rng = np.random.default_rng(1)
+    rows, cols = np.mgrid[0:90, 0:120]
+    depth = 2 + 0.3 * np.sin(cols / 9) + 0.2 * np.cos(rows / 7) + 0.5 * (cols > 60) + rng.normal(0, 1e-3, rows.shape)
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    depth[10:20, 10:20] = -1.0
+    mask = rng.random(depth.shape) > 0.1
+    cam = Intrinsics.from_fov(120, 90, 55.0)
+    normals, valid = normals_from_depth(depth, cam, 5, mask=mask, max_rel_depth_jump=max_rel_depth_jump)
+    twin, twin_valid = normals_from_depth_torch(
+        torch.from_numpy(depth), torch.from_numpy(cam.matrix), 5, torch.from_numpy(mask), max_rel_depth_jump
+    )
+    np.testing.assert_array_equal(valid, twin_valid.numpy())
+    assert 0.5 * depth.size < valid.sum() < mask.sum()
+    np.testing.assert_allclose(normals, twin.numpy(), atol=1e-6)
+
+
 def test_torch_gradcheck_depth_and_focal():
     rng = np.random.default_rng(0)
     depth = torch.tensor(2.0 + 0.1 * rng.random((7, 8)), dtype=torch.float64, requires_grad=True)
@@ -182,7 +202,7 @@ def test_geowizard_sample_convention_is_opencv_after_conversion():
 def test_shifted_plane_fit_equals_a_fresh_fit_for_every_shift():
     import torch
 
-    from recon.core.normals import ShiftedPlaneFit, depth_planes_torch
+    from recon.core.normals_torch import ShiftedPlaneFit, depth_planes_torch
 
     rng = np.random.default_rng(3)
     depth = torch.tensor(rng.random((30, 41)))

@@ -101,3 +101,18 @@ def test_sky_specks_switch_sides():
     assert sky[:20].all() and not sky[20:].any()
     big = sky_mask(depth, normals, ReconstructionConfig(sky_min_piece=0.0))  # no cleaning: the specks stay
     assert not big[5:7, 40:42].any() and big[50:52, 30:32].all()
+
+
+def test_sky_cleaning_equals_scikit_image_morphology():
+    """The speck removal is scikit-image's remove_small_objects then remove_small_holes (4-connected, ≤ size)."""
+    morphology = pytest.importorskip("skimage.morphology", reason="the comparison needs scikit-image")
+    from recon.pipeline import _without_small_pieces
+
+    rng = np.random.default_rng(3)
+    for fill in (0.3, 0.5, 0.7):
+        mask = rng.random((60, 80)) < fill
+        for size in (1, 4, 30):
+            expected = morphology.remove_small_objects(mask, max_size=size)
+            np.testing.assert_array_equal(_without_small_pieces(mask, size), expected)
+            holes = morphology.remove_small_holes(mask, max_size=size)
+            np.testing.assert_array_equal(~_without_small_pieces(~mask, size), holes)

@@ -174,10 +174,11 @@ def _read_csv(path: Path, required: list[str]) -> list[dict[str, str]]:
 
 def read_hdf5(path: Path, shape: tuple[int, ...]) -> np.ndarray:
     """The ``dataset`` array of a Hypersim HDF5 file as float32, checked against ``shape``."""
-    try:
-        import h5py
-    except ImportError:
-        raise ImportError("reading Hypersim needs h5py: pip install 'geowizard-recon[train]'") from None
+    from recon.extras import require
+
+    require("train", "reading Hypersim")
+    import h5py
+
     try:
         with h5py.File(path, "r") as f:
             data = f["dataset"]

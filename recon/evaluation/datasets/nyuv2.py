@@ -55,10 +55,11 @@ class NyuMat:
     """
 
     def __init__(self, mat_path: "str | os.PathLike[str]") -> None:
-        try:
-            import h5py
-        except ImportError:  # pragma: no cover - depends on the environment
-            raise ImportError("the NYUv2 .mat reader needs h5py: pip install 'geowizard-recon[eval]'") from None
+        from recon.extras import require
+
+        require("eval", "the NYUv2 .mat reader")
+        import h5py
+
         self.path = Path(mat_path)
         try:
             self._file = h5py.File(self.path, "r")
