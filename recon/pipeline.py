@@ -272,6 +272,7 @@ def reconstruct(
     config: ReconstructionConfig = ReconstructionConfig(),
     predictor: "Callable | PredictorConfig | None" = None,
     stage: Callable[[str], None] | None = None,
+    step: Callable[[int, int], None] | None = None,
     max_pixels: int | None = None,
 ) -> Reconstruction:
     """Reconstruct a mesh from one image.
@@ -296,6 +297,9 @@ def reconstruct(
         at the default settings (see :func:`as_predictor`).
     stage : callable(name), optional
         Called as each stage starts (progress reporting).
+    step : callable(done, total), optional
+        Called within the integration, after each of BiNI's iterations:
+        ``done`` of at most ``total`` (it usually converges sooner).
     max_pixels : int, optional
         Largest image accepted (default :data:`recon.io.DEFAULT_MAX_PIXELS`).
     """
@@ -378,6 +382,7 @@ def reconstruct(
             k=config.k,
             max_iter=config.bini_max_iter,
             tol=config.bini_tol,
+            callback=None if step is None else lambda done, _: step(done + 1, config.bini_max_iter),
         )
     with clock("mesh"):
         mesh = depth_to_mesh(

@@ -102,6 +102,7 @@ class Progress:
         self.total = len(steps)
         self.done = 0
         self.bar = None
+        self.inner = None  # the current step's own bar (BiNI's iterations), on a terminal
         if not quiet and self.stream.isatty():
             from tqdm import tqdm
 
@@ -113,6 +114,7 @@ class Progress:
         """Step ``name`` starts."""
         if self.quiet:
             return
+        self._close_inner()
         if self.bar is not None:
             self.bar.set_description_str(f"{self.prog}: {name}")
             self.bar.update(self.done - self.bar.n)
@@ -122,7 +124,23 @@ class Progress:
         if name in ("scale/shift", "integrate"):
             _note_first_compile(self.prog, self.stream)
 
+    def step(self, done: int, total: int) -> None:
+        """``done`` of at most ``total`` iterations of the current step: a second bar on a terminal, else nothing."""
+        if self.bar is None:
+            return
+        if self.inner is None:
+            from tqdm import tqdm
+
+            self.inner = tqdm(total=total, file=self.stream, leave=False, position=1, unit="it", dynamic_ncols=True)
+        self.inner.update(done - self.inner.n)
+
+    def _close_inner(self) -> None:
+        if self.inner is not None:
+            self.inner.close()
+            self.inner = None
+
     def close(self) -> None:
+        self._close_inner()
         if self.bar is not None:
             self.bar.close()
 
@@ -148,9 +166,9 @@ def kernels_need_compiling() -> bool:
     """Whether numba has no up-to-date cache of the toolkit's compiled kernels yet."""
     import os
 
-    from recon.core import _bini_kernels, _scale_shift_kernels
+    from recon.core import _bini_kernels, _plane_kernels
 
-    for module in (_bini_kernels, _scale_shift_kernels):
+    for module in (_bini_kernels, _plane_kernels):
         source = os.path.getmtime(module.__file__)
         for dispatcher in vars(module).values():
             cache = getattr(dispatcher, "_cache", None)

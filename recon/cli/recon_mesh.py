@@ -450,7 +450,7 @@ def job_inputs(job: Job, args: argparse.Namespace, config, get_predictor=None) -
     return inputs
 
 
-def reconstruct_job(inputs: JobInputs, args: argparse.Namespace, stage=None):
+def reconstruct_job(inputs: JobInputs, args: argparse.Namespace, stage=None, step=None):
     """:func:`recon.reconstruct` on a job's inputs, with the camera options and the pixel limit of ``args``."""
     from recon.pipeline import reconstruct
 
@@ -463,6 +463,7 @@ def reconstruct_job(inputs: JobInputs, args: argparse.Namespace, stage=None):
         config=inputs.config,
         predictor=inputs.predictor,
         stage=stage,
+        step=step,
         max_pixels=args.max_pixels,
     )
 
@@ -475,7 +476,7 @@ def run_one(job: Job, args: argparse.Namespace, config) -> int:
     progress = Progress(PROG, stages, quiet=args.quiet)
     start = time.perf_counter()
     try:
-        result = reconstruct_job(inputs, args, stage=progress.stage)
+        result = reconstruct_job(inputs, args, stage=progress.stage, step=progress.step)
         progress.stage("write")
         written = write_outputs(result, job, args)
     finally:

@@ -3,7 +3,7 @@
 Split from :mod:`recon.core.scale_shift`, which holds the method's description,
 its options and its result; this module holds the cropping, the coarse grid,
 the refinement and the loss terms the compiled kernels
-(:mod:`recon.core._scale_shift_kernels`) sum.
+(:mod:`recon.core._plane_kernels`) sum.
 """
 
 from __future__ import annotations
@@ -298,7 +298,7 @@ class _Problem:
         return rad2 * math.degrees(1.0) ** 2
 
     def _terms(self, ratio: float, focal: float, step: float = 1e-4, tiles: int = 1) -> np.ndarray:
-        """(rows, tiles, 10) sums at (ρ, f); see :func:`~recon.core._scale_shift_kernels.gauss_newton_terms`."""
+        """(rows, tiles, 10) sums at (ρ, f); see :func:`~recon.core._plane_kernels.gauss_newton_terms`."""
         fx, fy, cx, cy = self.camera(focal)
         return kernels().gauss_newton_terms(
             *self._kernel_arguments(),
@@ -356,9 +356,9 @@ class _Problem:
 
 def kernels():
     """The compiled kernels, imported on first use: importing this module costs no numba start-up."""
-    from recon.core import _scale_shift_kernels
+    from recon.core import _plane_kernels
 
-    return _scale_shift_kernels
+    return _plane_kernels
 
 
 def _hessian(terms: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ Method (:func:`fit_depth_geometry`):
    window spans several pixels, and on curved surfaces seen near grazing
    that biases the fitted normals enough to move t/s by 1–15 % when the
    focal is free (a close object at 75°: 1.3 % at 192 px, 0.4 % at 384 px,
-   0.12 % at 768 px). A compiled kernel (:mod:`recon.core._scale_shift_kernels`)
+   0.12 % at 768 px). A compiled kernel (:mod:`recon.core._plane_kernels`)
    evaluates the loss with its Gauss-Newton terms in one pass, so a
    full-resolution step costs 20–45 ms for 768×576 on 2 cores.
 3. Every level is made finer when it leaves fewer than ``min_level_pixels``

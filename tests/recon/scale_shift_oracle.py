@@ -3,7 +3,7 @@
 Built from whole-image tensor operations on the library's own plane fit
 (:class:`recon.core.normals_torch.ShiftedPlaneFit`, :func:`recon.core.normals_torch.planes_to_normals_torch`)
 rather than per-pixel loops, so it shares no code with the compiled kernels
-it checks (``recon.core._scale_shift_kernels``).
+it checks (``recon.core._plane_kernels``).
 """
 
 from __future__ import annotations

@@ -116,3 +116,45 @@ def test_sky_cleaning_equals_scikit_image_morphology():
             np.testing.assert_array_equal(_without_small_pieces(mask, size), expected)
             holes = morphology.remove_small_holes(mask, max_size=size)
             np.testing.assert_array_equal(~_without_small_pieces(~mask, size), holes)
+
+
+def test_step_reports_each_bini_iteration_of_the_integration(scene):
+    steps, stages = [], []
+    result = reconstruct(
+        scene.image,
+        depth=scene.depth_affine,
+        normal=scene.normals_cv,
+        intrinsics=scene.intrinsics,
+        config=ReconstructionConfig(domain=scene.domain),
+        stage=stages.append,
+        step=lambda done, total: steps.append((stages[-1], done, total)),
+    )
+    total = ReconstructionConfig().bini_max_iter
+    assert steps == [("integrate", i, total) for i in range(1, result.bini.iterations + 1)]
+
+
+def test_a_terminal_gets_a_bar_for_the_iterations_of_a_step():
+    import io
+
+    from recon.cli.common import Progress
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    stream = Terminal()
+    progress = Progress("recon-mesh", ["scale/shift", "integrate", "mesh"], stream=stream)
+    progress.stage("integrate")
+    for done in range(1, 38):
+        progress.step(done, 150)
+    assert (progress.inner.n, progress.inner.total) == (37, 150)  # tqdm redraws at most every 0.1 s
+    progress.stage("mesh")  # the next step closes the iterations' bar
+    assert progress.inner is None
+    progress.close()
+    shown = stream.getvalue()
+    assert "/150" in shown and "recon-mesh: integrate" in shown and "recon-mesh: mesh" in shown
+    logged = io.StringIO()  # a log (not a terminal) keeps its stage lines only
+    quiet_bar = Progress("recon-mesh", ["integrate"], stream=logged)
+    quiet_bar.stage("integrate")
+    quiet_bar.step(5, 150)
+    assert logged.getvalue() == "recon-mesh: integrate (1/1)\n"

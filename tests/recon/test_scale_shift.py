@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from recon.core._scale_shift_kernels import _squared_error, block_means, fit_errors, kernel_target, smooth_windows
+from recon.core._plane_kernels import _squared_error, block_means, fit_errors, kernel_target, smooth_windows
 from recon.core._scale_shift_search import _Camera, _Problem
 from recon.core.camera import Intrinsics
 from recon.core.normals import angular_error_deg, normals_from_depth
