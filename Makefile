@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 
 .PHONY: install system-deps torch demo test test-fast lint docs
 
-install: system-deps torch .installed .node/node_modules/gltf-validator
+install: system-deps torch .installed .node/installed
 
 # The editable installs are redone only when pyproject.toml changes (delete the stamp to force it):
 # .installed holds every extra and the test tools, .installed-base only what the demo needs.
@@ -20,10 +20,11 @@ install: system-deps torch .installed .node/node_modules/gltf-validator
 	$(PYTHON) -m pip install --quiet -e .
 	touch $@
 
-# The Khronos glTF-Validator for the GLB tests, when npm is there (the tests skip without it).
-.node/node_modules/gltf-validator:
-	@if command -v npm >/dev/null; then npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10; \
-	else echo "npm is missing: the glTF-Validator tests will skip"; fi
+# The Khronos glTF-Validator and three.js for the GLB tests, when npm is there (the tests skip without them).
+NODE_PACKAGES = gltf-validator@2.0.0-dev.3.10 three@0.188.0
+.node/installed: Makefile
+	@if command -v npm >/dev/null; then npm install --silent --no-audit --no-fund --prefix .node $(NODE_PACKAGES) && touch $@; \
+	else echo "npm is missing: the glTF-Validator and GLB rendering tests will skip"; fi
 
 # open3d needs libusb at import time; recon-app's browser tests drive Debian's Chromium.
 system-deps:
