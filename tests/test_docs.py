@@ -111,3 +111,34 @@ def test_every_command_the_pages_show_parses(page, command, capsys):
         parser.parse_args(words[1:])
     except SystemExit as stop:
         assert stop.code == 0, f"{page}: `{command}` does not parse: {capsys.readouterr().err.strip()}"
+
+
+def _needs_nothing(command: str) -> bool:
+    """Whether a shown command runs on what the package brings: the built-in example, a listing, help."""
+    words = command.split()
+    return "--example" in words or words[1:2] == ["list"] or "--help" in words or "--version" in words
+
+
+CHEAP_COMMANDS = sorted({command for _, command in shown_commands() if _needs_nothing(command)})
+
+
+@pytest.mark.parametrize("command", CHEAP_COMMANDS)
+def test_the_cheap_commands_the_pages_show_run(command, tmp_path, monkeypatch, capsys):
+    """The commands that need no checkpoint or data are run as shown, and write the files they name."""
+    import shlex
+
+    words = shlex.split(command)
+    monkeypatch.chdir(tmp_path)
+    main = importlib.import_module(PARSERS[words[0]]).main
+    try:
+        status = main(words[1:])
+    except SystemExit as stop:  # --help and --version exit from the parser
+        status = stop.code
+    assert status == 0, capsys.readouterr().err
+    for word in words[1:]:
+        if not word.startswith("-") and "." in word:
+            assert (tmp_path / word).is_file(), word
+
+
+def test_some_cheap_command_is_shown():
+    assert any("--example" in command for command in CHEAP_COMMANDS)
