@@ -104,8 +104,7 @@ def depth_to_mesh(
     faces = _grid_faces(ok, points)  # pixel-index triangles
     faces = faces[~_cut_faces(faces, depth, normals_cv, weight_right, weight_up, config, width)]
     faces = _drop_small_pieces(faces, config.min_component_fraction)
-    used, faces = np.unique(faces, return_inverse=True)
-    faces = faces.reshape(-1, 3)
+    used, faces = _compact(faces, height * width)
     rows, cols = np.divmod(used, width)
     vertices = points[rows, cols]
     vertex_normals = None
@@ -227,14 +226,22 @@ def _bini_cut_edges(faces, weight_right, weight_up, threshold: float, width: int
     return cut
 
 
+def _compact(faces: np.ndarray, n_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel indices the faces use (sorted) and the faces renumbered into them: ``np.unique(faces,
+    return_inverse=True)`` without its sort, since the indices are bounded by ``n_pixels``."""
+    used = np.zeros(n_pixels, dtype=bool)
+    used[faces.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    return np.flatnonzero(used), new_index[faces]
+
+
 def _drop_small_pieces(faces: np.ndarray, min_fraction: float) -> np.ndarray:
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
     if len(faces) == 0:
         return faces
-    nodes, inverse = np.unique(faces, return_inverse=True)
-    local = inverse.reshape(-1, 3)
+    nodes, local = _compact(faces, int(faces.max()) + 1)
     edges = np.concatenate([local[:, [0, 1]], local[:, [1, 2]]])
     graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(nodes), len(nodes)))
     _, labels = connected_components(graph, directed=False)

@@ -145,3 +145,14 @@ def test_decimation_keeps_the_surface_the_border_and_the_texture_mapping(frame):
 def test_face_fraction_is_checked():
     with pytest.raises(ValueError, match="face_fraction"):
         MeshConfig(face_fraction=0.0)
+
+
+def test_compacting_faces_equals_numpys_unique_with_inverse():
+    from recon.core.mesh import _compact
+
+    rng = np.random.default_rng(0)
+    faces = rng.integers(0, 5000, (3000, 3))
+    used, renumbered = _compact(faces, 5000)
+    expected_used, inverse = np.unique(faces, return_inverse=True)
+    np.testing.assert_array_equal(used, expected_used)
+    np.testing.assert_array_equal(renumbered, inverse.reshape(-1, 3))

@@ -92,8 +92,14 @@ class DataRoot:
         """The largest file this root reads (see the class)."""
         return MAX_BYTES_PER_PIXEL * self.max_pixels + HEADER_ALLOWANCE
 
-    def read(self, relative: str) -> bytes:
-        """The bytes of one file; a missing or oversized file is an :class:`InputError` naming it."""
+    def read(self, relative: str, *, expect: str | None = None) -> bytes:
+        """The bytes of one file; a missing or oversized file is an :class:`InputError` naming it.
+
+        ``expect="image"`` or ``"npy"`` (what the caller will decode): the file's first bytes are read
+        before the rest, and a file whose header does not account for its declared size (a small
+        archive member that expands to hundreds of megabytes) is refused before the rest is read
+        (:func:`content_limit`).
+        """
         self.check_inside(relative)
         if self._tar is not None:
             member = self._members.get(_normalise(relative))
@@ -101,13 +107,24 @@ class DataRoot:
                 raise InputError("missing from the archive", self.where(relative))
             self._check_size(member.size, relative)
             with self._tar_lock:
-                return self._tar.extractfile(member).read(self.max_bytes + 1)
+                return self._read_checked(self._tar.extractfile(member), member.size, relative, expect)
         path = self.path / relative
         if not path.is_file():
             raise InputError("missing from the dataset", path)
-        self._check_size(path.stat().st_size, relative)
+        size = path.stat().st_size
+        self._check_size(size, relative)
         with open(path, "rb") as file:
-            return file.read(self.max_bytes + 1)
+            return self._read_checked(file, size, relative, expect)
+
+    def _read_checked(self, stream, size: int, relative: str, expect: str | None) -> bytes:
+        """Read ``size`` declared bytes of ``stream``, refusing them after the header when it cannot hold them."""
+        if expect is None:
+            return stream.read(self.max_bytes + 1)
+        head = stream.read(min(size, HEADER_ALLOWANCE))
+        limit, holds = content_limit(head, expect, self.where(relative))
+        if size > limit:
+            raise InputError(f"declares {size:,} bytes, more than {holds} holds ({limit:,})", self.where(relative))
+        return head + stream.read(min(size, self.max_bytes + 1) - len(head))
 
     def _check_size(self, size: int, relative: str) -> None:
         if size > self.max_bytes:
@@ -119,15 +136,19 @@ class DataRoot:
 
     def read_image(self, relative: str):
         """A member decoded by Pillow (:func:`decode_image`, this root's pixel limit)."""
-        return decode_image(self.read(relative), self.where(relative), max_pixels=self.max_pixels)
+        return decode_image(self.read(relative, expect="image"), self.where(relative), max_pixels=self.max_pixels)
 
     def read_rgb(self, relative: str) -> np.ndarray:
         """(H, W, 3) uint8 of an 8-bit image member (:func:`decode_rgb`)."""
-        return decode_rgb(self.read(relative), self.where(relative), max_pixels=self.max_pixels)
+        return decode_rgb(self.read(relative, expect="image"), self.where(relative), max_pixels=self.max_pixels)
 
     def read_uint16(self, relative: str) -> np.ndarray:
         """(H, W) float64 of a 16-bit PNG member's integers (:func:`decode_uint16`)."""
-        return decode_uint16(self.read(relative), self.where(relative), max_pixels=self.max_pixels)
+        return decode_uint16(self.read(relative, expect="image"), self.where(relative), max_pixels=self.max_pixels)
+
+    def read_npy(self, relative: str, *, ndim: tuple[int, ...]) -> np.ndarray:
+        """The numeric array of an ``.npy`` member of one of the ranks ``ndim`` (:func:`decode_npy`)."""
+        return decode_npy(self.read(relative, expect="npy"), self.where(relative), ndim=ndim)
 
     def files(self) -> list[str]:
         """Every file's relative path (POSIX), sorted."""
@@ -144,9 +165,42 @@ def _normalise(name: str) -> str:
 # --------------------------------------------------------------------------- bounded decoders
 
 
+def content_limit(head: bytes, expect: str, where: str) -> tuple[int, str]:
+    """The most bytes a file beginning with ``head`` can hold, from its own header, and what that header is.
+
+    An image (``expect="image"``: any format Pillow identifies) holds at most twice its raw pixels
+    plus :data:`HEADER_ALLOWANCE` of metadata (compression never doubles a map); an ``.npy`` file
+    (``"npy"``) exactly its header plus its array. A file that does not begin with the expected
+    header is refused at once. Files read without ``expect`` (EXR, raw float32, JSON) are bounded by
+    the pixel limit alone (:attr:`DataRoot.max_bytes`).
+    """
+    if expect == "image":
+        from PIL import Image, UnidentifiedImageError
+
+        try:
+            with pillow_pixel_limit_lifted(), Image.open(io.BytesIO(head)) as image:
+                width, height = image.size
+                bands, bits = len(image.getbands()), 16 if image.mode.startswith("I;16") else 8
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+            raise InputError("not a readable image (no image format recognised in its header)", where) from None
+        return 2 * width * height * bands * bits // 8 + HEADER_ALLOWANCE, f"a {width}x{height} image"
+    if expect == "npy":
+        try:
+            stream = io.BytesIO(head)
+            version = np.lib.format.read_magic(stream)
+            read_header = (
+                np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            )
+            shape, _, dtype = read_header(stream)
+        except Exception as error:  # numpy raises ValueError for damaged headers
+            raise InputError(f"not a readable .npy file ({one_line(error)})", where) from None
+        return stream.tell() + int(np.prod(shape, dtype=object)) * dtype.itemsize, f"its {shape} array"
+    raise ValueError(f"expect must be 'image' or 'npy', got {expect!r}")
+
+
 def decode_image(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXELS):
     """A PIL image from encoded bytes, its pixel count checked from the header before decoding."""
-    from PIL import Image
+    from PIL import Image, UnidentifiedImageError
 
     try:
         with pillow_pixel_limit_lifted():  # the toolkit's limit and message, not Pillow's bomb check
@@ -155,9 +209,10 @@ def decode_image(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXEL
         image.load()
     except InputError:
         raise
+    except UnidentifiedImageError:  # its message quotes the in-memory buffer's repr
+        raise InputError("not a readable image (no image format recognised)", where) from None
     except Exception as error:  # Pillow raises OSError, SyntaxError, ValueError, ... for damaged files
-        reason = one_line(error)
-        raise InputError(f"not a readable image ({reason})", where) from None
+        raise InputError(f"not a readable image ({one_line(error)})", where) from None
     return image
 
 

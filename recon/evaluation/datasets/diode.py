@@ -14,7 +14,7 @@ import numpy as np
 from recon.core.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_npy
+from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.samples import Sample
 
 MIN_DEPTH, MAX_DEPTH = 0.6, 350.0
@@ -42,7 +42,7 @@ class Diode(RootReader):
         if self.normals:
             normal_path = f"{stem}_normal.npy"
             where = self.root.where(normal_path)
-            normal = decode_npy(self.root.read(normal_path), where, ndim=(3,)).astype(np.float64)
+            normal = self.root.read_npy(normal_path, ndim=(3,)).astype(np.float64)
             if normal.shape != (*rgb.shape[:2], 3):
                 raise InputError(f"normals are {normal.shape}, the RGB {rgb.shape[:2]}", where)
             valid = np.linalg.norm(normal, axis=-1) > 0
@@ -50,8 +50,8 @@ class Diode(RootReader):
             return Sample(stem, rgb, path_domain(rgb_path), normal_gt=normal_cv, normal_valid=valid)
         depth_path = columns[1] if len(columns) > 1 else f"{stem}_depth.npy"
         mask_path = columns[2] if len(columns) > 2 else f"{stem}_depth_mask.npy"
-        depth = decode_npy(self.root.read(depth_path), self.root.where(depth_path), ndim=(2, 3))
-        mask = decode_npy(self.root.read(mask_path), self.root.where(mask_path), ndim=(2,))
+        depth = self.root.read_npy(depth_path, ndim=(2, 3))
+        mask = self.root.read_npy(mask_path, ndim=(2,))
         depth = depth[..., 0] if depth.ndim == 3 else depth
         for array, path in ((depth, depth_path), (mask, mask_path)):
             if array.shape != rgb.shape[:2]:

@@ -22,7 +22,7 @@ from recon.core.camera import Intrinsics
 from recon.core.conventions import convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_exr_rgb, decode_npy
+from recon.evaluation.datasets.archive import DataRoot, decode_exr_rgb
 from recon.evaluation.samples import Sample
 
 DSINE_CONVENTION = "dsine"
@@ -49,7 +49,7 @@ def _stem(rgb_path: str) -> str:
 def _intrinsics(root: DataRoot, path: str, shape: tuple[int, int]) -> Intrinsics | None:
     if not root.exists(path):
         return None
-    K = decode_npy(root.read(path), root.where(path), ndim=(2,))
+    K = root.read_npy(path, ndim=(2,))
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(f"expected a 3x3 camera matrix with positive focals, got {K.tolist()}", root.where(path))
     return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), shape[1], shape[0])
@@ -100,7 +100,7 @@ class MarigoldNormals(RootReader):
         stem = _stem(rgb_path)
         rgb = self.read_rgb(rgb_path)
         normal_path = f"{stem}_normal.npy"
-        stored = decode_npy(self.root.read(normal_path), self.root.where(normal_path), ndim=(3,)).astype(np.float64)
+        stored = self.root.read_npy(normal_path, ndim=(3,)).astype(np.float64)
         if stored.shape != (*rgb.shape[:2], 3):
             raise InputError(f"normals are {stored.shape}, the RGB {rgb.shape[:2]}", self.root.where(normal_path))
         valid = np.linalg.norm(stored, axis=-1) > 0

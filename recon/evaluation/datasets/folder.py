@@ -24,7 +24,7 @@ from recon.core.camera import Intrinsics
 from recon.core.conventions import check_convention, convert_normals
 from recon.errors import InputError
 from recon.evaluation.datasets import RootReader, strip_suffix
-from recon.evaluation.datasets.archive import DataRoot, decode_npy
+from recon.evaluation.datasets.archive import DataRoot
 from recon.evaluation.samples import Sample
 from recon.io import IMAGE_SUFFIXES
 from recon.io.structured import parse_json
@@ -92,7 +92,7 @@ class Folder(RootReader):
         fields = {}
         if self.root.exists(f"{stem}_depth.npy"):
             where = self.root.where(f"{stem}_depth.npy")
-            depth = decode_npy(self.root.read(f"{stem}_depth.npy"), where, ndim=(2,)).astype(np.float64)
+            depth = self.root.read_npy(f"{stem}_depth.npy", ndim=(2,)).astype(np.float64)
             if depth.shape != shape:
                 raise InputError(f"the depth is {depth.shape}, the image {shape}", where)
             low, high = self.depth_range
@@ -100,7 +100,7 @@ class Folder(RootReader):
             fields.update(depth_gt=np.where(valid, depth, 0.0), depth_valid=valid)
         if self.root.exists(f"{stem}_normal.npy"):
             where = self.root.where(f"{stem}_normal.npy")
-            stored = decode_npy(self.root.read(f"{stem}_normal.npy"), where, ndim=(3,)).astype(np.float64)
+            stored = self.root.read_npy(f"{stem}_normal.npy", ndim=(3,)).astype(np.float64)
             if stored.shape != (*shape, 3):
                 raise InputError(f"the normals are {stored.shape}, the image {shape}", where)
             finite = np.all(np.isfinite(stored), axis=-1)

@@ -180,7 +180,7 @@ class OmniObject3D(RootReader):
             stored = exr_rgb(channels, where)
             held = channels["A"] > 0 if "A" in channels else np.ones(stored.shape[:2], dtype=bool)
         else:
-            image = decode_image(self.root.read(relative), where, max_pixels=self.root.max_pixels)
+            image = decode_image(self.root.read(relative, expect="image"), where, max_pixels=self.root.max_pixels)
             if image.mode not in ("RGB", "RGBA"):
                 raise InputError(f"expected an 8-bit RGB(A) normal PNG, got mode {image.mode}", where)
             codes = np.asarray(image, dtype=np.float64)

@@ -344,3 +344,29 @@ def test_a_garbage_splits_mat_is_one_input_error(tmp_path, content):
     with pytest.raises(InputError, match=r"not a NYUv2 splits\.mat with testNdxs") as raised:
         read_mat_split(path)
     assert raised.value.path == path
+
+
+def test_an_image_or_npy_member_longer_than_its_header_accounts_for_is_refused_before_it_is_read(tmp_path):
+    """A valid 4x3 PNG followed by 3 MB, zeros named as an .npy: refused from the first bytes, in a tar and a folder."""
+    import io
+    import tarfile
+
+    from PIL import Image
+
+    folder = tmp_path / "folder"
+    (folder / "depth").mkdir(parents=True)
+    png = io.BytesIO()
+    Image.fromarray(np.zeros((3, 4), np.uint16)).save(png, format="PNG")
+    (folder / "depth" / "padded.png").write_bytes(png.getvalue() + bytes(3_000_000))
+    (folder / "depth" / "zeros.npy").write_bytes(bytes(3_000_000))
+    np.save(folder / "depth" / "fine.npy", np.ones((3, 4)))
+    archive = tmp_path / "data.tar.gz"
+    with tarfile.open(archive, "w:gz") as tar:
+        tar.add(folder, arcname=".")
+    for root in (DataRoot(folder), DataRoot(archive)):
+        with pytest.raises(InputError, match=r"declares 3,000,\d+ bytes, more than a 4x3 image holds") as error:
+            root.read_uint16("depth/padded.png")
+        assert str(error.value).endswith("padded.png")
+        with pytest.raises(InputError, match=r"not a readable \.npy file"):
+            root.read_npy("depth/zeros.npy", ndim=(2,))
+        np.testing.assert_array_equal(root.read_npy("depth/fine.npy", ndim=(2,)), np.ones((3, 4)))
