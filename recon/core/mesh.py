@@ -195,35 +195,33 @@ def _grid_faces(ok: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _cut_faces(faces, depth, normals_cv, weight_right, weight_up, config: MeshConfig, width: int) -> np.ndarray:
-    """(F,) bool: faces crossing a discontinuity by any of the three tests."""
-    z = depth.ravel()[faces]
-    rel_jump = (z.max(1) - z.min(1)) / z.min(1)
-    cut = rel_jump > config.max_rel_depth_jump
+    """(F,) bool: faces crossing a discontinuity by any of the three tests (compiled: :mod:`recon.core._mesh_kernels`).
+
+    A face is cut when its relative depth range exceeds ``config.max_rel_depth_jump``, when two of its
+    corners' normals are more than ``config.max_normal_jump_deg`` apart, or when one of its grid edges
+    has a BiNI weight below ``config.min_bini_weight`` (from either end) while its depth range exceeds
+    ``config.bini_min_rel_depth_jump``.
+    """
+    from recon.core._mesh_kernels import cut_faces
+
+    unit_normals = np.zeros((0, 3))
     if normals_cv is not None:
-        n = np.asarray(normals_cv, dtype=np.float64).reshape(-1, 3)[faces]
-        n = n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
-        cos_min = np.cos(np.radians(config.max_normal_jump_deg))
-        for i, j in ((0, 1), (1, 2), (0, 2)):
-            cut |= np.sum(n[:, i] * n[:, j], axis=1) < cos_min
-    if weight_right is not None and weight_up is not None:
-        cut |= _bini_cut_edges(faces, weight_right, weight_up, config.min_bini_weight, width) & (
-            rel_jump > config.bini_min_rel_depth_jump
-        )
-    return cut
-
-
-def _bini_cut_edges(faces, weight_right, weight_up, threshold: float, width: int) -> np.ndarray:
-    """Faces with a grid edge whose BiNI difference row (from either end) has weight < threshold."""
-    wr = np.nan_to_num(weight_right, nan=0.5).ravel()
-    wu = np.nan_to_num(weight_up, nan=0.5).ravel()
-    cut = np.zeros(len(faces), dtype=bool)
-    for i, j in ((0, 1), (1, 2), (0, 2)):
-        p, q = np.minimum(faces[:, i], faces[:, j]), np.maximum(faces[:, i], faces[:, j])
-        horizontal = q - p == 1  # p left of q: p's rightward row, q's leftward row (1 - w_right)
-        vertical = q - p == width  # p above q: p's downward row (1 - w_up), q's upward row
-        cut |= horizontal & ((wr[p] < threshold) | (1 - wr[q] < threshold))
-        cut |= vertical & ((1 - wu[p] < threshold) | (wu[q] < threshold))
-    return cut
+        n = np.asarray(normals_cv, dtype=np.float64).reshape(-1, 3)
+        unit_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    use_weights = weight_right is not None and weight_up is not None
+    empty = np.zeros(0)
+    return cut_faces(
+        np.ascontiguousarray(faces, dtype=np.int64),
+        np.ascontiguousarray(depth, dtype=np.float64).ravel(),
+        unit_normals,
+        np.asarray(weight_right, dtype=np.float64).ravel() if use_weights else empty,
+        np.asarray(weight_up, dtype=np.float64).ravel() if use_weights else empty,
+        width,
+        config.max_rel_depth_jump,
+        float(np.cos(np.radians(config.max_normal_jump_deg))),
+        config.min_bini_weight,
+        config.bini_min_rel_depth_jump,
+    )
 
 
 def _compact(faces: np.ndarray, n_pixels: int) -> tuple[np.ndarray, np.ndarray]:

@@ -156,3 +156,40 @@ def test_compacting_faces_equals_numpys_unique_with_inverse():
     expected_used, inverse = np.unique(faces, return_inverse=True)
     np.testing.assert_array_equal(used, expected_used)
     np.testing.assert_array_equal(renumbered, inverse.reshape(-1, 3))
+
+
+def numpy_cuts(faces, depth, normals_cv, weight_right, weight_up, config, width):
+    """The three cut tests in plain numpy, gathered per face: the oracle of the compiled kernel."""
+    z = depth.ravel()[faces]
+    rel_jump = (z.max(1) - z.min(1)) / z.min(1)
+    cut = rel_jump > config.max_rel_depth_jump
+    n = normals_cv.reshape(-1, 3)[faces]
+    n = n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        cut |= np.sum(n[:, i] * n[:, j], axis=1) < np.cos(np.radians(config.max_normal_jump_deg))
+    wr, wu = np.nan_to_num(weight_right, nan=0.5).ravel(), np.nan_to_num(weight_up, nan=0.5).ravel()
+    edge = np.zeros(len(faces), dtype=bool)
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        p, q = np.minimum(faces[:, i], faces[:, j]), np.maximum(faces[:, i], faces[:, j])
+        t = config.min_bini_weight
+        edge |= (q - p == 1) & ((wr[p] < t) | (1 - wr[q] < t))
+        edge |= (q - p == width) & ((1 - wu[p] < t) | (wu[q] < t))
+    return cut | (edge & (rel_jump > config.bini_min_rel_depth_jump))
+
+
+def test_the_compiled_cuts_equal_the_numpy_tests_face_for_face():
+    from recon.core.mesh import _cut_faces, _grid_faces
+
+    rng = np.random.default_rng(5)
+    height, width = 60, 80
+    depth = 2 + 0.05 * rng.standard_normal((height, width)) + 0.3 * (np.arange(width) > 40)
+    normals = rng.standard_normal((height, width, 3)) * [0.3, 0.3, 1] - [0, 0, 2]
+    weight_right, weight_up = rng.random((height, width)), rng.random((height, width))
+    weight_right[rng.random((height, width)) < 0.1] = np.nan
+    ok = rng.random((height, width)) > 0.05
+    K = Intrinsics.from_fov(width, height, 60.0)
+    faces = _grid_faces(ok, backproject(depth, K))
+    config = MeshConfig()
+    expected = numpy_cuts(faces, depth, normals, weight_right, weight_up, config, width)
+    assert 0.05 < expected.mean() < 0.95
+    np.testing.assert_array_equal(_cut_faces(faces, depth, normals, weight_right, weight_up, config, width), expected)
