@@ -179,3 +179,37 @@ def test_every_extra_the_tools_name_installs_the_packages_they_check():
             }, (extra, module)
     (everything,) = extras["all"]
     assert set(EXTRAS) <= set(re.search(r"\[(.*)\]", everything).group(1).split(","))
+
+
+def test_the_readers_of_hdf5_files_without_h5py(monkeypatch, tmp_path):
+    from geowizard.training.data.hypersim import read_hdf5
+    from recon.evaluation.datasets.nyuv2 import NyuMat
+
+    hide(monkeypatch, "h5py")
+    with pytest.raises(
+        MissingExtraError, match=r"^the NYUv2 \.mat reader needs h5py: pip install 'geowizard-recon\[eval\]'$"
+    ):
+        NyuMat(tmp_path / "nyu_depth_v2_labeled.mat")
+    with pytest.raises(
+        MissingExtraError, match=r"^reading Hypersim needs h5py: pip install 'geowizard-recon\[train\]'$"
+    ):
+        read_hdf5(tmp_path / "frame.hdf5", (768, 1024))
+
+
+def test_recon_cues_predicting_without_the_predictor(monkeypatch, capsys, photo):
+    from recon.cues.cli import main
+
+    hide(monkeypatch, "torch")
+    images = photo / "images"
+    images.mkdir()
+    (photo / "photo.png").rename(images / "a.png")
+    (photo / "transforms.json").write_text(
+        '{"frames": [{"file_path": "images/a.png", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]],'
+        ' "fl_x": 30, "fl_y": 30, "cx": 16, "cy": 12, "w": 32, "h": 24}]}'
+    )
+    argv = [str(images), str(photo / "cues"), "--format", "nerfstudio", "--transforms", str(photo / "transforms.json")]
+    assert main(argv) == 2
+    assert the_error(capsys) == (
+        "recon-cues: error: GeoWizard's prediction needs torch: pip install 'geowizard-recon[predict]'"
+    )
+    assert not (photo / "cues").exists()
