@@ -18,7 +18,6 @@ from recon.batch.options import BatchOptions
 from recon.batch.worker import SETUP_FAILURES, RayItemWorker, RunInfo
 from recon.errors import InputError, one_line
 
-INSTALL_HINT = '--ray needs Ray: pip install "geowizard-recon[ray]"'
 #: One block per item up to this many: a crash re-runs only the items of its block.
 MAX_BLOCKS = 20_000
 
@@ -28,11 +27,12 @@ def import_ray(verbose: bool = False):
     if not verbose:  # read when ray.data and the driver's core worker start
         os.environ.setdefault("RAY_DATA_LOG_LEVEL", "ERROR")
         os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "fatal")
-    try:
-        import ray
-        import ray.data
-    except ImportError:
-        raise InputError(INSTALL_HINT) from None
+    from recon.extras import require
+
+    require("ray", "--ray")
+    import ray
+    import ray.data
+
     return ray
 
 

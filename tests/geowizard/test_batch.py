@@ -122,7 +122,7 @@ def test_ray_without_ray_installed_is_a_one_line_install_hint(frames, tiny_v1_pa
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     assert main(predict_args(frames, tmp_path / "out", tiny_v1_path, "--ray")) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and 'pip install "geowizard-recon[ray]"' in err[0]
+    assert err == ["geowizard: error: --ray needs ray: pip install 'geowizard-recon[ray]'"]
 
 
 def test_a_live_lock_is_refused_and_a_stale_one_taken_over(frames, tiny_v1_path, tmp_path, capsys):

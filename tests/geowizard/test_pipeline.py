@@ -153,17 +153,27 @@ def test_same_seed_same_output_and_different_seed_differs(pipe):
 
 @pytest.mark.parametrize("ensemble", [1, 3, 4])
 def test_batched_ensemble_equals_sequential_reference_path(pipe, ensemble):
+    """The members agree within float32 rounding; each path's result is the ensemble of its own members.
+
+    The two paths' ensembles are not compared with each other: the depth ensemble's BFGS alignment
+    (finite differences in float32) can amplify the members' 1e-6 differences, by how much depends on
+    the input and on the libraries' builds (0.08 for ensemble 3 on one install, nothing on another).
+    """
+    from geowizard.ensemble import ensemble_depth, ensemble_normals
+    from geowizard.pipeline import _min_max
+
     image = random_image(56, 40)
-    batched = run(pipe, image, ensemble=ensemble, steps=3, return_members=True)
-    sequential = run(pipe, image, ensemble=ensemble, steps=3, batch_ensemble=False, return_members=True)
+    options = dict(ensemble=ensemble, steps=3, return_members=True, return_processing_res=True)
+    batched = run(pipe, image, **options)
+    sequential = run(pipe, image, batch_ensemble=False, **options)
     np.testing.assert_allclose(batched.depth_members, sequential.depth_members, atol=1e-5)
     np.testing.assert_allclose(batched.normal_raw_members, sequential.normal_raw_members, atol=1e-4)
     assert batched.unet_evaluations == 3 and sequential.unet_evaluations == 3 * ensemble
-    if ensemble < 4:
-        # The depth ensemble's 2-step BFGS (finite differences, float32) can amplify
-        # 1e-6 member differences for some inputs; for these it does not.
-        np.testing.assert_allclose(batched.depth, sequential.depth, atol=1e-4)
-        np.testing.assert_allclose(batched.normal, sequential.normal, atol=1e-4)
+    for result in (batched, sequential):
+        depth = ensemble_depth(result.depth_members)[0] if ensemble > 1 else result.depth_members[0]
+        normal = ensemble_normals(result.normal_raw_members) if ensemble > 1 else result.normal_raw_members[0]
+        np.testing.assert_array_equal(result.depth_processing, _min_max(depth))
+        np.testing.assert_array_equal(result.normal_raw_processing, normal.transpose(1, 2, 0))
 
 
 def test_decoding_conventions(pipe):
