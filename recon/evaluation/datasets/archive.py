@@ -92,13 +92,14 @@ class DataRoot:
         """The largest file this root reads (see the class)."""
         return MAX_BYTES_PER_PIXEL * self.max_pixels + HEADER_ALLOWANCE
 
-    def read(self, relative: str, *, expect: str | None = None) -> bytes:
+    def read(self, relative: str, *, expect: str | None = None, exact_size: int | None = None) -> bytes:
         """The bytes of one file; a missing or oversized file is an :class:`InputError` naming it.
 
-        ``expect="image"`` or ``"npy"`` (what the caller will decode): the file's first bytes are read
-        before the rest, and a file whose header does not account for its declared size (a small
-        archive member that expands to hundreds of megabytes) is refused before the rest is read
-        (:func:`content_limit`).
+        ``expect`` ("image", "npy", "exr", "json": what the caller will decode): the file's first
+        bytes are read before the rest, and a file that does not begin like one, or whose header does
+        not account for its declared size (a small archive member that expands to hundreds of
+        megabytes), is refused before the rest is read (:func:`content_limit`). ``exact_size``: a
+        headerless file (a raw map) whose declared size must be this.
         """
         self.check_inside(relative)
         if self._tar is not None:
@@ -107,22 +108,24 @@ class DataRoot:
                 raise InputError("missing from the archive", self.where(relative))
             self._check_size(member.size, relative)
             with self._tar_lock:
-                return self._read_checked(self._tar.extractfile(member), member.size, relative, expect)
+                return self._read_checked(self._tar.extractfile(member), member.size, relative, expect, exact_size)
         path = self.path / relative
         if not path.is_file():
             raise InputError("missing from the dataset", path)
         size = path.stat().st_size
         self._check_size(size, relative)
         with open(path, "rb") as file:
-            return self._read_checked(file, size, relative, expect)
+            return self._read_checked(file, size, relative, expect, exact_size)
 
-    def _read_checked(self, stream, size: int, relative: str, expect: str | None) -> bytes:
+    def _read_checked(self, stream, size: int, relative: str, expect: str | None, exact_size: int | None) -> bytes:
         """Read ``size`` declared bytes of ``stream``, refusing them after the header when it cannot hold them."""
+        if exact_size is not None and size != exact_size:
+            raise InputError(f"declares {size:,} bytes where {exact_size:,} are expected", self.where(relative))
         if expect is None:
             return stream.read(self.max_bytes + 1)
         head = stream.read(min(size, HEADER_ALLOWANCE))
         limit, holds = content_limit(head, expect, self.where(relative))
-        if size > limit:
+        if limit is not None and size > limit:
             raise InputError(f"declares {size:,} bytes, more than {holds} holds ({limit:,})", self.where(relative))
         return head + stream.read(min(size, self.max_bytes + 1) - len(head))
 
@@ -165,15 +168,30 @@ def _normalise(name: str) -> str:
 # --------------------------------------------------------------------------- bounded decoders
 
 
-def content_limit(head: bytes, expect: str, where: str) -> tuple[int, str]:
-    """The most bytes a file beginning with ``head`` can hold, from its own header, and what that header is.
+#: An OpenEXR file's first four bytes.
+EXR_MAGIC = b"\x76\x2f\x31\x01"
+#: The largest JSON file a benchmark holds (metadata: cameras, settings).
+MAX_JSON_BYTES = 16 * 2**20
+
+
+def content_limit(head: bytes, expect: str, where: str) -> tuple[int | None, str]:
+    """The most bytes a file beginning with ``head`` can hold (None: no tighter bound), and what it is.
 
     An image (``expect="image"``: any format Pillow identifies) holds at most twice its raw pixels
     plus :data:`HEADER_ALLOWANCE` of metadata (compression never doubles a map); an ``.npy`` file
-    (``"npy"``) exactly its header plus its array. A file that does not begin with the expected
-    header is refused at once. Files read without ``expect`` (EXR, raw float32, JSON) are bounded by
-    the pixel limit alone (:attr:`DataRoot.max_bytes`).
+    (``"npy"``) exactly its header plus its array; a JSON file (``"json"``) at most
+    :data:`MAX_JSON_BYTES`. An EXR (``"exr"``) is bounded by the pixel limit alone
+    (:attr:`DataRoot.max_bytes`). A file that does not begin like the expected format is refused at
+    once.
     """
+    if expect == "exr":
+        if not head.startswith(EXR_MAGIC):
+            raise InputError("not an EXR file (no EXR header)", where)
+        return None, "an EXR file"
+    if expect == "json":
+        if not head.lstrip(b"\xef\xbb\xbf \t\r\n").startswith((b"{", b"[")):
+            raise InputError("not a JSON file (it does not begin with an object or a list)", where)
+        return MAX_JSON_BYTES, "a benchmark's JSON file"
     if expect == "image":
         from PIL import Image, UnidentifiedImageError
 
@@ -195,7 +213,7 @@ def content_limit(head: bytes, expect: str, where: str) -> tuple[int, str]:
         except Exception as error:  # numpy raises ValueError for damaged headers
             raise InputError(f"not a readable .npy file ({one_line(error)})", where) from None
         return stream.tell() + int(np.prod(shape, dtype=object)) * dtype.itemsize, f"its {shape} array"
-    raise ValueError(f"expect must be 'image' or 'npy', got {expect!r}")
+    raise ValueError(f"expect must be 'image', 'npy', 'exr' or 'json', got {expect!r}")
 
 
 def decode_image(data: bytes, where: str, *, max_pixels: int = DEFAULT_MAX_PIXELS):

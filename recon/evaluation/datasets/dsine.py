@@ -68,7 +68,7 @@ class DsineNormals(RootReader):
         rgb = self.read_rgb(rgb_path)
         png, exr = f"{stem}_normal.png", f"{stem}_normal.exr"
         if self.root.exists(exr) and not self.root.exists(png):
-            stored = decode_exr_rgb(self.root.read(exr), self.root.where(exr), what="normal map")
+            stored = decode_exr_rgb(self.root.read(exr, expect="exr"), self.root.where(exr), what="normal map")
             valid = np.linalg.norm(stored, axis=-1) > 0.5
             normal, where = convert_normals(stored, DSINE_CONVENTION, "opencv"), self.root.where(exr)
         else:

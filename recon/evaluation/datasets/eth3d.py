@@ -33,7 +33,8 @@ class Eth3d(RootReader):
     def load(self, line: str) -> Sample:
         rgb_path, depth_path = self.columns_of(line)[:2]
         rgb = self.read_rgb(rgb_path)
-        depth = decode_float32_raw(self.root.read(depth_path), self.root.where(depth_path), rgb.shape[:2])
+        raw = self.root.read(depth_path, exact_size=4 * rgb.shape[0] * rgb.shape[1])  # float32 per pixel
+        depth = decode_float32_raw(raw, self.root.where(depth_path), rgb.shape[:2])
         depth = np.where(np.isfinite(depth), depth, 0.0)
         return Sample(
             strip_suffix(rgb_path), rgb, scene_domain(rgb_path), depth_gt=depth, depth_valid=depth > MIN_DEPTH

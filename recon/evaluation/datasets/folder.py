@@ -37,7 +37,7 @@ def read_settings(root: DataRoot) -> dict:
     """``eval.json`` merged over :data:`DEFAULTS`, checked."""
     settings = dict(DEFAULTS)
     if root.exists(SETTINGS_FILE):
-        given = parse_json(root.read(SETTINGS_FILE), root.where(SETTINGS_FILE))
+        given = parse_json(root.read(SETTINGS_FILE, expect="json"), root.where(SETTINGS_FILE))
         if not isinstance(given, dict):
             raise InputError("expected a JSON object", root.where(SETTINGS_FILE))
         settings.update(given)

@@ -141,7 +141,7 @@ class OmniObject3D(RootReader):
         path = f"{render}/transforms.json"
         where = self.root.where(path)
         try:
-            meta = parse_json(self.root.read(path), where)
+            meta = parse_json(self.root.read(path, expect="json"), where)
             angle_x = float(meta["camera_angle_x"])
             poses = {}
             for frame in meta["frames"]:
@@ -160,7 +160,7 @@ class OmniObject3D(RootReader):
     def _read_depth(self, relative: str, shape: tuple[int, int]) -> np.ndarray:
         where = self.root.where(relative)
         channels = decode_exr_channels(
-            self.root.read(relative), where, what="depth map", max_pixels=self.root.max_pixels
+            self.root.read(relative, expect="exr"), where, what="depth map", max_pixels=self.root.max_pixels
         )
         name = next((c for c in ("R", "Y", "V", "Z") if c in channels), None)
         if name is None:
@@ -175,7 +175,7 @@ class OmniObject3D(RootReader):
         where = self.root.where(relative)
         if relative.endswith(".exr"):
             channels = decode_exr_channels(
-                self.root.read(relative), where, what="normal map", max_pixels=self.root.max_pixels
+                self.root.read(relative, expect="exr"), where, what="normal map", max_pixels=self.root.max_pixels
             )
             stored = exr_rgb(channels, where)
             held = channels["A"] > 0 if "A" in channels else np.ones(stored.shape[:2], dtype=bool)

@@ -102,7 +102,7 @@ def test_eth3d_raw_float_with_inf_and_subsampled_alignment(tmp_path):
     small = dataclasses.replace(benchmark, max_resolution=32)  # the subsampling path, at fixture size
     assert_perfect_depth(planted_score(tmp_path, small, reader, split, samples))
     (fixture.root / split.lines[0].split()[1]).write_bytes(b"\0" * 100)
-    with pytest.raises(InputError, match="9600 bytes, this file has 100"):
+    with pytest.raises(InputError, match="declares 100 bytes where 9,600 are expected"):
         reader.load(split.lines[0])
 
 
@@ -370,3 +370,20 @@ def test_an_image_or_npy_member_longer_than_its_header_accounts_for_is_refused_b
         with pytest.raises(InputError, match=r"not a readable \.npy file"):
             root.read_npy("depth/zeros.npy", ndim=(2,))
         np.testing.assert_array_equal(root.read_npy("depth/fine.npy", ndim=(2,)), np.ones((3, 4)))
+
+
+def test_exr_and_json_members_that_do_not_begin_like_one_are_refused_from_their_first_bytes(tmp_path):
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    (folder / "normal.exr").write_bytes(bytes(3_000_000))
+    (folder / "meta.json").write_bytes(bytes(3_000_000))
+    (folder / "big.json").write_bytes(b"[" + b" " * (17 * 2**20) + b"]")
+    (folder / "fine.json").write_bytes(b'\n {"a": 1}')
+    root = DataRoot(folder)
+    with pytest.raises(InputError, match=r"not an EXR file \(no EXR header\), .*normal\.exr$"):
+        root.read("normal.exr", expect="exr")
+    with pytest.raises(InputError, match=r"not a JSON file"):
+        root.read("meta.json", expect="json")
+    with pytest.raises(InputError, match=r"declares 17,825,794 bytes, more than a benchmark's JSON file holds"):
+        root.read("big.json", expect="json")
+    assert root.read("fine.json", expect="json") == b'\n {"a": 1}'
