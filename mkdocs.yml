@@ -24,6 +24,7 @@ nav:
       - "The library": library.md
       - Notebooks: notebooks.md
   - Conventions: conventions.md
+  - Troubleshooting: troubleshooting.md
   - Architecture: architecture.md
   - Tests and benchmarks: development.md
   - API reference: api.md
