@@ -142,11 +142,18 @@ class PredictorConfig:
         )
 
     def load_predictor(self, *, progress: bool = True):
-        """``predict(image, domain)``: the pipeline of :meth:`load_pipeline`, called with this config's options."""
+        """``predict(image, domain)``: the pipeline of :meth:`load_pipeline`, called with this config's options.
+
+        ``progress``: the weight-loading bars, and on a terminal a bar over the denoising steps of each
+        prediction (logs get none: no carriage-return frames).
+        """
+        import sys
+
         pipe = self.load_pipeline(progress=progress)
+        show = progress and sys.stderr.isatty()
 
         def predict(image, domain: str):
-            return pipe(image, **self.call_options(domain))
+            return pipe(image, **{**self.call_options(domain), "show_progress": show})
 
         return predict
 

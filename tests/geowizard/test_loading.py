@@ -102,3 +102,28 @@ def test_behind_a_proxy_the_hub_client_is_tried_and_its_error_kept(tiny_v1_path,
     with pytest.raises(CheckpointNotFoundError, match="proxy said 407") as raised:
         resolve_checkpoint(DEFAULT_REPO_ID, ["unet"], revision=DEFAULT_REVISION, cache_dir=tmp_path / "empty")
     assert isinstance(raised.value.__cause__, ConnectionError)
+
+
+@pytest.mark.parametrize("terminal", [True, False])
+def test_a_loaded_predictor_shows_its_denoising_steps_on_a_terminal_only(tiny_v1_path, monkeypatch, terminal):
+    import io
+
+    import numpy as np
+
+    from geowizard.config import PredictorConfig
+
+    class Stderr(io.StringIO):
+        def isatty(self) -> bool:
+            return terminal
+
+    stderr = Stderr()
+    monkeypatch.setattr("sys.stderr", stderr)
+    config = PredictorConfig(
+        checkpoint=str(tiny_v1_path), num_inference_steps=3, ensemble_size=1, processing_resolution=32
+    )
+    predict = config.load_predictor(progress=True)
+    stderr.seek(0)
+    stderr.truncate()  # the loading bars are not the point here
+    prediction = predict(np.zeros((24, 32, 3), np.uint8), domain="indoor")
+    assert prediction.depth.shape == (24, 32)
+    assert ("3/3" in stderr.getvalue()) is terminal
