@@ -80,10 +80,7 @@ def normals_from_depth(
     depth = np.asarray(depth)
     check_shape(depth, "H W", name="depth")
     check_intrinsics(intrinsics, depth.shape, name="depth")
-    if window < 3 or window % 2 == 0:
-        raise ValueError(f"window must be an odd integer >= 3, got {window}")
-    if max_rel_depth_jump is not None and not max_rel_depth_jump > 0:
-        raise ValueError(f"max_rel_depth_jump must be positive, got {max_rel_depth_jump}")
+    check_fit_options(window, max_rel_depth_jump)
     from recon.core import _plane_kernels
 
     depth = np.asarray(depth, dtype=np.float64)
@@ -95,6 +92,14 @@ def normals_from_depth(
     else:
         normals, solved = _plane_kernels.gated_window_normals(depth, valid, window // 2, max_rel_depth_jump, *camera)
     return normals.astype(np.float32), solved
+
+
+def check_fit_options(window: int, max_rel_depth_jump: float | None = None) -> None:
+    """Raise ValueError unless ``window`` is an odd integer >= 3 and ``max_rel_depth_jump`` is None or positive."""
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd integer >= 3, got {window}")
+    if max_rel_depth_jump is not None and not max_rel_depth_jump > 0:
+        raise ValueError(f"max_rel_depth_jump must be positive, got {max_rel_depth_jump}")
 
 
 def orient_toward_camera(normals: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:

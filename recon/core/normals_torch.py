@@ -15,6 +15,7 @@ import torch.nn.functional as F
 
 from recon.core.camera import Intrinsics
 from recon.core.checks import ShapeError, check_shape
+from recon.core.normals import check_fit_options
 
 __all__ = ["ShiftedPlaneFit", "depth_planes_torch", "normals_from_depth_torch", "planes_to_normals_torch"]
 
@@ -148,8 +149,7 @@ class ShiftedPlaneFit:
 
     def __init__(self, depth: torch.Tensor, window: int = 5, mask: torch.Tensor | None = None) -> None:
         check_shape(depth, "H W", name="depth")
-        if window < 3 or window % 2 == 0:
-            raise ValueError(f"window must be an odd integer >= 3, got {window}")
+        check_fit_options(window)
         depth = depth.to(torch.float64)
         valid = torch.isfinite(depth)
         if mask is not None:
@@ -178,10 +178,7 @@ def _prepare_depth(
     depth: torch.Tensor, mask: torch.Tensor | None, window: int, max_rel_depth_jump: float | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.dtype, bool]:
     """Validate arguments; return float64 (B, H, W) depth with 1 at invalid pixels, validity, dtype, unbatched."""
-    if window < 3 or window % 2 == 0:
-        raise ValueError(f"window must be an odd integer >= 3, got {window}")
-    if max_rel_depth_jump is not None and not max_rel_depth_jump > 0:
-        raise ValueError(f"max_rel_depth_jump must be positive, got {max_rel_depth_jump}")
+    check_fit_options(window, max_rel_depth_jump)
     unbatched = depth.dim() == 2
     if unbatched:
         depth = depth[None]
