@@ -127,7 +127,7 @@ class DataRoot:
         limit, holds = content_limit(head, expect, self.where(relative))
         if limit is not None and size > limit:
             raise InputError(f"declares {size:,} bytes, more than {holds} holds ({limit:,})", self.where(relative))
-        return head + stream.read(min(size, self.max_bytes + 1) - len(head))
+        return head + stream.read(size - len(head))  # size <= max_bytes: checked by the callers
 
     def _check_size(self, size: int, relative: str) -> None:
         if size > self.max_bytes:
