@@ -122,6 +122,7 @@ def _needs_nothing(command: str) -> bool:
 CHEAP_COMMANDS = sorted({command for _, command in shown_commands() if _needs_nothing(command)})
 
 
+@pytest.mark.slow  # each is an end-to-end run
 @pytest.mark.parametrize("command", CHEAP_COMMANDS)
 def test_the_cheap_commands_the_pages_show_run(command, tmp_path, monkeypatch, capsys):
     """The commands that need no checkpoint or data are run as shown, and write the files they name."""
