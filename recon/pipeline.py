@@ -35,11 +35,21 @@ from recon.core.fusion import FusionReport, fuse
 from recon.core.mesh import GridMesh, depth_to_mesh
 from recon.core.plausibility import UNIT_TOLERANCE, diagnose_normals, normalize_normals
 from recon.core.scale_shift import GeometryFit, fit_depth_geometry
+from recon.errors import InputError
 
 if TYPE_CHECKING:  # pragma: no cover
     from geowizard.config import PredictorConfig
 
-__all__ = ["Reconstruction", "ReconstructionConfig", "check_cues", "load_rgb", "reconstruct", "sky_mask"]
+__all__ = [
+    "Reconstruction",
+    "ReconstructionConfig",
+    "as_predictor",
+    "check_cues",
+    "find_predictor",
+    "load_rgb",
+    "reconstruct",
+    "sky_mask",
+]
 
 log = logging.getLogger(__name__)
 
@@ -124,6 +134,15 @@ class Reconstruction:
             intrinsics=self.intrinsics,
             camera_source=self.camera_source,
         )
+
+    def surface(self, *, watertight: bool = False) -> tuple:
+        """The surface to write and its texture: the grid mesh and the photo, or with ``watertight`` the
+        screened Poisson surface (:func:`recon.core.mesh.poisson_mesh`, open3d; vertex colours, no texture)."""
+        if watertight:
+            from recon.core.mesh import poisson_mesh
+
+            return poisson_mesh(self.mesh), None
+        return self.mesh, self.image
 
     def export(self, path: "str | os.PathLike[str]", *, textured: bool = True) -> list[Path]:
         """Write the mesh by suffix (:func:`~recon.io.meshes.export_mesh`), textured; returns the files."""
@@ -502,6 +521,57 @@ def as_predictor(predictor: "Callable | PredictorConfig | None") -> Callable:
     if not isinstance(predictor, PredictorConfig):
         return predictor
     return _loaded_predictor(predictor)
+
+
+def find_predictor(
+    config: "PredictorConfig | None",
+    *,
+    required: bool,
+    reuse: bool = False,
+    progress: bool = False,
+    hint: str = "",
+) -> "tuple[Callable | None, str | None]":
+    """The predictor of ``config`` (None: the released checkpoint), or None and the reason there is none.
+
+    The checkpoint is located before the model code is imported (diffusers, transformers: about 5 s), so a
+    run without one stops, or falls back to its cues, at once.
+
+    Parameters
+    ----------
+    required : bool
+        Raise when there is no predictor (the ``predict`` extra missing, no checkpoint) instead of
+        returning None and the reason.
+    reuse : bool
+        Keep the loaded model for the next call with the same settings (:func:`as_predictor`; a server's
+        worker, a folder's photos).
+    progress : bool
+        A bar over the denoising steps on a terminal.
+    hint : str
+        Added to the message of a missing extra: what the caller could give instead.
+
+    Raises
+    ------
+    recon.extras.MissingExtraError, InputError
+        When ``required`` and there is no predictor.
+    """
+    from recon.extras import MissingExtraError, missing_extra
+
+    not_installed = missing_extra("predict", "predicting cues with GeoWizard")
+    if not_installed is not None:
+        if required:
+            raise MissingExtraError(f"{not_installed}{hint}")
+        return None, not_installed
+    from geowizard.config import PredictorConfig
+    from geowizard.loading import CheckpointNotFoundError
+
+    config = config or PredictorConfig()
+    try:
+        config.locate()
+    except CheckpointNotFoundError as error:
+        if required:
+            raise InputError(str(error)) from None
+        return None, str(error)
+    return (as_predictor(config) if reuse else config.load_predictor(progress=progress)), None
 
 
 @functools.lru_cache(maxsize=2)

@@ -21,12 +21,22 @@ LAYERS = {
     "recon.core": ["recon.core", *BASE],
     "recon.io": ["recon.io", "recon.core", *BASE],
     "recon.pipeline": ["recon.pipeline", "recon.io", "recon.core", *BASE],
+    # one photo's files read and checked for the main job: what recon-mesh and recon-app both call
+    "recon.inputs": ["recon.inputs", "recon.pipeline", "recon.io", "recon.core", *BASE],
     # the subsystems: many frames, many samples, many items; each may use the ones listed before it
     "recon.batch": ["recon.batch", "recon.io", "recon.core", *BASE],
     "recon.cues": ["recon.cues", "recon.batch", "recon.pipeline", "recon.io", "recon.core", *BASE],
     "recon.evaluation": ["recon.evaluation", "recon.batch", "recon.pipeline", "recon.io", "recon.core", *BASE],
     # scenes with known answers: miniature benchmarks open with the benchmarks' own readers
-    "recon.testing": ["recon.testing", "recon.evaluation", "recon.pipeline", "recon.io", "recon.core", *BASE],
+    "recon.testing": [
+        "recon.testing",
+        "recon.evaluation",
+        "recon.inputs",
+        "recon.pipeline",
+        "recon.io",
+        "recon.core",
+        *BASE,
+    ],
 }
 #: The faces: command lines and the app. Nothing below them imports one.
 FACES = ["recon.cli", "recon.app", "recon.cues.cli", "recon.evaluation.cli", "geowizard.cli", "geowizard.training.cli"]
@@ -123,8 +133,8 @@ def test_each_layer_imports_only_the_layers_below_it(layer):
     for name, path in project_modules("recon"):
         if under(name, [layer]) and not under(name, FACES):
             offending = {m for m in project_imports(path) if m != "recon" and not under(m, LAYERS[layer])}
-            if name == "recon.pipeline":  # the one hand-off to the predictor
-                offending -= {m for m in offending if under(m, ["geowizard.config"])}
+            if name == "recon.pipeline":  # the one hand-off to the predictor: its settings and its checkpoint
+                offending -= {m for m in offending if under(m, ["geowizard.config", "geowizard.loading"])}
             assert not offending, f"{name} imports {sorted(offending)}"
 
 
@@ -135,6 +145,15 @@ def test_nothing_below_the_faces_imports_one():
                 continue
             offending = {m for m in project_imports(path) if under(m, FACES)}
             assert not offending, f"{name} imports {sorted(offending)}"
+
+
+def test_the_app_calls_the_library_not_another_face():
+    """The page builds the library's arguments itself; of the command lines it uses only the shared helpers."""
+    for name, path in project_modules("recon/app"):
+        offending = {
+            m for m in project_imports(path) if under(m, FACES) and not under(m, ["recon.app", "recon.cli.common"])
+        }
+        assert not offending, f"{name} imports {sorted(offending)}"
 
 
 def test_recon_reaches_geowizard_only_at_its_edges():

@@ -130,7 +130,7 @@ def serve(args: argparse.Namespace) -> int:
         max_pixels=args.max_pixels,
         time_limit_s=args.time_limit,
     )
-    workers = WorkerPool(args.workers, [*config.to_arguments(), "--max-pixels", str(args.max_pixels)], args.time_limit)
+    workers = WorkerPool(args.workers, predictor=config, max_pixels=args.max_pixels, time_limit_s=args.time_limit)
     try:
         workers.start()  # the workers warm up while the server starts
         page = build_page(settings, workers)

@@ -1,48 +1,70 @@
 """One reconstruction asked for on recon-app's page: the form's values in, the files to show and download out.
 
-The request becomes a ``recon-mesh`` command line that :mod:`recon.cli.recon_mesh`'s
-own functions plan, read, check and reconstruct, so the page and the
-command accept the same inputs, refuse the same ones with the same
-messages, and give the same mesh. What the page adds is written beside
+A request becomes the library's own arguments: a
+:class:`~recon.core.config.ReconstructionConfig`, the cue files of
+:mod:`recon.inputs` (read and checked as ``recon-mesh`` reads them), the
+camera, and :func:`recon.reconstruct`. What the page adds is written beside
 the mesh: the other mesh formats, the cues as MonoSDF and nerfstudio
-folders (zip files), and pictures of the depth and normal maps.
+folders (zip files), and pictures of the depth and normal maps. Every
+message names the page's fields, never a command-line flag.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 import re
 import time
 import zipfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from recon.argtypes import face_fraction, fov_degrees, nonnegative_float, positive_float
+from recon.core.config import DEFAULT_MAX_PIXELS, declared_options, option_flag
 from recon.errors import InputError
 
-__all__ = ["CAMERA_MODES", "PAGE_LABELS", "AppRequest", "AppResult", "page_number", "run_request"]
+__all__ = [
+    "CAMERA_MODES",
+    "DECLARED",
+    "PAGE_LABELS",
+    "AppRequest",
+    "AppResult",
+    "page_number",
+    "page_setting",
+    "run_request",
+]
 
-#: How the page gives the camera: the recon-mesh option each mode stands for (None: EXIF, else estimated).
+#: How the page gives the camera: for each mode, the Intrinsics constructor and the check of its value.
 CAMERA_MODES = {
     "EXIF, else estimated": None,
-    "horizontal field of view (degrees)": "--fov",
-    "focal length (pixels)": "--focal",
-    "35 mm equivalent focal length (mm)": "--focal-35mm",
+    "horizontal field of view (degrees)": ("from_fov", fov_degrees),
+    "focal length (pixels)": ("from_focal", positive_float),
+    "35 mm equivalent focal length (mm)": ("from_focal_35mm", positive_float),
 }
 
-#: The page's label of each recon-mesh option it sets: the page shows these, and an error that names an
-#: option is reworded with the label, so a message on the page names a field the user can see.
+
+def _declared():
+    from recon.core.config import ReconstructionConfig
+
+    return {declared.name: declared for declared in declared_options(ReconstructionConfig)}
+
+
+#: The options :class:`~recon.core.config.ReconstructionConfig` declares, by field name: the page shows each
+#: one (but the mesh frame, which glTF fixes) with the declaration's label, choices or check.
+DECLARED = _declared()
+
+#: The page's label of each command-line option the library's messages may name ("--anchor pixel ...
+#: lies outside"), and of each field of the page: a message is shown in the page's words.
 PAGE_LABELS = {
     "--depth": "Depth cue",
     "--normal": "Normal cue",
     "--mask": "Mask",
-    "--depth-kind": "Depth kind",
     "--depth-scale": "16-bit depth PNG: stored value per metre",
     "--normal-convention": "Normal convention",
-    "--domain": "Scene domain",
     "--fov": "Camera value",
     "--focal": "Camera value",
     "--focal-35mm": "Camera value",
@@ -50,11 +72,22 @@ PAGE_LABELS = {
     "--anchor": "Known depth",
     "--fusion": "Fusion of the depth cue and the normals",
     "--prior-weight": "Prior weight",
-    "-k": "Discontinuity sharpness k",
     "--decimate": "Keep this fraction of the faces",
     "--watertight": "Watertight",
+    **{option_flag(d): d.metadata["option"]["label"] for d in DECLARED.values()},
 }
 _OPTION = re.compile(r"(?:argument )?(?<![\w-])(--[a-z0-9][a-z0-9-]*|-k)(?![\w-])")
+
+#: The request's numbers: the option whose page label names each, and its check (the command line's own).
+NUMBERS = {
+    "depth_scale": ("--depth-scale", positive_float),
+    "median_depth": ("--median-depth", positive_float),
+    "prior_weight": ("--prior-weight", nonnegative_float),
+    "decimate": ("--decimate", face_fraction),
+}
+
+#: What the page adds when GeoWizard is needed and missing.
+PREDICTOR_HINT = f" (or give the {PAGE_LABELS['--depth']!r} and the {PAGE_LABELS['--normal']!r})"
 
 #: The files of a run folder, by what the page does with them.
 MESH_GLB, MESH_PLY, MESH_OBJ_ZIP = "mesh.glb", "mesh.ply", "mesh_obj.zip"
@@ -66,64 +99,125 @@ PICTURES = ("photo.png", "depth.png", "normals.png")
 class AppRequest:
     """The page's inputs: uploaded files (server paths; None when not given) and the form's settings.
 
-    ``photo=None`` asks for the built-in example. Numbers left empty on the
-    page are None and take recon-mesh's defaults.
+    ``photo=None`` asks for the built-in example. Numbers left empty on the page are None and take the
+    library's defaults. ``settings`` holds the values of the options the configuration declares
+    (:data:`DECLARED`), by field name; those not given keep their defaults.
     """
 
     photo: str | None = None
     depth: str | None = None
     normal: str | None = None
     mask: str | None = None
-    depth_kind: str = "affine"
     depth_scale: float | None = None
     normal_convention: str = "geowizard"
-    domain: str = "indoor"
     camera: str = "EXIF, else estimated"
     camera_value: float | None = None
     median_depth: float | None = None
     anchor: tuple[float, float, float] | None = None  # (row, col, metres)
     fusion: str = "auto"
     prior_weight: float | None = None
-    k: float = 2.0
     decimate: float = 1.0
     watertight: bool = False
+    settings: tuple[tuple[str, object], ...] = field(default=())
 
     def uploads(self) -> dict[str, str]:
         """The uploaded files, by what they are."""
         files = {"photo": self.photo, "depth cue": self.depth, "normal cue": self.normal, "mask": self.mask}
         return {name: path for name, path in files.items() if path is not None}
 
-    def argv(self, mesh: Path) -> list[str]:
-        """The recon-mesh command line of this request, writing the mesh to ``mesh``."""
+    def config(self):
+        """The :class:`~recon.core.config.ReconstructionConfig` of the form, every value checked."""
+        from recon.core.config import FUSIONS, MeshConfig, ReconstructionConfig
+
+        numbers = {name: _checked(getattr(self, name), *NUMBERS[name]) for name in NUMBERS}
+        if self.median_depth is not None and self.anchor is not None:
+            raise InputError(
+                f"{PAGE_LABELS['--anchor']!r} is not allowed with {PAGE_LABELS['--median-depth']!r}: "
+                f"give one of the two scale gauges"
+            )
+        if self.fusion not in FUSIONS:
+            raise InputError(f"{PAGE_LABELS['--fusion']!r} is one of {', '.join(FUSIONS)}, got {self.fusion!r}")
+        settings = {name: page_setting(name, value) for name, value in self.settings}
+        fusion = "prior" if self.fusion == "auto" and numbers["prior_weight"] is not None else self.fusion
+        return ReconstructionConfig(
+            **settings,
+            median_depth=numbers["median_depth"],
+            anchor=_anchor(self.anchor),
+            fusion=fusion,
+            prior_weight=numbers["prior_weight"],
+            mesh=MeshConfig(face_fraction=numbers["decimate"]),
+        )
+
+    def cue_files(self):
+        """The uploaded cues and how to read them (:class:`recon.inputs.CueFiles`)."""
+        from recon.core.conventions import CONVENTIONS
+        from recon.inputs import CueFiles
+
+        if self.normal_convention not in CONVENTIONS:
+            raise InputError(
+                f"{PAGE_LABELS['--normal-convention']!r} is one of {', '.join(sorted(CONVENTIONS))}, "
+                f"got {self.normal_convention!r}"
+            )
+        scale = _checked(self.depth_scale, *NUMBERS["depth_scale"])
+        return CueFiles(self.depth, self.normal, self.mask, scale, self.normal_convention)
+
+    def intrinsics(self, size: tuple[int, int]):
+        """The camera the form gives for a (W, H) image, or None (EXIF, else estimated)."""
+        from recon.core.camera import Intrinsics
+
         if self.camera not in CAMERA_MODES:
             raise InputError(f"unknown camera mode {self.camera!r}; use one of {', '.join(CAMERA_MODES)}")
-        flag = CAMERA_MODES[self.camera]
-        if flag is not None and self.camera_value is None:
+        if CAMERA_MODES[self.camera] is None:
+            return None
+        constructor, check = CAMERA_MODES[self.camera]
+        if self.camera_value is None:
             raise InputError(f"give the camera's {self.camera}, or choose 'EXIF, else estimated'")
-        argv = ["--example", str(mesh)] if self.photo is None else [self.photo, str(mesh)]
-        options = {
-            "--depth": self.depth,
-            "--normal": self.normal,
-            "--mask": self.mask,
-            "--depth-scale": self.depth_scale,
-            "--median-depth": self.median_depth,
-            "--prior-weight": self.prior_weight,
-            flag: self.camera_value,
-        }
-        argv += [text for option, value in options.items() if option and value is not None for text in (option, value)]
-        if self.anchor is not None:
-            row, col, metres = self.anchor
-            argv += ["--anchor", _integral(row, "anchor row"), _integral(col, "anchor column"), metres]
-        argv += ["--depth-kind", self.depth_kind, "--normal-convention", self.normal_convention]
-        argv += ["--domain", self.domain, "--fusion", self.fusion, "-k", self.k, "--decimate", self.decimate]
-        argv += ["--watertight"] if self.watertight else []
-        return [str(text) for text in argv]
+        return getattr(Intrinsics, constructor)(*size, _checked(self.camera_value, "--fov", check))
 
 
-def _integral(value: float, name: str) -> str:
-    if not math.isfinite(value) or float(value) != int(value):
-        raise InputError(f"the {name} must be a whole number of pixels, got {value:g}")
-    return str(int(value))
+def _checked(value, option: str, check: Callable):
+    """``value`` through the command line's check of ``option``, refused in the page's words (None passes)."""
+    if value is None:
+        return None
+    try:
+        return check(str(value))
+    except argparse.ArgumentTypeError as reason:
+        raise InputError(f"{PAGE_LABELS[option]!r}: {reason}") from None
+
+
+def page_setting(name: str, value):
+    """The value of the declared option ``name`` (:data:`DECLARED`) the page gives, checked as its declaration
+    says: one of its choices, a yes/no, or a text its ``type`` reads (empty: the default)."""
+    if name not in DECLARED:
+        raise InputError(f"unknown setting {name!r}")
+    declared = DECLARED[name]
+    option, label = declared.metadata["option"], declared.metadata["option"]["label"]
+    if "choices" in option:
+        if value not in option["choices"]:
+            raise InputError(f"{label!r} is one of {', '.join(option['choices'])}, got {value!r}")
+        return value
+    if option.get("action") == "store_true":
+        return bool(value)
+    if value is None or str(value).strip().lower() in ("", "auto"):
+        return declared.default
+    return _checked(str(value).strip(), option_flag(declared), option["type"])
+
+
+def _anchor(anchor: tuple[float, float, float] | None):
+    """((row, col), metres) of the known-depth field, or None."""
+    if anchor is None:
+        return None
+    row, col, metres = anchor
+    where = _pixel(row, "row"), _pixel(col, "column")
+    if not (math.isfinite(metres) and metres > 0):
+        raise InputError(f"{PAGE_LABELS['--anchor']!r} needs a positive finite depth in metres, got {metres:g}")
+    return where, float(metres)
+
+
+def _pixel(value: float, name: str) -> int:
+    if not math.isfinite(value) or float(value) != int(value) or value < 0:
+        raise InputError(f"the anchor {name} must be a whole number of pixels >= 0, got {value:g}")
+    return int(value)
 
 
 def page_number(text: "str | None", label: str) -> float | None:
@@ -207,70 +301,66 @@ def input_view(vertices: np.ndarray) -> tuple[float, float, float]:
     return float(np.degrees(np.arctan2(z, x))), float(np.degrees(np.arccos(np.clip(y, -1, 1)))), radius
 
 
-def parse_args(argv: Sequence[str]):
-    """recon-mesh's arguments, with a refused option raised as :class:`InputError` instead of an exit."""
-    from recon.cli.recon_mesh import build_parser
-
-    parser = build_parser()
-
-    def refuse(message: str):
-        raise InputError(in_page_words(message))
-
-    parser.error = refuse
-    return parser.parse_intermixed_args(list(argv))
-
-
 def run_request(
     request: AppRequest,
     folder: "str | Path",
     *,
-    options: Sequence[str] = (),
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    find_predictor: Callable | None = None,
     stage: Callable[[str], None] | None = None,
     shown: Callable[[AppResult], None] | None = None,
-    get_predictor: Callable | None = None,
 ) -> AppResult:
-    """Reconstruct ``request`` into ``folder`` (an empty folder of this run) through recon-mesh's own functions.
+    """Reconstruct ``request`` into ``folder`` (an empty folder of this run) with the library's own functions.
 
     Parameters
     ----------
     request : AppRequest
     folder : path
         Where the files are written.
-    options : sequence of str
-        Further recon-mesh options the server sets for every request (predictor, ``--max-pixels``).
+    max_pixels : int
+        Largest image or cue map the server accepts (height x width).
+    find_predictor : callable(required), optional
+        What predicts missing cues (:data:`recon.inputs.PredictorFinder`); default: the released checkpoint.
     stage : callable(name), optional
-        Called as each stage starts (recon-mesh's stage names, then "downloads").
+        Called as each stage starts (:func:`recon.reconstruct`'s stage names, then "write" and "downloads").
     shown : callable(AppResult), optional
         Called as soon as the mesh and the pictures are written, before the downloads (no downloads yet),
         so the page can show them while the other formats are written.
-    get_predictor : callable, optional
-        ``get_predictor(args, required)`` as :func:`recon.cli.recon_mesh.make_predictor` (which is the default).
     """
-    from recon.cli.recon_mesh import job_inputs, make_jobs, output_mesh, reconstruct_job, reconstruction_config
+    from recon.inputs import read_inputs
     from recon.io.meshes import export_mesh
+    from recon.io.outputs import check_outputs
+    from recon.pipeline import find_predictor as released
+    from recon.testing.example import example_inputs
 
     folder = Path(folder)
     stage = stage or (lambda name: None)
-    args = parse_args([*request.argv(folder / MESH_GLB), *options, "--quiet"])
-    (job,) = make_jobs(args)  # recon-mesh's plan: every output checked against every input
+    find_predictor = find_predictor or (lambda required: released(None, required=required, hint=PREDICTOR_HINT))
+    mesh_path = folder / MESH_GLB
+    check_outputs([mesh_path], request.uploads().values())
+    config = request.config()
     with _collected_warnings() as notes:
-        inputs = job_inputs(job, args, reconstruction_config(args), get_predictor)
-        if inputs.note is not None:
-            notes.append(f"GeoWizard was not used, so the example's rendered cues were: {inputs.note}")
-        result = reconstruct_job(inputs, args, stage=stage)
+        if request.photo is None:
+            inputs = example_inputs(config, find_predictor=find_predictor)
+            if inputs.note is not None:
+                notes.append(f"GeoWizard was not used, so the example's rendered cues were: {inputs.note}")
+        else:
+            files = request.cue_files()
+            inputs = read_inputs(request.photo, files, config, find_predictor=find_predictor, max_pixels=max_pixels)
+        result = inputs.reconstruct(intrinsics=request.intrinsics(inputs.size), max_pixels=max_pixels, stage=stage)
     stage("write")
     start = time.perf_counter()
-    mesh, texture = output_mesh(result, args)
+    mesh, texture = result.surface(watertight=request.watertight)
     metadata = result.metadata()
-    export_mesh(mesh, job.out, texture=texture, metadata=metadata)
+    export_mesh(mesh, mesh_path, texture=texture, metadata=metadata)
     pictures = write_pictures(result, folder)
     timings = (*result.timings.items(), ("write", time.perf_counter() - start))
-    partial = AppResult(job.out, (), pictures, report(result, mesh, notes), timings, input_view(mesh.vertices))
+    partial = AppResult(mesh_path, (), pictures, report(result, mesh, notes), timings, input_view(mesh.vertices))
     if shown is not None:
         shown(partial)
     stage("downloads")
     start = time.perf_counter()
-    downloads = (job.out, *write_other_formats(mesh, texture, metadata, folder), *write_cue_zips(result, folder))
+    downloads = (mesh_path, *write_other_formats(mesh, texture, metadata, folder), *write_cue_zips(result, folder))
     return replace(partial, downloads=downloads, timings=(*timings, ("downloads", time.perf_counter() - start)))
 
 

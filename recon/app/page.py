@@ -19,7 +19,7 @@ from pathlib import Path
 
 import gradio as gr  # this module is the app's Gradio edge: recon.app.cli checks that Gradio is installed first
 
-from recon.app.job import CAMERA_MODES, PAGE_LABELS, AppRequest, AppResult, page_number
+from recon.app.job import CAMERA_MODES, DECLARED, PAGE_LABELS, AppRequest, AppResult, page_number
 from recon.app.pool import RunFailed, WorkerPool
 from recon.errors import InputError, one_line
 
@@ -91,7 +91,6 @@ def _safe(session: str) -> str:
 
 def build_page(settings: AppSettings, workers: WorkerPool):
     """The Gradio ``Blocks`` of the app (not launched)."""
-    from geowizard.config import DOMAINS
     from recon.core.config import FUSIONS, RECOMMENDED_PRIOR_WEIGHT
     from recon.core.conventions import CONVENTIONS
 
@@ -142,68 +141,19 @@ def build_page(settings: AppSettings, workers: WorkerPool):
         model = gr.Model3D(str(result.mesh), camera_position=result.view)  # the view opens at the input camera
         return model, photo, depth, normals, result.report, timings, [str(p) for p in result.downloads]
 
-    # Gradio passes the inputs by position, in the order of ``inputs`` below (the AppRequest's fields), and the
-    # request and the progress bar by their annotations.
-    def reconstruct(
-        example: bool,
-        photo: str | None,
-        depth: str | None,
-        normal: str | None,
-        mask: str | None,
-        depth_kind: str,
-        depth_scale: str,
-        normal_convention: str,
-        domain: str,
-        camera: str,
-        camera_value: str,
-        median_depth: str,
-        anchor: str,
-        fusion: str,
-        prior_weight: str,
-        k: str,
-        decimate: float,
-        watertight: bool,
-        request: gr.Request,
-        progress=gr.Progress(),  # noqa: B008  (Gradio's way of asking for a progress bar)
-    ):
+    def reconstruct(values: dict, example: bool, session: str | None, progress):
+        """The form's ``values`` (by field name) as a request, run; yields the page's outputs."""
         if example:  # it brings its own image and cues
-            photo = depth = normal = mask = None
-        elif photo is None:
+            values = {**values, "photo": None, "depth": None, "normal": None, "mask": None}
+        elif values["photo"] is None:
             yield failed("upload a photo first, or run the built-in example")
             return
         try:
-            numbers = {
-                field: page_number(text, PAGE_LABELS[option])
-                for field, option, text in (
-                    ("depth_scale", "--depth-scale", depth_scale),
-                    ("camera_value", "--fov", camera_value),
-                    ("median_depth", "--median-depth", median_depth),
-                    ("prior_weight", "--prior-weight", prior_weight),
-                    ("k", "-k", k),
-                )
-            }
-            anchor_values = parse_anchor(anchor)
+            app_request = request_of(values)
         except InputError as error:
             yield failed(str(error))
             return
-        k_value = numbers.pop("k")
-        app_request = AppRequest(
-            photo=photo,
-            depth=depth,
-            normal=normal,
-            mask=mask,
-            depth_kind=depth_kind,
-            normal_convention=normal_convention,
-            domain=domain,
-            camera=camera,
-            anchor=anchor_values,
-            fusion=fusion,
-            k=AppRequest.k if k_value is None else k_value,
-            decimate=decimate,
-            watertight=watertight,
-            **numbers,
-        )
-        yield from run(app_request, request.session_hash, progress)
+        yield from run(app_request, session, progress)
 
     with gr.Blocks(title="geowizard-recon", analytics_enabled=False, delete_cache=CACHE_CLEANUP) as page:
         gr.Markdown(
@@ -227,9 +177,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                     depth = gr.File(label=PAGE_LABELS["--depth"], elem_id="depth")
                     normal = gr.File(label=PAGE_LABELS["--normal"], elem_id="normal")
                     mask = gr.File(label=PAGE_LABELS["--mask"], elem_id="mask")
-                    depth_kind = gr.Radio(
-                        ["affine", "metric"], value="affine", label=PAGE_LABELS["--depth-kind"], elem_id="depth-kind"
-                    )
+                    declared = declared_fields("cues")
                     depth_scale = number_field(
                         "--depth-scale", "needed for a 16-bit PNG, e.g. 1000 for millimetres", "depth-scale"
                     )
@@ -239,12 +187,13 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                         label=PAGE_LABELS["--normal-convention"],
                         elem_id="normal-convention",
                     )
-                domain = gr.Radio(list(DOMAINS), value="indoor", label=PAGE_LABELS["--domain"], elem_id="domain")
+                declared |= {name: declared_field(name) for name in ON_TOP}
                 with gr.Accordion("Camera", open=False, elem_id="camera-panel"):
                     camera = gr.Radio(
                         list(CAMERA_MODES), value=next(iter(CAMERA_MODES)), label="Camera from", elem_id="camera"
                     )
                     camera_value = number_field("--fov", "degrees, pixels or mm, as chosen above", "camera-value")
+                    declared |= declared_fields("camera")
                 with gr.Accordion("Scale gauge", open=False, elem_id="gauge-panel"):
                     median_depth = number_field("--median-depth", "empty: the domain's default", "median-depth")
                     anchor = gr.Textbox(
@@ -254,7 +203,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                         placeholder="e.g. 240 320 2.5",
                         elem_id="anchor",
                     )
-                with gr.Accordion("BiNI integration", open=False, elem_id="bini-panel"):
+                with gr.Accordion("Reconstruction", open=False, elem_id="reconstruction-panel"):
                     fusion = gr.Dropdown(list(FUSIONS), value="auto", label=PAGE_LABELS["--fusion"], elem_id="fusion")
                     prior_weight = number_field(
                         "--prior-weight",
@@ -262,7 +211,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                         f"(recommended {RECOMMENDED_PRIOR_WEIGHT:g})",
                         "prior-weight",
                     )
-                    k = number_field("-k", "empty: 2", "k")
+                    declared |= declared_fields("reconstruction")
                 with gr.Accordion("Mesh", open=False, elem_id="mesh-panel"):
                     decimate = gr.Slider(
                         0.05, 1.0, value=1.0, step=0.05, label=PAGE_LABELS["--decimate"], elem_id="decimate"
@@ -273,6 +222,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                         info="screened Poisson; vertex colours",
                         elem_id="watertight",
                     )
+                    declared |= declared_fields("output")
             with gr.Column(scale=2):
                 model = gr.Model3D(label="Mesh", clear_color=(1.0, 1.0, 1.0, 1.0), height=480, elem_id="mesh")
                 with gr.Row():
@@ -282,14 +232,27 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                 report = gr.Markdown(elem_id="report")
                 timings = gr.Markdown(elem_id="timings")
                 downloads = gr.File(label="Downloads", file_count="multiple", interactive=False, elem_id="downloads")
-        form = [depth_kind, depth_scale, convention, domain, camera, camera_value, median_depth, anchor]
-        form += [fusion, prior_weight, k, decimate, watertight]
+        fields = {"photo": photo, "depth": depth, "normal": normal, "mask": mask, "depth_scale": depth_scale}
+        fields |= {"normal_convention": convention, "camera": camera, "camera_value": camera_value}
+        fields |= {"median_depth": median_depth, "anchor": anchor, "fusion": fusion, "prior_weight": prior_weight}
+        fields |= {"decimate": decimate, "watertight": watertight, **declared}
         shown = [model, shown_photo, shown_depth, shown_normals, report, timings, downloads]
+
+        def named(values: dict) -> dict:
+            return {name: values[component] for name, component in fields.items()}
+
+        # Gradio gives a set of inputs as one dict by component, and the session and the progress bar by
+        # the parameters' annotation and default.
+        def from_photo(values: dict, request: gr.Request, progress=gr.Progress()):  # noqa: B008
+            yield from reconstruct(named(values), False, request.session_hash, progress)
+
+        def from_example(values: dict, request: gr.Request, progress=gr.Progress()):  # noqa: B008
+            yield from reconstruct(named(values), True, request.session_hash, progress)
+
         # One queue for both buttons, as many at a time as there are workers.
         limit = dict(concurrency_id="reconstruction", concurrency_limit=len(workers.workers))
-        files = [photo, depth, normal, mask]
-        run_button.click(reconstruct, [gr.State(False), *files, *form], shown, **limit)
-        example_button.click(reconstruct, [gr.State(True), *files, *form], shown, **limit)
+        run_button.click(from_photo, set(fields.values()), shown, **limit)
+        example_button.click(from_example, set(fields.values()), shown, **limit)
 
         def close(request: gr.Request) -> None:
             sessions.close(request.session_hash or "anonymous")
@@ -303,6 +266,53 @@ def page_theme():
     without internet would wait for them."""
     system = ["ui-sans-serif", "system-ui", "sans-serif"]
     return gr.themes.Default(font=system, font_mono=["ui-monospace", "monospace"])
+
+
+#: Declared options the page shows above the panels (every other one goes to the panel of its group).
+ON_TOP = ("domain",)
+#: Declared options the page does not show: glTF fixes the mesh frame.
+NOT_SHOWN = ("frame",)
+
+
+def declared_fields(group: str) -> dict:
+    """The page's field of each option :data:`~recon.app.job.DECLARED` places in ``group``, by field name."""
+    names = [n for n, d in DECLARED.items() if d.metadata["option"]["group"] == group]
+    return {name: declared_field(name) for name in names if name not in ON_TOP + NOT_SHOWN}
+
+
+def declared_field(name: str):
+    """The field of a declared option: a choice, a check box, or a text field for an optional number."""
+    declared = DECLARED[name]
+    option = declared.metadata["option"]
+    label, info, elem_id = option["label"], option["help"], name.replace("_", "-")
+    if "choices" in option:
+        choose = gr.Radio if len(option["choices"]) <= 3 else gr.Dropdown
+        return choose(list(option["choices"]), value=declared.default, label=label, info=info, elem_id=elem_id)
+    if option.get("action") == "store_true":
+        return gr.Checkbox(declared.default, label=label, info=info, elem_id=elem_id)
+    return gr.Textbox("", label=label, info=f"{info}; empty: {declared.default:g}", placeholder="auto", elem_id=elem_id)
+
+
+def request_of(values: dict) -> AppRequest:
+    """The request of the form's ``values`` (by field name): numbers read from their text, the declared
+    options checked as their declarations say; raises :class:`InputError` in the page's words."""
+    numbers = {
+        name: page_number(values[name], PAGE_LABELS[option])
+        for name, option in (
+            ("depth_scale", "--depth-scale"),
+            ("camera_value", "--fov"),
+            ("median_depth", "--median-depth"),
+            ("prior_weight", "--prior-weight"),
+        )
+    }
+    settings = tuple((name, values[name]) for name in DECLARED if name in values)
+    plain = ("photo", "depth", "normal", "mask", "normal_convention", "camera", "fusion", "decimate", "watertight")
+    return AppRequest(
+        **{name: values[name] for name in plain},
+        **numbers,
+        anchor=parse_anchor(values["anchor"]),
+        settings=settings,
+    )
 
 
 def number_field(option: str, info: str, elem_id: str):

@@ -19,11 +19,16 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from recon.app.job import AppRequest, AppResult, in_page_words
+from recon.app.job import PREDICTOR_HINT, AppRequest, AppResult, in_page_words
+from recon.core.config import DEFAULT_MAX_PIXELS
 from recon.errors import one_line
+
+if TYPE_CHECKING:  # pragma: no cover
+    from geowizard.config import PredictorConfig
 
 __all__ = ["RunFailed", "Worker", "WorkerPool"]
 
@@ -42,14 +47,23 @@ class Worker:
 
     Parameters
     ----------
-    options : sequence of str
-        recon-mesh options added to every request (the predictor's, ``--max-pixels``).
+    predictor : PredictorConfig, optional
+        What predicts missing cues (None: the released checkpoint at the default settings); loaded once,
+        when the process starts, if its checkpoint is found.
+    max_pixels : int
+        Largest image or cue map accepted (height x width).
     time_limit_s : float
         Longest a request may take, in seconds, before the process is killed.
     """
 
-    def __init__(self, options: Sequence[str], time_limit_s: float) -> None:
-        self.options = tuple(options)
+    def __init__(
+        self,
+        predictor: "PredictorConfig | None" = None,
+        *,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
+        time_limit_s: float = 300.0,
+    ) -> None:
+        self.predictor, self.max_pixels = predictor, max_pixels
         self.time_limit_s = time_limit_s
         self._process = None
         self._pipe = None
@@ -60,7 +74,7 @@ class Worker:
             return
         context = multiprocessing.get_context("spawn")
         self._pipe, child_end = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child_end, self.options), daemon=True)
+        self._process = context.Process(target=_serve, args=(child_end, self.predictor, self.max_pixels), daemon=True)
         self._process.start()
         child_end.close()
 
@@ -123,10 +137,11 @@ class Worker:
 
 
 class WorkerPool:
-    """``size`` workers; :meth:`run` takes a free one (waiting when all are busy) and gives it back after."""
+    """``size`` workers (each made with ``Worker(**settings)``); :meth:`run` takes a free one (waiting when all
+    are busy) and gives it back after."""
 
-    def __init__(self, size: int, options: Sequence[str], time_limit_s: float) -> None:
-        self.workers = [Worker(options, time_limit_s) for _ in range(size)]
+    def __init__(self, size: int, **settings) -> None:
+        self.workers = [Worker(**settings) for _ in range(size)]
         self._free: queue.Queue[Worker] = queue.Queue()
         for worker in self.workers:
             self._free.put(worker)
@@ -150,14 +165,14 @@ class WorkerPool:
 # --------------------------------------------------------------------------- the child process
 
 
-def _serve(pipe, options: Sequence[str]) -> None:
+def _serve(pipe, predictor: "PredictorConfig | None", max_pixels: int) -> None:
     """The child's loop: warm up, then answer requests until the server closes the pipe."""
-    import functools
+    from recon.pipeline import find_predictor
 
-    from recon.cli.recon_mesh import make_predictor
+    def find(required: bool):
+        return find_predictor(predictor, required=required, reuse=True, hint=PREDICTOR_HINT)
 
-    get_predictor = functools.partial(make_predictor, reuse=True)
-    _warm_up(options, get_predictor)
+    _warm_up(find)
 
     def send(kind: str, value) -> None:  # one thread at a time: this loop waits for each request's thread
         pipe.send((kind, value))
@@ -169,12 +184,12 @@ def _serve(pipe, options: Sequence[str]) -> None:
             return
         send("started", None)
         # A thread per request: the downloads lower its priority (below), and the change ends with it.
-        thread = threading.Thread(target=_answer, args=(send, request, folder, options, get_predictor))
+        thread = threading.Thread(target=_answer, args=(send, request, folder, max_pixels, find))
         thread.start()
         thread.join()
 
 
-def _answer(send, request: AppRequest, folder: str, options: Sequence[str], get_predictor) -> None:
+def _answer(send, request: AppRequest, folder: str, max_pixels: int, find) -> None:
     """Run one request and send its stages, its first result, and its result or error."""
     from recon.app.job import run_request
 
@@ -189,10 +204,10 @@ def _answer(send, request: AppRequest, folder: str, options: Sequence[str], get_
         result = run_request(
             request,
             folder,
-            options=options,
+            max_pixels=max_pixels,
+            find_predictor=find,
             stage=lambda name: send("stage", name),
             shown=shown,
-            get_predictor=get_predictor,
         )
     except Exception as error:
         send("error", page_message(error, request, folder))
@@ -200,13 +215,12 @@ def _answer(send, request: AppRequest, folder: str, options: Sequence[str], get_
         send("done", result)
 
 
-def _warm_up(options: Sequence[str], get_predictor) -> None:
+def _warm_up(find) -> None:
     """Import the reconstruction chain and load the predictor (when its checkpoint is found) before any request."""
     import recon.pipeline  # noqa: F401  (numpy, scipy, numba kernels)
-    from recon.app.job import parse_args
 
     try:
-        get_predictor(parse_args(["--example", "warm-up.glb", *options]), required=False)
+        find(False)
     except Exception as error:  # the first request reports it properly
         log.warning("could not load the predictor ahead of the first request: %s", one_line(error))
 

@@ -80,12 +80,6 @@ def add_normal_convention_argument(parser, files: str) -> None:
     )
 
 
-def convention_error(problem) -> str:
-    """A :class:`recon.core.plausibility.ConventionProblem` as a command-line error, with the option that fixes it."""
-    hint = "" if problem.suggestion is None else f" (try --normal-convention {problem.suggestion})"
-    return f"{problem.message}{hint}"
-
-
 # --------------------------------------------------------------------------- running
 
 

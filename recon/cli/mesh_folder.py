@@ -117,7 +117,7 @@ class MeshTask:
 
         def run(item) -> None:
             job = folder_job(args, item.key, item.path)
-            inputs = job_inputs(job, args, config, get_predictor=lambda *_, **__: (predictor, None))
+            inputs = job_inputs(job, args, config, find_predictor=lambda required: (predictor, None))
             write_outputs(reconstruct_job(inputs, args), job, args)
 
         return run

@@ -37,7 +37,6 @@ from recon.cli.common import (
     add_common_arguments,
     add_normal_convention_argument,
     configure_logging,
-    convention_error,
     run_cli,
 )
 from recon.errors import InputError
@@ -158,14 +157,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def add_declared_options(groups: dict) -> None:
     """One argument per option :class:`~recon.core.config.ReconstructionConfig` declares (its field is its dest)."""
-    from recon.core.config import ReconstructionConfig, declared_options
+    from recon.core.config import ReconstructionConfig, declared_options, option_flag
 
     for declared in declared_options(ReconstructionConfig):
-        options = dict(declared.metadata["option"])
-        flag, group = options.pop("flag") or "--" + declared.name.replace("_", "-"), options.pop("group")
+        options = {k: v for k, v in declared.metadata["option"].items() if k not in ("flag", "group", "label")}
         if options.get("action") != "store_true":
             options["help"] += " (default: %(default)s)"
-        groups[group].add_argument(flag, dest=declared.name, default=declared.default, **options)
+        group = groups[declared.metadata["option"]["group"]]
+        group.add_argument(option_flag(declared), dest=declared.name, default=declared.default, **options)
 
 
 # --------------------------------------------------------------------------- the plan: inputs, outputs, options
@@ -279,51 +278,11 @@ def parse_anchor(args: argparse.Namespace) -> tuple[tuple[int, int], float] | No
 # --------------------------------------------------------------------------- inputs
 
 
-@dataclass
-class Cues:
-    depth: object | None = None  # (H, W) float32
-    normal: object | None = None  # (H, W, 3) float32, OpenCV frame
-    mask: object | None = None  # (H, W) bool
+def cue_files(job: Job, args: argparse.Namespace):
+    """The job's cue files and how to read them."""
+    from recon.inputs import CueFiles
 
-
-def load_cues(job: Job, args: argparse.Namespace, size: tuple[int, int], stored_size: tuple[int, int]) -> Cues:
-    """Read the job's cue files (bounded) and check them against the image's upright ``size`` (W, H)."""
-    from recon.io.images import read_mask
-    from recon.io.maps import read_depth, read_normals
-
-    cues = Cues()
-    if job.depth is not None:
-        cues.depth = read_depth(job.depth, scale=args.depth_scale, max_pixels=args.max_pixels)
-    if job.normal is not None:
-        cues.normal = read_normals(job.normal, args.normal_convention, max_pixels=args.max_pixels)
-    if job.mask is not None:
-        cues.mask = read_mask(job.mask, max_pixels=args.max_pixels)
-    for name, path, cue in (
-        ("depth", job.depth, cues.depth),
-        ("normal", job.normal, cues.normal),
-        ("mask", job.mask, cues.mask),
-    ):
-        if cue is None or (cue.shape[1], cue.shape[0]) == size:
-            continue
-        found = f"{cue.shape[1]}x{cue.shape[0]}"
-        if (cue.shape[1], cue.shape[0]) == stored_size and stored_size != size:
-            raise InputError(
-                f"the {name} cue is {found}, the photo's stored size, but the photo is seen "
-                f"{size[0]}x{size[1]} (its EXIF orientation turns it): give cues for the upright image",
-                path,
-            )
-        raise InputError(f"the {name} cue is {found} but the image is {size[0]}x{size[1]}", path)
-    if cues.normal is not None:
-        _check_normal_convention(job, args, cues)
-    return cues
-
-
-def _check_normal_convention(job: Job, args: argparse.Namespace, cues: Cues) -> None:
-    from recon.core.plausibility import diagnose_normals
-
-    problem = diagnose_normals(cues.normal, args.normal_convention, cues.mask, depth=cues.depth)
-    if problem is not None:
-        raise InputError(convention_error(problem), job.normal)
+    return CueFiles(job.depth, job.normal, job.mask, args.depth_scale, args.normal_convention)
 
 
 def intrinsics_from_args(args: argparse.Namespace, width: int, height: int):
@@ -342,35 +301,13 @@ def intrinsics_from_args(args: argparse.Namespace, width: int, height: int):
 
 
 def make_predictor(args: argparse.Namespace, required: bool, *, reuse: bool = False):
-    """A callable GeoWizard predictor, or None (with the reason) when the checkpoint is missing and not required.
-
-    The checkpoint is located before the model code is imported (diffusers,
-    transformers: about 5 s), so a run without one stops, or falls back to
-    its cues, at once. ``reuse=True`` keeps the loaded model for the next call
-    with the same settings (:func:`recon.pipeline.as_predictor`; a server's worker).
-    """
-    from recon.extras import MissingExtraError, missing_extra
-
-    not_installed = missing_extra("predict", "predicting cues with GeoWizard")
-    if not_installed is not None:
-        if required:
-            raise MissingExtraError(f"{not_installed} (or give --depth and --normal)")
-        return None, not_installed
+    """:func:`recon.pipeline.find_predictor` with the arguments' GeoWizard settings."""
     from geowizard.config import PredictorConfig
-    from geowizard.loading import CheckpointNotFoundError
+    from recon.pipeline import find_predictor
 
     config = PredictorConfig.from_args(args)
-    try:
-        config.locate()
-    except CheckpointNotFoundError as error:
-        if required:
-            raise InputError(str(error)) from None
-        return None, str(error)
-    if reuse:
-        from recon.pipeline import as_predictor
-
-        return as_predictor(config), None
-    return config.load_predictor(progress=not args.quiet), None
+    hint = " (or give --depth and --normal)"
+    return find_predictor(config, required=required, reuse=reuse, progress=not args.quiet, hint=hint)
 
 
 def reconstruction_config(args: argparse.Namespace):
@@ -411,61 +348,27 @@ def _require_extras(args: argparse.Namespace) -> None:
         require("predict", "predicting the folder's cues with GeoWizard (or give --depth-dir and --normal-dir)")
 
 
-@dataclass
-class JobInputs:
-    """What :func:`recon.reconstruct` gets for one job: the image, its cues, its size, the settings, the predictor."""
+def job_inputs(job: Job, args: argparse.Namespace, config, find_predictor=None):
+    """One job's :class:`recon.inputs.PhotoInputs`: its files read (bounded) and checked, and its predictor.
 
-    image: object  # a path, or the example's (H, W, 3) uint8 image
-    cues: Cues
-    size: tuple[int, int]  # (W, H), upright
-    config: object  # ReconstructionConfig
-    predictor: object | None  # None: every cue is given
-    note: str | None = None  # why the example's cues were used instead of GeoWizard's
-
-
-def job_inputs(job: Job, args: argparse.Namespace, config, get_predictor=None) -> JobInputs:
-    """Read (bounded) and check one job's inputs, and pick its predictor.
-
-    The built-in example (``job.image is None``) is predicted by GeoWizard when
-    a checkpoint is found, else its rendered cues are used (``note`` says why);
-    a photo with a missing cue needs the checkpoint. ``get_predictor(args,
-    required)`` returns (predictor or None, reason); default :func:`make_predictor`.
+    The built-in example (``job.image is None``) is predicted by GeoWizard when a checkpoint is found, else
+    its rendered cues are used (their ``note`` says why); a photo with a missing cue needs the checkpoint.
+    ``find_predictor(required)``: default :func:`make_predictor` with ``args``.
     """
-    from dataclasses import replace
+    from recon.inputs import read_inputs
+    from recon.testing.example import example_inputs
 
-    get_predictor = get_predictor or make_predictor
+    find_predictor = find_predictor or (lambda required: make_predictor(args, required))
     if job.image is None:
-        from recon.testing.example import example_scene
-
-        scene = example_scene()
-        config = replace(config, domain=scene.domain)
-        predictor, note = get_predictor(args, required=False)
-        cues = Cues(scene.depth_affine, scene.normals_cv) if predictor is None else Cues()
-        inputs = JobInputs(scene.image, cues, scene.intrinsics.size, config, predictor, note)
-    else:
-        cues, size = _read_inputs(job, args)
-        missing = cues.depth is None or cues.normal is None
-        inputs = JobInputs(job.image, cues, size, config, get_predictor(args, required=True)[0] if missing else None)
-    _check_anchor(config, inputs.size)
-    return inputs
+        return example_inputs(config, find_predictor=find_predictor)
+    files = cue_files(job, args)
+    return read_inputs(job.image, files, config, find_predictor=find_predictor, max_pixels=args.max_pixels)
 
 
-def reconstruct_job(inputs: JobInputs, args: argparse.Namespace, stage=None, step=None):
+def reconstruct_job(inputs, args: argparse.Namespace, **callbacks):
     """:func:`recon.reconstruct` on a job's inputs, with the camera options and the pixel limit of ``args``."""
-    from recon.pipeline import reconstruct
-
-    return reconstruct(
-        inputs.image,
-        depth=inputs.cues.depth,
-        normal=inputs.cues.normal,
-        intrinsics=intrinsics_from_args(args, *inputs.size),
-        mask=inputs.cues.mask,
-        config=inputs.config,
-        predictor=inputs.predictor,
-        stage=stage,
-        step=step,
-        max_pixels=args.max_pixels,
-    )
+    intrinsics = intrinsics_from_args(args, *inputs.size)
+    return inputs.reconstruct(intrinsics=intrinsics, max_pixels=args.max_pixels, **callbacks)
 
 
 def run_one(job: Job, args: argparse.Namespace, config) -> int:
@@ -486,19 +389,6 @@ def run_one(job: Job, args: argparse.Namespace, config) -> int:
     return 0
 
 
-def _read_inputs(job: Job, args: argparse.Namespace) -> tuple[Cues, tuple[int, int]]:
-    from recon.io.images import image_size
-
-    size = image_size(job.image, max_pixels=args.max_pixels)
-    return load_cues(job, args, size, image_size(job.image, max_pixels=args.max_pixels, upright=False)), size
-
-
-def _check_anchor(config, size: tuple[int, int]) -> None:
-    if config.anchor is not None and not (config.anchor[0][0] < size[1] and config.anchor[0][1] < size[0]):
-        (row, col), _ = config.anchor
-        raise InputError(f"--anchor pixel (row {row}, col {col}) lies outside the {size[0]}x{size[1]} image")
-
-
 def write_outputs(result, job: Job, args: argparse.Namespace) -> list[Path]:
     """Every output of one photo, as one set: all of them appear, or none."""
     from recon.io.meshes import export_mesh, export_points
@@ -513,7 +403,7 @@ def write_outputs(result, job: Job, args: argparse.Namespace) -> list[Path]:
             mesh = result.mesh
             written = export_points(mesh, job.out, metadata=metadata)
         else:
-            mesh, texture = output_mesh(result, args)
+            mesh, texture = result.surface(watertight=args.watertight)
             written = export_mesh(mesh, job.out, texture=texture, metadata=metadata)
         if job.save_cues is not None:
             written += result.save_cues(job.save_cues)
@@ -523,16 +413,6 @@ def write_outputs(result, job: Job, args: argparse.Namespace) -> list[Path]:
             save_preview(mesh, job.preview, intrinsics=result.intrinsics)
             written.append(job.preview)
     return written
-
-
-def output_mesh(result, args: argparse.Namespace):
-    """The surface a job writes and its texture: the grid mesh textured with the photo, or with
-    ``--watertight`` the Poisson surface (vertex colours, no texture)."""
-    if args.watertight:
-        from recon.core.mesh import poisson_mesh
-
-        return poisson_mesh(result.mesh), None
-    return result.mesh, result.image
 
 
 def summary(result, written: list[Path], seconds: float) -> str:

@@ -30,20 +30,30 @@ DEFAULT_MAX_PIXELS = 64_000_000
 RECOMMENDED_PRIOR_WEIGHT = 1e-2
 
 
-def option(default, *, help: str, group: str = "reconstruction", flag: str | None = None, **argparse_options):
-    """A field that is also a ``recon-mesh`` option, declared once: its default, its help and how it is parsed.
+def option(
+    default, *, help: str, label: str, group: str = "reconstruction", flag: str | None = None, **argparse_options
+):
+    """A field that is also an option of ``recon-mesh`` and of ``recon-app``'s page, declared once.
 
     ``recon-mesh``'s parser adds one argument per such field (:func:`declared_options`), named
     ``--<field-name>`` unless ``flag`` says otherwise, in the help section ``group`` ("cues", "camera",
-    "reconstruction" or "output"), with argparse's
-    ``add_argument`` keywords (``choices``, ``type``, ``action``); the parsed value fills the field.
+    "reconstruction" or "output"), with argparse's ``add_argument`` keywords (``choices``, ``type``,
+    ``action``); the parsed value fills the field. The page shows a field named ``label`` in its panel of
+    ``group``: a choice for ``choices``, a check box for ``action="store_true"``, else a text field read
+    with ``type``.
     """
-    return field(default=default, metadata={"option": {"flag": flag, "help": help, "group": group, **argparse_options}})
+    declared = {"flag": flag, "help": help, "label": label, "group": group, **argparse_options}
+    return field(default=default, metadata={"option": declared})
 
 
 def declared_options(config_class) -> list[Field]:
     """The fields of ``config_class`` that are declared with :func:`option`, in declaration order."""
     return [f for f in fields(config_class) if "option" in f.metadata]
+
+
+def option_flag(declared: Field) -> str:
+    """The command-line flag of a field declared with :func:`option` (``--<field-name>`` unless it says)."""
+    return declared.metadata["option"]["flag"] or "--" + declared.name.replace("_", "-")
 
 
 @dataclass(frozen=True)
@@ -73,12 +83,18 @@ class MeshConfig:
 class ReconstructionConfig:
     """Options of :func:`recon.reconstruct` (the command line's defaults come from here)."""
 
-    domain: str = option("indoor", choices=DOMAINS, help="GeoWizard scene domain; also picks the default median depth")
+    domain: str = option(
+        "indoor",
+        choices=DOMAINS,
+        label="Scene domain",
+        help="GeoWizard scene domain; also picks the default median depth",
+    )
     """GeoWizard scene domain: 'indoor', 'outdoor' or 'object'; also picks the default median depth."""
     depth_kind: DepthKind = option(
         "affine",
         choices=("affine", "metric"),
         group="cues",
+        label="Depth kind",
         help="affine-invariant (GeoWizard, 0 near) or metric z-depth",
     )
     """Whether the depth cue is affine-invariant (GeoWizard, [0, 1], 0 near) or metric z-depth."""
@@ -92,13 +108,17 @@ class ReconstructionConfig:
     reference start (the former default); 'none' the normals alone."""
     prior_weight: float | None = None
     """Scale-free BiNI prior weight; None: the chosen regime's own (recon.core.fusion)."""
-    k: float = option(2.0, flag="-k", type=nonnegative_float, help="BiNI discontinuity sharpness")
+    k: float = option(
+        2.0, flag="-k", type=nonnegative_float, label="Discontinuity sharpness k", help="BiNI discontinuity sharpness"
+    )
     """BiNI sigmoid sharpness."""
-    bini_max_iter: int = option(150, type=positive_int, help="BiNI iteration limit")
+    bini_max_iter: int = option(150, type=positive_int, label="BiNI iteration limit", help="BiNI iteration limit")
     """BiNI iteration limit."""
     bini_tol: float | None = None
     """BiNI relative-energy tolerance; None: the fusion regime's own."""
-    keep_background: bool = option(False, action="store_true", help="outdoor: keep the sky/far region")
+    keep_background: bool = option(
+        False, action="store_true", label="Keep the sky (outdoor scenes)", help="outdoor: keep the sky/far region"
+    )
     """Keep the far/sky region of outdoor scenes."""
     sky_min_depth: float = 0.97
     """Sky test (outdoor): affine depth above this ..."""
@@ -110,6 +130,7 @@ class ReconstructionConfig:
         "default",
         choices=("default", "estimate"),
         group="camera",
+        label="When the cues do not determine the focal length",
         help="when the cues do not determine the focal length: the default field of view, or the estimate",
     )
     """When the cues do not determine the focal length (recon.core.scale_shift): 'default' uses
@@ -120,6 +141,7 @@ class ReconstructionConfig:
         "opengl",
         choices=("opengl", "opencv"),
         group="output",
+        label="Mesh frame",
         help="mesh frame (y up, z toward the viewer; .glb is always opengl)",
     )
     """Output frame of the mesh: 'opengl' (y up, z toward the viewer) or 'opencv'."""

@@ -35,7 +35,6 @@ from recon.cli.common import (
     add_common_arguments,
     add_normal_convention_argument,
     configure_logging,
-    convention_error,
     run_cli,
 )
 from recon.cues.frames import first_repeat
@@ -405,6 +404,7 @@ def frame_cues(args, name: str, path: Path, shape, files: dict, predict) -> tupl
 def read_frame_arrays(args, name: str, path: Path, files: dict, predict, *, check: bool):
     """(image, depth, normals_cv, mask or None) of one frame; ``check``: test the normal cue's convention."""
     from recon.core.plausibility import depth_problem, diagnose_normals, normalize_normals
+    from recon.inputs import convention_message
     from recon.io.images import read_image
 
     image, alpha = read_image(path, max_pixels=args.max_pixels)
@@ -417,7 +417,7 @@ def read_frame_arrays(args, name: str, path: Path, files: dict, predict, *, chec
     if check and args.normal_dir is not None:
         problem = diagnose_normals(normal, args.normal_convention, alpha, depth=depth)
         if problem is not None:
-            raise InputError(f"frame {name}: {convention_error(problem)}", files["normal"])
+            raise InputError(f"frame {name}: {convention_message(problem)}", files["normal"])
     mask = has_normal if alpha is None else alpha & has_normal
     return image, depth, normal, None if mask.all() else mask
 

@@ -9,12 +9,17 @@ normals. The true depth and intrinsics come along for checking.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from recon.core.camera import Intrinsics, backproject, pixel_rays
 from recon.testing.synthetic import SCENES, render
+
+if TYPE_CHECKING:  # pragma: no cover
+    from recon.core.config import ReconstructionConfig
+    from recon.inputs import PhotoInputs, PredictorFinder
 
 
 @dataclass(frozen=True)
@@ -44,6 +49,19 @@ def example_scene(
     return ExampleScene(
         image, depth_affine, normals.astype(np.float32), depth, K, "object" if scene == "object" else "indoor"
     )
+
+
+def example_inputs(config: "ReconstructionConfig", *, find_predictor: "PredictorFinder | None" = None) -> "PhotoInputs":
+    """What ``recon-mesh --example`` reconstructs: GeoWizard on the example's image when ``find_predictor(False)``
+    finds a predictor, else its rendered cues, with ``note`` saying why (the scene's own domain either way)."""
+    from recon.inputs import PhotoInputs, check_anchor, released_checkpoint
+
+    scene = example_scene()
+    config = replace(config, domain=scene.domain)
+    predictor, note = (find_predictor or released_checkpoint)(False)
+    depth, normal = (scene.depth_affine, scene.normals_cv) if predictor is None else (None, None)
+    check_anchor(config, scene.intrinsics.size)
+    return PhotoInputs(scene.image, depth, normal, None, scene.intrinsics.size, config, predictor, note)
 
 
 _PALETTE = np.array(

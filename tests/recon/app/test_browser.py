@@ -322,7 +322,7 @@ def test_a_user_opens_every_panel_uploads_cues_and_changes_each_option(browser, 
     page.goto(app.url)
     page.wait_for_selector("#example")
     upload(page, tmp_path / "photo.png")  # first: its retry reloads the page, which closes the panels
-    for panel in ("cues-panel", "camera-panel", "gauge-panel", "bini-panel", "mesh-panel"):
+    for panel in ("cues-panel", "camera-panel", "gauge-panel", "reconstruction-panel", "mesh-panel"):
         page.locator(f"#{panel} > button").first.click()
     give_file(page, "depth", tmp_path / "depth.png")
     give_file(page, "normal", tmp_path / "normal.npy")
@@ -335,6 +335,9 @@ def test_a_user_opens_every_panel_uploads_cues_and_changes_each_option(browser, 
     choose(page, "fusion", "prior")
     type_into(page, "prior-weight", "0.02")
     type_into(page, "k", "3")
+    type_into(page, "bini-max-iter", "100")
+    choose(page, "undetermined-focal", "estimate")
+    page.locator("#keep-background input[type=checkbox]").check()
     page.locator("#decimate input[type=number]").fill("0.5")
     page.locator("#decimate input[type=number]").press("Tab")
     page.click("#reconstruct")
@@ -345,6 +348,7 @@ def test_a_user_opens_every_panel_uploads_cues_and_changes_each_option(browser, 
     cues = ["--depth", str(tmp_path / "depth.png"), "--depth-scale", "1000", "--normal", str(tmp_path / "normal.npy")]
     options = ["--normal-convention", "opencv", "--domain", "object", "--fov", "60", "--median-depth", "2.5"]
     options += ["--fusion", "prior", "--prior-weight", "0.02", "-k", "3", "--decimate", "0.5", "--quiet"]
+    options += ["--bini-max-iter", "100", "--undetermined-focal", "estimate", "--keep-background"]
     assert main([str(tmp_path / "photo.png"), str(tmp_path / "cli.glb"), *cues, *options]) == 0
     on_page = trimesh.load(io.BytesIO(files["mesh.glb"]), file_type="glb", force="mesh", process=False)
     from_cli = trimesh.load(tmp_path / "cli.glb", force="mesh", process=False)

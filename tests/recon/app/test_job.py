@@ -53,29 +53,35 @@ def vertex_colors(mesh: trimesh.Trimesh) -> np.ndarray:
     return np.asarray(mesh.visual.to_color().vertex_colors)
 
 
-def test_a_request_is_a_recon_mesh_command_line(tmp_path):
+def test_a_request_is_the_configuration_recon_mesh_builds_from_the_same_options():
+    from recon.cli.recon_mesh import intrinsics_from_args, reconstruction_config
+
     request = AppRequest(
         photo="p.jpg",
         camera="horizontal field of view (degrees)",
         camera_value=55.0,
         anchor=(10.0, 20.0, 2.5),
+        prior_weight=0.02,
         decimate=0.5,
-        watertight=True,
-        domain="object",
+        settings=(("domain", "object"), ("k", "3"), ("bini_max_iter", "40"), ("keep_background", True)),
     )
-    args = build_parser().parse_intermixed_args(request.argv(tmp_path / "mesh.glb"))
-    assert args.paths == ["p.jpg", str(tmp_path / "mesh.glb")]
-    assert (args.fov, args.anchor, args.decimate, args.watertight, args.domain) == (
-        55.0,
-        ["10", "20", "2.5"],
-        0.5,
-        True,
-        "object",
-    )
-    with pytest.raises(InputError, match="give the camera's"):
-        AppRequest(camera="focal length (pixels)").argv(tmp_path / "mesh.glb")
-    with pytest.raises(InputError, match="whole number of pixels"):
-        AppRequest(anchor=(1.5, 2.0, 1.0)).argv(tmp_path / "mesh.glb")
+    argv = ["p.jpg", "m.glb", "--fov", "55", "--anchor", "10", "20", "2.5", "--prior-weight", "0.02"]
+    argv += ["--decimate", "0.5", "--domain", "object", "-k", "3", "--bini-max-iter", "40", "--keep-background"]
+    args = build_parser().parse_intermixed_args(argv)
+    assert request.config() == reconstruction_config(args)
+    assert request.intrinsics((640, 480)) == intrinsics_from_args(args, 640, 480)
+    assert AppRequest().config() == reconstruction_config(build_parser().parse_intermixed_args(["p.jpg", "m.glb"]))
+    for bad, words in (
+        (AppRequest(camera="focal length (pixels)"), "give the camera's"),
+        (AppRequest(anchor=(1.5, 2.0, 1.0)), "whole number of pixels"),
+        (AppRequest(anchor=(1.0, 2.0, 1.0), median_depth=2.0), "'Known depth' is not allowed with"),
+        (AppRequest(settings=(("domain", "space"),)), "'Scene domain' is one of indoor, outdoor, object"),
+        (AppRequest(settings=(("bini_max_iter", "0"),)), "'BiNI iteration limit': must be >= 1"),
+        (AppRequest(settings=(("colour", "red"),)), "unknown setting 'colour'"),
+    ):
+        with pytest.raises(InputError, match=words):
+            bad.config()
+            bad.intrinsics((64, 48))
 
 
 def test_the_page_writes_what_recon_mesh_writes_and_every_download_opens(small_scene, tmp_path):
@@ -147,7 +153,7 @@ def test_unexpected_errors_say_so_in_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_the_worker_enforces_the_time_limit_survives_a_crash_and_serves_the_next_request(small_scene, tmp_path):
-    worker = Worker([], time_limit_s=0.05)
+    worker = Worker(time_limit_s=0.05)
     try:
         (tmp_path / "a").mkdir()
         with pytest.raises(RunFailed, match=r"longer than the 0\.05 s time limit"):
@@ -179,8 +185,9 @@ def test_a_refused_setting_is_named_by_its_page_field_and_the_view_opens_at_the_
     from recon.app.job import PAGE_LABELS
 
     for setting, option in (("depth_scale", "--depth-scale"), ("median_depth", "--median-depth"), ("k", "-k")):
+        refused_setting = {"settings": (("k", -1.0),)} if setting == "k" else {setting: -1.0}
         with pytest.raises(InputError) as refused:
-            run_request(scene_request(small_scene, **{setting: -1.0}), tmp_path / setting)
+            run_request(scene_request(small_scene, **refused_setting), tmp_path / setting)
         assert PAGE_LABELS[option] in str(refused.value) and option + " " not in str(refused.value)
     run = tmp_path / "run"
     run.mkdir()

@@ -80,3 +80,35 @@ def test_an_upload_two_sessions_share_goes_with_the_last_of_them(tmp_path):
     assert shared.exists()  # the second session's run still reads it
     sessions.close("second")
     assert not shared.exists() and not shared.parent.exists()
+
+
+def test_every_declared_option_is_a_page_field_whose_value_reaches_the_configuration():
+    """An option declared once (recon.core.config.option) appears on the page and reaches the library."""
+    import gradio as gr
+
+    from recon.app.job import DECLARED
+    from recon.app.page import NOT_SHOWN, declared_field, request_of
+
+    empty = dict.fromkeys(("photo", "depth", "normal", "mask", "depth_scale", "camera_value"))
+    empty |= {"median_depth": None, "prior_weight": None, "anchor": "", "normal_convention": "geowizard"}
+    empty |= {"camera": "EXIF, else estimated", "fusion": "auto", "decimate": 1.0, "watertight": False}
+    assert set(DECLARED) - set(NOT_SHOWN), "the page shows the declared options"
+    for name, declared in DECLARED.items():
+        if name in NOT_SHOWN:
+            continue
+        spec = declared.metadata["option"]
+        with gr.Blocks():
+            widget = declared_field(name)
+        assert widget.label == spec["label"] and widget.elem_id == name.replace("_", "-")
+        if "choices" in spec:
+            given = expected = next(choice for choice in spec["choices"] if choice != declared.default)
+        elif spec.get("action") == "store_true":
+            given = expected = not declared.default
+        else:  # a text field, read by the declared type
+            given, expected = f" {declared.default * 2} ", spec["type"](str(declared.default * 2))
+        config = request_of({**empty, name: given}).config()
+        assert getattr(config, name) == expected != declared.default, name
+        if "type" in spec:
+            assert getattr(request_of({**empty, name: ""}).config(), name) == declared.default
+            with pytest.raises(InputError, match=f"'{spec['label']}'"):
+                request_of({**empty, name: "-1"}).config()
