@@ -27,16 +27,35 @@ def tiny_predictor_options(checkpoint, *, steps: int = 1, ensemble: int = 1, res
 
 
 @pytest.fixture(scope="session")
-def local_ray():
-    """Ray on this machine's two CPUs, started once for every Ray test; traffic stays on the machine."""
+def local_ray(tmp_path_factory):
+    """Ray on this machine's two CPUs, started once for every Ray test; traffic stays on the machine.
+
+    Its workers die on the inputs a test's :func:`kill_plan` names (``tests/geowizard/ray_kills.py``).
+    """
     import os
 
     ray = pytest.importorskip("ray", reason="the Ray engine tests need Ray (pip install 'geowizard-recon[ray]')")
+    from tests.geowizard import ray_kills
+
     os.environ.pop("RAY_ADDRESS", None)  # RAY_ADDRESS would send the tests to someone's cluster
+    ray.cloudpickle.register_pickle_by_value(ray_kills)  # the workers cannot import the tests
+    plan = tmp_path_factory.mktemp("kill-plan")
+    hooks = {"worker_process_setup_hook": ray_kills.install, "env_vars": {ray_kills.PLAN_FOLDER: str(plan)}}
     # address="local": a cluster of its own, never one another test (or another xdist worker) has started
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=hooks)
+    ray.kill_plan_folder = plan
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture
+def kill_plan(local_ray):
+    """The inputs on which the test cluster's workers die (:class:`tests.geowizard.ray_kills.KillPlan`)."""
+    from tests.geowizard.ray_kills import KillPlan
+
+    plan = KillPlan(local_ray.kill_plan_folder)
+    yield plan
+    plan.clear()
 
 
 #: Tests that start a Ray cluster, a process group or a browser run one after another on one pytest-xdist worker

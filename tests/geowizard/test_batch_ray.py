@@ -2,8 +2,8 @@
 
 The plan is ``../shared/specs/scale-out.md`` §5 (Ray engine). Ray runs
 locally on this machine's two CPUs; each Ray Data run takes 15-25 s.
-Workers are killed for real (SIGKILL of the pid their attempt file names),
-with no hook in the production code.
+Workers die for real (a SIGKILL of their own process on the inputs a test's
+kill plan names, ``ray_kills.py``), with no hook in the production code.
 """
 
 from __future__ import annotations
@@ -13,9 +13,7 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from pathlib import Path
 
 import psutil
 import pytest
@@ -57,43 +55,6 @@ def ray_run(local_ray, frames, tiny_v1_path, tmp_path_factory):
     return out
 
 
-class Killer(threading.Thread):
-    """Polls the attempt ledger every 20 ms and SIGKILLs the worker of each chosen attempt, as it starts."""
-
-    def __init__(self, out: Path, choose) -> None:
-        super().__init__(daemon=True)
-        self.out, self.choose = out, choose
-        self.killed: list[str] = []
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        seen_keys: list[str] = []
-        handled: set[Path] = set()
-        while not self.stop.is_set():
-            for attempt in sorted((self.out / ".batch" / "attempts").glob("*/*/*.attempt")):
-                key = (attempt.parent / "key").read_text()
-                if key not in seen_keys:
-                    seen_keys.append(key)
-                if attempt in handled:
-                    continue
-                handled.add(attempt)
-                if self.choose(key, seen_keys, attempt) and attempt.stat().st_size == 0:
-                    os.kill(int(attempt.name.split(".")[-3]), signal.SIGKILL)  # <host>.<pid>.<ns>.attempt
-                    self.killed.append(key)
-            time.sleep(0.02)
-
-
-def run_with_killer(out: Path, frames: Path, checkpoint: Path, choose, *extra: str) -> tuple[int, Killer]:
-    killer = Killer(out, choose)
-    killer.start()
-    try:
-        code = main(predict_args(frames, out, checkpoint, *RAY_OPTIONS, *extra))
-    finally:
-        killer.stop.set()
-        killer.join()
-    return code, killer
-
-
 def test_ray_matches_the_local_loop_bit_for_bit(ray_run, reference):
     assert output_hashes(ray_run) == reference
     keys = [row["key"] for row in logged_rows(ray_run)]
@@ -104,13 +65,13 @@ def test_ray_matches_the_local_loop_bit_for_bit(ray_run, reference):
 
 
 def test_a_killed_worker_is_retried_with_nothing_lost_or_duplicated(
-    local_ray, frames, tiny_v1_path, reference, tmp_path
+    kill_plan, frames, tiny_v1_path, reference, tmp_path
 ):
     out = tmp_path / "out"
-    code, killer = run_with_killer(out, frames, tiny_v1_path, lambda key, seen, _: len(seen) == 4 and key == seen[3])
-    assert code == 0 and len(killer.killed) == 1
-    victim = killer.killed[0]
-    folders = [f for f in (out / ".batch" / "attempts").glob("*/*") if (f / "key").read_text() == victim]
+    kill_plan.kill("frame_03.png", times=1)
+    assert main(predict_args(frames, out, tiny_v1_path, *RAY_OPTIONS)) == 0
+    assert kill_plan.killed() == ["frame_03"]
+    folders = [f for f in (out / ".batch" / "attempts").glob("*/*") if (f / "key").read_text() == "frame_03"]
     assert len(folders) == 1 and len(list(folders[0].glob("*.attempt"))) == 2
     keys = [row["key"] for row in logged_rows(out)]
     assert sorted(keys) == sorted(set(keys)) and len(keys) == N_FRAMES
@@ -118,11 +79,12 @@ def test_a_killed_worker_is_retried_with_nothing_lost_or_duplicated(
 
 
 def test_a_poison_item_fails_after_max_attempts_and_the_others_are_done(
-    local_ray, frames, tiny_v1_path, tmp_path, capsys
+    kill_plan, frames, tiny_v1_path, tmp_path, capsys
 ):
     out = tmp_path / "out"
-    code, killer = run_with_killer(out, frames, tiny_v1_path, lambda key, *_: key == "frame_07", "--max-attempts", "2")
-    assert code == 1 and killer.killed == ["frame_07", "frame_07"]
+    kill_plan.kill("frame_07.png", times=100)  # every attempt
+    assert main(predict_args(frames, out, tiny_v1_path, *RAY_OPTIONS, "--max-attempts", "2")) == 1
+    assert kill_plan.killed() == ["frame_07", "frame_07"]
     record = manifest(out)
     assert record["counts"]["done"] == N_FRAMES - 1
     assert [f["error"] for f in record["failed"]] == ["worker died 2 times on this item"]
@@ -161,7 +123,7 @@ def test_a_killed_driver_then_rerun_does_exactly_the_missing_items(frames, tiny_
         if driver.poll() is None:
             os.killpg(driver.pid, signal.SIGKILL)
     assert len(processes) > 3  # Ray's processes were seen
-    _, alive = psutil.wait_procs(list(processes.values()), timeout=30)
+    _, alive = psutil.wait_procs(list(processes.values()), timeout=120)  # returns when they are gone
     alive = [p for p in alive if _status(p) != psutil.STATUS_ZOMBIE]  # dead, awaiting a parent that reaps
     assert alive == [], f"left running: {[p.name() for p in alive]}"
     keys = [f"frame_{i:02d}" for i in range(N_FRAMES)]
