@@ -9,7 +9,7 @@ and ``rigB/view_a.png`` are different images.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -20,7 +20,7 @@ from recon.core.plausibility import is_rigid
 from recon.cues.nerfstudio import opengl_c2w
 from recon.errors import InputError
 from recon.io.colmap import read_colmap_model
-from recon.io.structured import read_json
+from recon.io.structured import stream_json
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,16 +69,13 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
     path = Path(path)
     base = path.parent.resolve()
     images = Path(images).resolve() if images is not None else base
-    meta = _read_transforms(path)
+    meta, frames = _read_transforms(path)
     model = meta.get("camera_model", "OPENCV")
     distortion = [meta.get(k, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2")]
     if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE") or any(distortion):
         raise InputError(
             f"camera model {model} with distortion {distortion} is not supported; undistort the images first", path
         )
-    frames = meta.get("frames")
-    if not isinstance(frames, list) or not frames:
-        raise InputError("no 'frames' list", path)
     views: dict[str, CameraView] = {}
     for index, frame in enumerate(frames):
         if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
@@ -114,6 +111,8 @@ def cameras_from_transforms(path: "str | Path", images: "str | Path | None" = No
         if name in views:
             raise InputError(f"two frames are the image {name!r}", path)
         views[name] = CameraView(K, opengl_c2w(c2w))
+    if not views:
+        raise InputError("the 'frames' list is empty", path)
     return CameraSource(views)
 
 
@@ -125,18 +124,16 @@ def _check_camera(K: Intrinsics, c2w: np.ndarray, where: str, path) -> None:
         raise InputError(f"{where} has {problem}: no camera a photo comes from", path)
 
 
-#: A transforms.json larger than this is refused (10,000 frames take about 5 MB, 12 MB once parsed).
+#: A transforms.json larger than this is refused (10,000 frames take about 5 MB).
 MAX_JSON_BYTES = 1 << 30
 
 
-def _read_transforms(path: Path) -> dict:
-    """The top-level object of a transforms.json (:func:`recon.io.structured.read_json`)."""
+def _read_transforms(path: Path) -> tuple[dict, Iterator]:
+    """A transforms.json's top-level scalar members and its frames, parsed one at a time: a long video's
+    file of frames is never held parsed (:func:`recon.io.structured.stream_json`)."""
     if not path.is_file():
         raise InputError("no such transforms.json" if not path.exists() else "not a regular file", path)
-    meta = read_json(path, max_bytes=MAX_JSON_BYTES)
-    if not isinstance(meta, dict):
-        raise InputError(f"a transforms.json holds an object, not {type(meta).__name__}", path)
-    return meta
+    return stream_json(path, "frames", max_bytes=MAX_JSON_BYTES)
 
 
 def _relative_name(target: Path, images: Path, path: Path, raw: str) -> str:

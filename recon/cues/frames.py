@@ -224,10 +224,10 @@ def natural_key(name: str) -> str:
 
 def write_frame_names(folder: "str | os.PathLike[str]", scene: CueScene, stem: Callable[[int], str]) -> Path:
     """``frames.json``: each written frame's stem (``stem(index)``) with the name it came from (the user's image)."""
-    from recon.io.atomic import write_json_atomic
+    from recon.io.atomic import write_json_list_atomic
 
     entries = ({"index": i, "frame": stem(i), "source": view.name} for i, view in enumerate(scene.views))
-    return write_json_atomic(Path(folder) / FRAME_NAMES_FILE, {"frames": list(entries)})
+    return write_json_list_atomic(Path(folder) / FRAME_NAMES_FILE, {}, "frames", entries)
 
 
 #: The file, in every export, that maps the toolkit's frame names back to the user's names.

@@ -31,7 +31,7 @@ import numpy as np
 
 from recon.cues._io import write_npy
 from recon.cues.frames import FRAME_NAMES_FILE, CueScene, encode_unit, frame_stem, write_frame_names
-from recon.io.atomic import write_bytes_atomic, write_json_atomic, write_png_atomic
+from recon.io.atomic import write_bytes_atomic, write_json_list_atomic, write_png_atomic
 from recon.io.outputs import make_folder
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])
@@ -155,7 +155,7 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], fl
                 "h": K.height,
             }
 
-    written.append(os.fspath(write_json_atomic(folder / "transforms.json", {**meta, "frames": list(entries())})))
+    written.append(os.fspath(write_json_list_atomic(folder / "transforms.json", meta, "frames", entries())))
     written.append(os.fspath(write_frame_names(folder, scene, nerfstudio_stem)))
     return written, 1e-3 if millimetres else 1.0
 

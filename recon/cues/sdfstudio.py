@@ -30,7 +30,7 @@ from recon.cues.frames import (
     write_frame_names,
     write_monosdf_style_cues,
 )
-from recon.io.atomic import write_json_atomic, write_png_atomic
+from recon.io.atomic import write_json_list_atomic, write_png_atomic
 from recon.io.outputs import make_folder
 
 SceneType = Literal["indoor", "object"]
@@ -86,7 +86,7 @@ def write_sdfstudio(
                 entry["foreground_mask"] = f"{stem}_foreground_mask.png"
             yield entry
 
-    written.append(os.fspath(write_json_atomic(folder / "meta_data.json", {**meta, "frames": list(entries())})))
+    written.append(os.fspath(write_json_list_atomic(folder / "meta_data.json", meta, "frames", entries())))
     written.append(os.fspath(write_frame_names(folder, scene, frame_stem)))
     inside = "True" if scene_type == "indoor" else "False"
     next_step = (

@@ -9,15 +9,12 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from recon.io.outputs import atomic_output
-
-if TYPE_CHECKING:  # pragma: no cover
-    pass
 
 
 def write_bytes_atomic(path: "str | os.PathLike[str]", data: bytes) -> None:
@@ -37,6 +34,28 @@ def write_json_atomic(path: "str | os.PathLike[str]", data, *, default=None) -> 
     with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
         json.dump(data, f, indent=2, default=default)
         f.write("\n")
+    return Path(path)
+
+
+def write_json_list_atomic(path: "str | os.PathLike[str]", head: dict, key: str, items: Iterable) -> Path:
+    """``{**head, key: list(items)}`` as :func:`write_json_atomic` writes it, each item encoded as it comes.
+
+    For the per-frame lists of a cue export (``transforms.json``, ``frames.json``): the list of a long
+    video's frames is never held, as objects or as text.
+    """
+    import json
+    import textwrap
+
+    if key in head:
+        raise ValueError(f"the list {key!r} goes last, after the members of head")
+    opening = json.dumps({**head, key: []}, indent=2)  # ends with the empty list: '"<key>": []\n}'
+    with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        f.write(opening[: -len("[]\n}")] + "[")
+        separator = "\n"
+        for item in items:
+            f.write(separator + textwrap.indent(json.dumps(item, indent=2), "    "))
+            separator = ",\n"
+        f.write("]\n}\n" if separator == "\n" else "\n  ]\n}\n")
     return Path(path)
 
 

@@ -2,7 +2,8 @@
 
 Every JSON or YAML file a tool reads (predictions.json, eval.json, run
 files, manifests, trainer states, model indexes) goes through
-:func:`read_json` or :func:`read_yaml`, so a hostile file of a few
+:func:`read_json` or :func:`read_yaml` (or :func:`stream_json`, for a list too
+long to hold parsed), so a hostile file of a few
 kilobytes can neither exhaust the memory nor the time of a command, nor
 end it with an internal error:
 
@@ -17,14 +18,16 @@ end it with an internal error:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from recon.errors import InputError, one_line, shown
 
-__all__ = ["MAX_DEPTH", "MAX_VALUES", "check_bounded", "field", "parse_json", "read_json", "read_yaml"]
+__all__ = ["MAX_DEPTH", "MAX_VALUES", "check_bounded", "field", "parse_json", "read_json", "read_yaml", "stream_json"]
 
 #: The deepest nesting of lists and mappings accepted: no file of the toolkit needs more than a few levels.
 MAX_DEPTH = 64
@@ -65,6 +68,86 @@ def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
         repeated = next(key for key, _ in pairs if key in seen or seen.add(key))
         raise _RepeatedKey(f"the key {shown(repeated)} appears twice")
     return members
+
+
+def stream_json(path: "str | os.PathLike[str]", items: str, *, max_bytes: int = MAX_BYTES) -> tuple[dict, Iterator]:
+    """A JSON object whose list member ``items`` is read one element at a time (a transforms.json of a long video).
+
+    A first pass over the file checks what :func:`read_json` checks (size, nesting, repeated keys)
+    and keeps the object's scalar members; the elements of ``items`` are then parsed one at a time
+    (ijson), so memory does not grow with their number.
+
+    Returns
+    -------
+    scalars : dict
+        The object's members that are strings, numbers, booleans or null.
+    elements : iterator
+        The elements of the list ``items``, each parsed whole (non-integers as float).
+
+    Raises
+    ------
+    InputError
+        As :func:`read_json`, and when the file is not an object; iterating the elements, when it has
+        no list ``items``.
+    """
+    import ijson
+
+    path = Path(path)
+    _checked_size(path, max_bytes)
+    with _json_stream_errors(path), open(path, "rb") as file:
+        scalars, kinds = _top_level_members(ijson.basic_parse(file, use_float=True), path)
+
+    def elements() -> Iterator:  # the caller checks the scalars first, as it would those of read_json's value
+        if kinds.get(items) != "start_array":
+            raise InputError(f"no {items!r} list", path)
+        with _json_stream_errors(path), open(path, "rb") as file:
+            yield from ijson.items(file, f"{items}.item", use_float=True)
+
+    return scalars, elements()
+
+
+def _top_level_members(events: Iterable[tuple[str, object]], path: Path) -> tuple[dict, dict]:
+    """(scalar members, the first event of each member's value) of the JSON object whose ijson events are
+    ``events``; nesting deeper than :data:`MAX_DEPTH` and a key repeated in any object are refused."""
+    scalars: dict = {}
+    kinds: dict = {}
+    open_keys: list[set | None] = []  # per open container, the keys of an object so far (None for a list)
+    key = None
+    for event, value in events:
+        if not open_keys and event != "start_map":
+            raise InputError("a JSON object was expected", path)
+        if len(open_keys) == 1 and event not in ("map_key", "end_map"):
+            kinds[key] = event  # the value of the top-level member ``key`` starts here
+            if event not in ("start_map", "start_array"):
+                scalars[key] = value
+        if event in ("start_map", "start_array"):
+            if len(open_keys) >= MAX_DEPTH:
+                raise InputError(f"nested deeper than {MAX_DEPTH} levels", path)
+            open_keys.append(set() if event == "start_map" else None)
+        elif event in ("end_map", "end_array"):
+            open_keys.pop()
+        elif event == "map_key":
+            if value in open_keys[-1]:
+                raise InputError(f"not valid JSON (the key {shown(value)} appears twice)", path)
+            open_keys[-1].add(value)
+            key = value
+    return scalars, kinds
+
+
+@contextlib.contextmanager
+def _json_stream_errors(path: Path) -> Iterator[None]:
+    """ijson's failures (invalid JSON, not UTF-8) as :class:`InputError` naming ``path``."""
+    import ijson
+
+    try:
+        yield
+    except ijson.JSONError as error:
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise InputError(f"not valid JSON ({one_line(reason)})", path) from None
+    except UnicodeDecodeError as error:
+        raise InputError(f"not UTF-8 text (byte {error.start})", path) from None
+    except OSError as error:
+        raise InputError(f"cannot read it ({one_line(error)})", path) from None
 
 
 def read_yaml(path: "str | os.PathLike[str]", *, max_bytes: int = 16 * 2**20):
@@ -147,13 +230,26 @@ def field(values, name: str, kinds, path, *, default=_REQUIRED, low: float | Non
     return value
 
 
-def _read_bytes(path: Path, max_bytes: int) -> bytes:
+def _checked_size(path: Path, max_bytes: int) -> int:
+    """The size of the file ``path``, refused above ``max_bytes``."""
     try:
         size = path.stat().st_size
-        if size > max_bytes:
-            raise InputError(
-                f"{size / 2**20:.1f} MiB, more than a file of this kind may be ({max_bytes / 2**20:g} MiB)", path
-            )
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except OSError as error:
+        raise InputError(f"cannot read it ({one_line(error)})", path) from None
+    if path.is_dir():
+        raise InputError("a folder, not a file", path)
+    if size > max_bytes:
+        raise InputError(
+            f"{size / 2**20:.1f} MiB, more than a file of this kind may be ({max_bytes / 2**20:g} MiB)", path
+        )
+    return size
+
+
+def _read_bytes(path: Path, max_bytes: int) -> bytes:
+    size = _checked_size(path, max_bytes)
+    try:
         with open(path, "rb") as file:
             # read(n) reserves n bytes up front: ask for the size found, and for more only if the file grew.
             data = file.read(size + 1)

@@ -106,7 +106,8 @@ def test_images_in_sub_folders_match_colmap_names_by_path(workspace, capsys):
         (lambda meta: meta["frames"][0].update(transform_matrix=[[1, 0], [0, 1]]), "rigid 4x4"),
         (lambda meta: meta["frames"][0].update(file_path="../../etc/passwd"), "outside the image folder"),
         (lambda meta: meta.update(fl_y="wide"), "no usable 'fl_y'"),
-        (lambda meta: meta.update(frames=[]), "no 'frames' list"),
+        (lambda meta: meta.update(frames=[]), "the 'frames' list is empty"),
+        (lambda meta: meta.update(frames={"view_a": {}}), "no 'frames' list"),
         (
             lambda meta: meta["frames"][2].update(file_path="./images/view_a.png"),
             "two frames are the image 'view_a.png'",

@@ -1,5 +1,6 @@
 """Safe outputs: sets of files that appear together, stale temporaries, outputs checked against inputs."""
 
+import json
 import os
 import subprocess
 import sys
@@ -7,7 +8,7 @@ import sys
 import pytest
 
 from recon.errors import InputError
-from recon.io.atomic import write_bytes_atomic
+from recon.io.atomic import write_bytes_atomic, write_json_atomic, write_json_list_atomic
 from recon.io.outputs import atomic_output, check_outputs, make_folder, output_set, remove_stale_temporaries
 
 
@@ -26,6 +27,17 @@ def test_a_set_appears_only_when_every_file_is_complete(tmp_path):
         assert not (tmp_path / "b.txt").exists()
     assert (tmp_path / "a.txt").read_text() == "new a" and (tmp_path / "b.txt").read_text() == "new b"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]
+
+
+@pytest.mark.parametrize("items", [[], [{"m": [[1.5, 0], [0, 1]], "name": "ü"}, {}], [1, "two", [3]]])
+def test_a_list_written_item_by_item_is_the_file_json_writes(tmp_path, items):
+    head = {"camera_model": "OPENCV", "scene_box": {"near": 0.1, "aabb": [[-1, -1], [1, 1]]}}
+    write_json_atomic(tmp_path / "whole.json", {**head, "frames": items})
+    write_json_list_atomic(tmp_path / "streamed.json", head, "frames", iter(items))
+    assert (tmp_path / "streamed.json").read_text() == (tmp_path / "whole.json").read_text()
+    assert json.loads((tmp_path / "streamed.json").read_text())["frames"] == items
+    with pytest.raises(ValueError, match="goes last"):
+        write_json_list_atomic(tmp_path / "other.json", {"frames": []}, "frames", items)
 
 
 def test_keyboard_interrupt_leaves_nothing_half_written(tmp_path):

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from recon.errors import InputError, shown
-from recon.io.structured import MAX_DEPTH, check_bounded, parse_json, read_json, read_yaml
+from recon.io.structured import MAX_DEPTH, check_bounded, parse_json, read_json, read_yaml, stream_json
 
 BOMB = "a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
     f"{name}: &{name} [{', '.join([f'*{previous}'] * 10)}]\n" for previous, name in zip("abcdefgh", "bcdefghi")
@@ -37,6 +37,46 @@ def test_hostile_json_is_one_input_error_naming_the_file(tmp_path, text, message
     assert refused.value.path == path
     with pytest.raises(InputError, match=message):
         parse_json(path.read_bytes(), "member.json")
+
+
+def test_a_streamed_list_gives_what_json_reads_one_element_at_a_time(tmp_path):
+    value = {
+        "camera_model": "OPENCV",
+        "fl_x": 70,
+        "w": 64.5,
+        "flag": None,
+        "applied_transform": [[1, 0], [0, 1]],
+        "frames": [{"file_path": "a.png", "m": [[1.5, -2e-3], [0, 1]]}, {"file_path": "ü.png", "extra": {"x": []}}],
+    }
+    path = tmp_path / "transforms.json"
+    path.write_text(json.dumps(value), encoding="utf-8")
+    scalars, frames = stream_json(path, "frames")
+    assert scalars == {"camera_model": "OPENCV", "fl_x": 70, "w": 64.5, "flag": None}
+    assert list(frames) == value["frames"]
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('{"frames": [' + "[" * 100_000 + "]" * 100_000 + "]}", "nested deeper"),
+        ('{"frames": [' + "[" * MAX_DEPTH + "]" * MAX_DEPTH + "]}", "nested deeper"),
+        ('{"frames": [{"x": 1, "x": 2}]}', "the key 'x' appears twice"),
+        ('{"frames": [], "frames": [{}]}', "the key 'frames' appears twice"),
+        ('[{"frames": []}]', "a JSON object was expected"),
+        ('{"frames": {"a": 1}}', "no 'frames' list"),
+        ('{"frames": [{"a": 1}]', "not valid JSON"),
+        ('{"frames": [{"a": 1}]} {}', "not valid JSON"),
+        ('{"frames": [{"a": 1e999}]}', "not valid JSON"),
+        (b'{"frames": [{"a": "\xff"}]}', "not"),
+    ],
+)
+def test_a_hostile_streamed_file_is_one_input_error_before_any_element(tmp_path, text, message):
+    path = tmp_path / "transforms.json"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(InputError, match=message) as refused:
+        _, frames = stream_json(path, "frames")
+        next(frames)
+    assert refused.value.path == path
 
 
 def test_a_yaml_alias_bomb_and_deep_yaml_are_refused_at_once(tmp_path):
