@@ -203,13 +203,27 @@ def decode_exr_channels(
     return _exr_channels(lambda: io.BytesIO(data), where, what, max_pixels)
 
 
+#: An EXR may hold as many samples as this many channels at the pixel limit.
+MAX_EXR_CHANNELS = 4
+
+
 def _exr_channels(source, where, what: str, max_pixels: int) -> dict[str, np.ndarray]:
     """The channels of the EXR that ``source()`` opens (a path or a fresh stream), its header checked first."""
     OpenEXR = _import_openexr()
     try:
         with OpenEXR.File(source(), header_only=True) as exr:
             (xmin, ymin), (xmax, ymax) = exr.header()["dataWindow"]
-        check_pixel_count(int(xmax) - int(xmin) + 1, int(ymax) - int(ymin) + 1, max_pixels, where)
+            channels = len(exr.header().get("channels", ()))
+        width, height = int(xmax) - int(xmin) + 1, int(ymax) - int(ymin) + 1
+        check_pixel_count(width, height, max_pixels, where)
+        # Every channel is decoded: a valid header of many channels would take their number times the
+        # pixel limit's memory, so the samples are bounded as four channels (RGBA) at the limit are.
+        if channels * width * height > MAX_EXR_CHANNELS * max_pixels:
+            raise InputError(
+                f"{channels} channels of {width}x{height} pixels, more samples than {MAX_EXR_CHANNELS} channels "
+                f"at the pixel limit ({max_pixels:,} pixels)",
+                where,
+            )
         with OpenEXR.File(source(), separate_channels=True) as exr:
             return {name: np.asarray(channel.pixels) for name, channel in exr.channels().items()}
     except InputError:

@@ -90,6 +90,20 @@ def test_depth_round_trips(tmp_path):
     np.testing.assert_array_equal(read_depth(tmp_path / "d.exr"), depth)
 
 
+def test_an_exr_is_bounded_by_its_samples_before_it_is_decoded(tmp_path):
+    OpenEXR = pytest.importorskip("OpenEXR")
+    from recon.io.maps import MAX_EXR_CHANNELS, read_exr_channels
+
+    planes = {name: np.full((10, 10), i, np.float32) for i, name in enumerate("ABCDEF")}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, planes).write(str(tmp_path / "six.exr"))
+    channels = read_exr_channels(tmp_path / "six.exr", what="depth map", max_pixels=100 * 6 // MAX_EXR_CHANNELS)
+    assert {name: float(plane.mean()) for name, plane in channels.items()} == {n: i for i, n in enumerate("ABCDEF")}
+    with pytest.raises(InputError, match="6 channels of 10x10 pixels, more samples than 4 channels") as refused:
+        read_exr_channels(tmp_path / "six.exr", what="depth map", max_pixels=100 * 6 // MAX_EXR_CHANNELS - 1)
+    assert refused.value.path == tmp_path / "six.exr"
+
+
 def test_depth_png_needs_scale_and_range(tmp_path):
     depth = np.full((4, 4), 70.0, np.float32)
     with pytest.raises(ValueError, match="scale"):
