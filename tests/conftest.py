@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+# Ray starts its workers at niceness 15, below the raylet. Beside other work at niceness 0 (a loaded CI machine,
+# `make test` next to a build) they got about 3 % of a core and a 35 s fault test took 17 min: the test clusters,
+# this process's and the drivers it starts, run their workers at the tests' own priority.
+os.environ.setdefault("RAY_worker_niceness", "0")
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SHARED_DATA = SHARED / "data"
