@@ -7,7 +7,7 @@ and normal cues and asks for a reconstruction, all at the same moment. The scrip
   server took the requests) or refused at once because the queue was full (``--max-queue``);
 * the server's peak memory (its process and its worker processes, sampled every 0.2 s), against one client
   alone measured first in the same run;
-* the files of the sessions left under the server's temporary folder once every client has closed, and
+* the files (uploads and results) left in the server's temporary folder once every client has closed, and
   whether the server then serves one more request.
 
     python benchmarks/app_load.py [--clients 16] [--max-queue 8] [--size 128 96]
@@ -90,11 +90,15 @@ def submit(url: str, files: tuple[Path, Path, Path], results: list, index: int, 
 
     client = Client(url, verbose=False)
     photo, depth, normal = (handle_file(str(p)) for p in files)
-    form = ["affine", "", "opencv", "object", "EXIF, else estimated", "", "", "", "auto", "", "", 1.0, False]
+    # The page's fields by label; every other one keeps its default.
+    given = {"Photo": photo, "Depth cue": depth, "Normal cue": normal, "Normal convention": "opencv"}
+    given["Scene domain"] = "object"
+    parameters = client.view_api(return_format="dict", print_info=False)["named_endpoints"]["/reconstruct"]
+    form = [given.get(p["label"], p.get("parameter_default")) for p in parameters["parameters"]]
     barrier.wait()
     start = time.perf_counter()
     try:
-        job = client.submit(photo, depth, normal, None, *form, api_name="/reconstruct")
+        job = client.submit(*form, api_name="/reconstruct")
         outputs = job.result(timeout=1800)
         report = outputs[4] or ""
         status = "done" if "**Mesh**" in report else f"failed: {report[:120]}"
@@ -116,8 +120,8 @@ def run_clients(url: str, files, count: int) -> list:
 
 
 def session_files(root: Path) -> int:
-    sessions = root / "sessions"
-    return sum(1 for p in sessions.rglob("*") if p.is_file()) if sessions.is_dir() else 0
+    """The files in the server's temporary folder: the sessions' uploads and results."""
+    return sum(1 for p in root.rglob("*") if p.is_file())
 
 
 def main() -> None:
@@ -145,8 +149,11 @@ def main() -> None:
         with sampler:
             results = run_clients(url, files, args.clients)
         many_peak = sampler.peak
-        time.sleep(2)  # the sessions' unload events arrive after the clients close
-        left = session_files(root)
+        closed = time.perf_counter()
+        # A session ends when the server's next heartbeat finds its client gone (Gradio beats every 15 s).
+        while session_files(root) and time.perf_counter() - closed < 60:
+            time.sleep(0.5)
+        left, cleaned_s = session_files(root), time.perf_counter() - closed
         (after,) = run_clients(url, files, 1)
     finally:
         server.terminate()
@@ -172,7 +179,7 @@ def main() -> None:
         print(f"| refused: seconds to the answer, longest | {max(r[1] for r in refused):.2f} |")
     print(f"| server peak RSS, one client (MiB) | {one_client_peak / 2**20:.0f} |")
     print(f"| server peak RSS, {args.clients} clients (MiB) | {many_peak / 2**20:.0f} |")
-    print(f"| session files left after the clients closed | {left} |")
+    print(f"| files (uploads, results) left after the clients closed | {left} (after {cleaned_s:.1f} s) |")
     print(f"| the next request | {after[0]} in {after[1]:.1f} s |")
     for status in sorted({r[0] for r in refused + failed}):
         print(f"\n{status}")

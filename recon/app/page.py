@@ -84,6 +84,29 @@ class Sessions:
                 upload.parent.rmdir()
 
 
+def file_input(**options) -> gr.File:
+    """A ``gr.File`` input (a path) whose preprocessing leaves no file behind.
+
+    Gradio 6's ``File._process_single_file`` makes an empty ``NamedTemporaryFile(delete=False)`` in its
+    cache for every file of every run and never uses it: the cache would gain one empty file per cue per
+    run until the server stops. This input does the rest of what it does (the file-type check) and gives
+    the uploaded path, as Gradio does. Were Gradio to rename the method, the empty files would come back
+    (``tests/recon/app/test_page.py`` would say so), nothing worse.
+    """
+    from gradio.utils import NamedString
+    from gradio_client import utils as client_utils
+
+    field = gr.File(**options)
+
+    def uploaded_path(data) -> str:
+        if field.file_types and not client_utils.is_valid_file(data.path, field.file_types):
+            raise gr.Error(f"{field.label}: upload a file of the types {', '.join(field.file_types)}")
+        return NamedString(data.path)
+
+    field._process_single_file = uploaded_path
+    return field
+
+
 def _safe(session: str) -> str:
     """A session id as a folder name (Gradio's are alphanumeric; anything else is dropped)."""
     return "".join(c for c in session if c.isalnum())[:64] or "anonymous"
@@ -164,7 +187,7 @@ def build_page(settings: AppSettings, workers: WorkerPool):
         )
         with gr.Row():
             with gr.Column(scale=1, min_width=320):
-                photo = gr.File(label="Photo", file_types=["image"], elem_id="photo")
+                photo = file_input(label="Photo", file_types=["image"], elem_id="photo")
                 with gr.Row():
                     run_button = gr.Button("Reconstruct", variant="primary", elem_id="reconstruct")
                     example_button = gr.Button("Run the built-in example", elem_id="example")
@@ -174,9 +197,9 @@ def build_page(settings: AppSettings, workers: WorkerPool):
                     gr.Markdown(
                         "Depth: `.npy`, 16-bit `.png`, `.exr`; normals: `.npy`, `.png`; mask: nonzero `.png`, `.npy`"
                     )
-                    depth = gr.File(label=PAGE_LABELS["--depth"], elem_id="depth")
-                    normal = gr.File(label=PAGE_LABELS["--normal"], elem_id="normal")
-                    mask = gr.File(label=PAGE_LABELS["--mask"], elem_id="mask")
+                    depth = file_input(label=PAGE_LABELS["--depth"], elem_id="depth")
+                    normal = file_input(label=PAGE_LABELS["--normal"], elem_id="normal")
+                    mask = file_input(label=PAGE_LABELS["--mask"], elem_id="mask")
                     declared = declared_fields("cues")
                     depth_scale = number_field(
                         "--depth-scale", "needed for a 16-bit PNG, e.g. 1000 for millimetres", "depth-scale"
@@ -251,8 +274,8 @@ def build_page(settings: AppSettings, workers: WorkerPool):
 
         # One queue for both buttons, as many at a time as there are workers.
         limit = dict(concurrency_id="reconstruction", concurrency_limit=len(workers.workers))
-        run_button.click(from_photo, set(fields.values()), shown, **limit)
-        example_button.click(from_example, set(fields.values()), shown, **limit)
+        run_button.click(from_photo, set(fields.values()), shown, api_name="reconstruct", **limit)
+        example_button.click(from_example, set(fields.values()), shown, api_name="reconstruct_example", **limit)
 
         def close(request: gr.Request) -> None:
             sessions.close(request.session_hash or "anonymous")

@@ -36,6 +36,32 @@ def test_a_session_keeps_only_its_last_run_and_closing_removes_its_results_and_u
     assert sessions.new_run("../../etc").parent == tmp_path / "cache" / "sessions" / "etc"  # an id is never a path
 
 
+def test_a_file_input_gives_the_uploaded_path_and_leaves_no_file_behind(tmp_path, monkeypatch):
+    """Gradio's own File preprocessing leaves an empty temporary file in its cache per file per run."""
+    import gradio as gr
+    from gradio.data_classes import FileData
+
+    from recon.app.page import file_input
+
+    cache = tmp_path / "cache"
+    upload = cache / "3f2a" / "holiday.png"
+    upload.parent.mkdir(parents=True)
+    upload.write_bytes(b"png")
+    monkeypatch.setenv("GRADIO_TEMP_DIR", str(cache))
+    files = lambda: sorted(p for p in cache.rglob("*") if p.is_file())
+    gr.File(label="Photo").preprocess(FileData(path=str(upload)))
+    assert len(files()) == 2  # the control: Gradio's own input left an empty file
+    for stray in files():
+        if stray != upload:
+            stray.unlink()
+    photo = file_input(label="Photo", file_types=["image"])
+    assert photo.preprocess(FileData(path=str(upload))) == str(upload)
+    assert files() == [upload]
+    (cache / "3f2a" / "notes.txt").write_text("text")
+    with pytest.raises(gr.Error, match="Photo: upload a file of the types image"):
+        photo.preprocess(FileData(path=str(cache / "3f2a" / "notes.txt")))
+
+
 def test_the_server_listens_on_this_machine_only_unless_told():
     from recon.app.cli import build_parser
 
