@@ -128,7 +128,7 @@ def read_inputs(
     from recon.io.maps import read_depth, read_normals
 
     size = image_size(image, max_pixels=max_pixels)
-    stored_size = image_size(image, max_pixels=max_pixels, upright=False)
+    check_anchor(config, size)  # before any cue is read or a model loaded
     depth = normal = mask = None
     if cues.depth is not None:
         depth = read_depth(cues.depth, scale=cues.depth_scale, max_pixels=max_pixels)
@@ -137,8 +137,9 @@ def read_inputs(
     if cues.mask is not None:
         mask = read_mask(cues.mask, max_pixels=max_pixels)
     for name, path, cue in (("depth", cues.depth, depth), ("normal", cues.normal, normal), ("mask", cues.mask, mask)):
-        if cue is not None:
-            _check_size(name, path, (cue.shape[1], cue.shape[0]), size, stored_size)
+        if cue is not None and (cue.shape[1], cue.shape[0]) != size:
+            stored_size = image_size(image, max_pixels=max_pixels, upright=False)
+            raise _size_error(name, path, (cue.shape[1], cue.shape[0]), size, stored_size)
     if normal is not None:
         from recon.core.plausibility import diagnose_normals
 
@@ -148,20 +149,18 @@ def read_inputs(
     predictor = None
     if depth is None or normal is None:
         predictor = (find_predictor or released_checkpoint)(True)[0]
-    check_anchor(config, size)
     return PhotoInputs(Path(image), depth, normal, mask, size, config, predictor)
 
 
-def _check_size(name: str, path, found: tuple[int, int], size: tuple[int, int], stored: tuple[int, int]) -> None:
-    if found == size:
-        return
+def _size_error(name: str, path, found: tuple[int, int], size: tuple[int, int], stored: tuple[int, int]) -> InputError:
+    """The refusal of a cue of (W, H) ``found`` for a photo seen ``size`` and stored ``stored``."""
     if found == stored:
-        raise InputError(
+        return InputError(
             f"the {name} cue is {found[0]}x{found[1]}, the photo's stored size, but the photo is seen "
             f"{size[0]}x{size[1]} (its EXIF orientation turns it): give cues for the upright image",
             path,
         )
-    raise InputError(f"the {name} cue is {found[0]}x{found[1]} but the image is {size[0]}x{size[1]}", path)
+    return InputError(f"the {name} cue is {found[0]}x{found[1]} but the image is {size[0]}x{size[1]}", path)
 
 
 def convention_message(problem) -> str:

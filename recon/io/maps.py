@@ -212,8 +212,9 @@ def _exr_channels(source, where, what: str, max_pixels: int) -> dict[str, np.nda
     OpenEXR = _import_openexr()
     try:
         with OpenEXR.File(source(), header_only=True) as exr:
-            (xmin, ymin), (xmax, ymax) = exr.header()["dataWindow"]
-            channels = len(exr.header().get("channels", ()))
+            header = exr.header()
+            (xmin, ymin), (xmax, ymax) = header["dataWindow"]
+            channels = len(header.get("channels", ()))
         width, height = int(xmax) - int(xmin) + 1, int(ymax) - int(ymin) + 1
         check_pixel_count(width, height, max_pixels, where)
         # Every channel is decoded: a valid header of many channels would take their number times the

@@ -22,6 +22,7 @@ import contextlib
 import functools
 import json
 import os
+import stat
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -233,13 +234,14 @@ def field(values, name: str, kinds, path, *, default=_REQUIRED, low: float | Non
 def _checked_size(path: Path, max_bytes: int) -> int:
     """The size of the file ``path``, refused above ``max_bytes``."""
     try:
-        size = path.stat().st_size
+        status = path.stat()
     except FileNotFoundError:
         raise InputError("no such file", path) from None
     except OSError as error:
         raise InputError(f"cannot read it ({one_line(error)})", path) from None
-    if path.is_dir():
+    if stat.S_ISDIR(status.st_mode):
         raise InputError("a folder, not a file", path)
+    size = status.st_size
     if size > max_bytes:
         raise InputError(
             f"{size / 2**20:.1f} MiB, more than a file of this kind may be ({max_bytes / 2**20:g} MiB)", path

@@ -58,9 +58,9 @@ def example_inputs(config: "ReconstructionConfig", *, find_predictor: "Predictor
 
     scene = example_scene()
     config = replace(config, domain=scene.domain)
+    check_anchor(config, scene.intrinsics.size)  # before a model is loaded
     predictor, note = (find_predictor or released_checkpoint)(False)
     depth, normal = (scene.depth_affine, scene.normals_cv) if predictor is None else (None, None)
-    check_anchor(config, scene.intrinsics.size)
     return PhotoInputs(scene.image, depth, normal, None, scene.intrinsics.size, config, predictor, note)
 
 
