@@ -96,15 +96,19 @@ def submit(url: str, files: tuple[Path, Path, Path], results: list, index: int, 
     parameters = client.view_api(return_format="dict", print_info=False)["named_endpoints"]["/reconstruct"]
     form = [given.get(p["label"], p.get("parameter_default")) for p in parameters["parameters"]]
     barrier.wait()
-    start = time.perf_counter()
+    start, rank = time.perf_counter(), None
     try:
         job = client.submit(*form, api_name="/reconstruct")
+        while not job.done():  # the queue's ranks only fall as runs finish: the largest seen is where it joined
+            seen = job.status().rank
+            rank = seen if rank is None or (seen is not None and seen > rank) else rank
+            time.sleep(0.05)
         outputs = job.result(timeout=1800)
         report = outputs[4] or ""
         status = "done" if "**Mesh**" in report else f"failed: {report[:120]}"
     except Exception as error:  # the client raises for a full queue, and for what the server refused
         status = f"refused: {' '.join(str(error).split())[:120]}"
-    results[index] = (status, time.perf_counter() - start, time.perf_counter())
+    results[index] = (status, time.perf_counter() - start, time.perf_counter(), rank)
     client.close()
 
 
@@ -121,7 +125,8 @@ def run_clients(url: str, files, count: int) -> list:
 
 def session_files(root: Path) -> int:
     """The files in the server's temporary folder: the sessions' uploads and results."""
-    return sum(1 for p in root.rglob("*") if p.is_file())
+    # os.walk skips a folder the server removes while it is listed (Path.rglob raises).
+    return sum(len(files) for _, _, files in os.walk(root))
 
 
 def main() -> None:
@@ -175,6 +180,9 @@ def main() -> None:
         waits = [r[1] for r in done]
         spread = f"{min(waits):.1f} / {np.median(waits):.1f} / {max(waits):.1f}"
         print(f"| completed: seconds, first / median / last | {spread} |")
+        ranked = [r[3] for r in done if r[3] is not None]  # done is in the order the answers came
+        in_order = "yes" if ranked == sorted(ranked) else f"no: ranks {ranked}"
+        print(f"| completed in queue order (the rank the queue gave each, {len(ranked)} ranked) | {in_order} |")
     if refused:
         print(f"| refused: seconds to the answer, longest | {max(r[1] for r in refused):.2f} |")
     print(f"| server peak RSS, one client (MiB) | {one_client_peak / 2**20:.0f} |")
