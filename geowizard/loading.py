@@ -107,14 +107,20 @@ def resolve_checkpoint(
 
 def _from_hub(repo_id: str, folders: Sequence[str], revision: str | None, cache_dir, what: str, use: str) -> Path:
     """The cached snapshot if there is one; else a download when the Hub can be reached."""
-    from huggingface_hub import constants, snapshot_download
+    from huggingface_hub import constants
 
     patterns = [f"{folder}/*" for folder in folders] + ["model_index.json"]
-    attempts = [True]  # the cache first: no network needed once downloaded
+    # The cache first (no network needed once downloaded), where the Hub cache has a folder for the repository
+    # (its layout, models--{org}--{name}): looking costs the Hub client's import (about 0.4 s), paid by every
+    # `recon-mesh --example` that falls back to its rendered cues.
+    cached = Path(cache_dir or constants.HF_HUB_CACHE) / f"models--{repo_id.replace('/', '--')}"
+    attempts = [True] if cached.is_dir() else []
     if not constants.HF_HUB_OFFLINE and _may_reach(constants.ENDPOINT):
         attempts.append(False)
     last_error: Exception | None = None
     for local_only in attempts:
+        from huggingface_hub import snapshot_download
+
         try:
             return Path(
                 snapshot_download(
@@ -128,7 +134,8 @@ def _from_hub(repo_id: str, folders: Sequence[str], revision: str | None, cache_
             )
         except Exception as error:  # not cached, unknown revision, network failure: try the next way, then explain
             last_error = error
-    reason = f" ({type(last_error).__name__}: {' '.join(str(last_error).split())[:200]})" if len(attempts) > 1 else ""
+    downloaded = False in attempts
+    reason = f" ({type(last_error).__name__}: {' '.join(str(last_error).split())[:200]})" if downloaded else ""
     raise CheckpointNotFoundError(_download_help(repo_id, revision, what, use) + reason) from last_error
 
 

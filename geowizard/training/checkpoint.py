@@ -12,10 +12,12 @@ import pickle
 import re
 import warnings
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from recon.errors import InputError, one_line
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
 
 __all__ = [
     "complete_checkpoints",
@@ -94,6 +96,7 @@ def save_weights(unet, ema, folder: Path) -> None:
         if ema is not None:
             ema.save_pretrained(folder / "unet_ema")
         return
+    import torch
     from safetensors.torch import save_file
 
     save_file({name: p.detach().contiguous().cpu() for name, p in _trained(unet)}, folder / "trainable.safetensors")
@@ -114,6 +117,8 @@ def load_weights(unet, ema, folder: Path) -> None:
                 saved = EMAModel.from_pretrained(folder / "unet_ema", model_cls=UNet2DConditionModel)
             ema.load_state_dict(saved.state_dict())
         return
+    import torch
+
     _load_trained(unet, folder / "trainable.safetensors")
     if ema is not None:
         ema.load_state_dict(torch.load(folder / "ema_trainable.pt", weights_only=True, map_location="cpu"))
@@ -131,6 +136,8 @@ def weights_to_export(unet, folder: Path, *, use_ema: bool = True) -> str:
 
 
 def _weights_to_export(unet, folder: Path, use_ema: bool) -> str:
+    import torch
+
     lora = is_lora(unet)
     has_ema = (folder / ("ema_trainable.pt" if lora else "unet_ema")).exists()
     chosen = "ema" if use_ema and has_ema else "raw"
@@ -177,6 +184,7 @@ def _trained(unet) -> list[tuple[str, torch.nn.Parameter]]:
 
 
 def _load_trained(unet, path: Path) -> None:
+    import torch
     from safetensors.torch import load_file
 
     saved, trained = load_file(path), dict(_trained(unet))

@@ -65,12 +65,10 @@ def run_command(args: argparse.Namespace) -> int:
 def train(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
-    from geowizard.training.config import load_config
+    from geowizard.training.config import load_config, model_sources
     from geowizard.training.data.mixture import MixtureDataset, dataset_weight, open_dataset
-    from geowizard.training.trainer import Trainer
 
     config = load_config(args.config)
-    disable_loading_bars()
     if not config.datasets:
         raise InputError("the run file names no datasets (datasets: [folder, ...])", args.config)
     opened = [open_dataset(spec, source=args.config) for spec in config.datasets]
@@ -82,6 +80,11 @@ def train(args: argparse.Namespace) -> int:
             raise InputError(str(error), args.config) from None
     samples = MixtureDataset(opened, weights, seed=config.seed)
     held_out = [s for spec in config.validation_datasets for s in open_dataset(spec, source=args.config)]
+    model_sources(config)
+    # The model code (torch, diffusers: about 4 s) once the run file, its datasets and models are checked.
+    from geowizard.training.trainer import Trainer
+
+    disable_loading_bars()
     trainer = Trainer(config, samples, validation=held_out)
     if args.resume:
         trainer.resume(args.resume)
@@ -117,17 +120,11 @@ def train(args: argparse.Namespace) -> int:
 
 
 def export(args: argparse.Namespace) -> int:
-    import torch
-
-    from geowizard.training.checkpoint import latest_checkpoint, read_trainer_state, weights_to_export
+    from geowizard.training.checkpoint import latest_checkpoint, read_trainer_state
     from geowizard.training.config import load_config
-    from geowizard.training.export import export_release
-    from geowizard.training.step import training_pipeline
-    from geowizard.training.trainer import config_hash
 
     if args.out.exists():  # before any model is loaded
         raise InputError("the export folder exists already (choose another)", args.out)
-    disable_loading_bars()
     checkpoint = args.checkpoint
     if (checkpoint / "checkpoints").is_dir():
         checkpoint = latest_checkpoint(checkpoint / "checkpoints", purpose="to export")
@@ -137,6 +134,15 @@ def export(args: argparse.Namespace) -> int:
     config = load_config(run / "config.yaml")
     state = read_trainer_state(checkpoint)
     step = state["global_step"]
+    # The model code (torch, diffusers: about 4 s) once the folders are known to be a run and its checkpoint.
+    import torch
+
+    from geowizard.training.checkpoint import weights_to_export
+    from geowizard.training.export import export_release
+    from geowizard.training.step import training_pipeline
+    from geowizard.training.trainer import config_hash
+
+    disable_loading_bars()
     torch.manual_seed(0)
     pipe = training_pipeline(config)
     weights = weights_to_export(pipe.unet, checkpoint, use_ema=not args.no_ema)

@@ -19,7 +19,10 @@ from typing import Literal
 
 from recon.errors import shown
 
-__all__ = ["PRESETS", "TrainConfig", "load_config", "save_config"]
+__all__ = ["PRESETS", "RELEASED_UNET", "TrainConfig", "load_config", "model_sources", "save_config"]
+
+#: The UNet folder of each version in a released checkpoint.
+RELEASED_UNET = {"v1": "unet", "v2": "unet_v2"}
 
 
 @dataclass(frozen=True)
@@ -271,3 +274,23 @@ def save_config(config: TrainConfig, path: "str | os.PathLike[str]") -> Path:
     values = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
     write_bytes_atomic(path, yaml.safe_dump(values, sort_keys=False).encode())
     return Path(path)
+
+
+def model_sources(config: TrainConfig) -> dict:
+    """The local folders a run loads from (``base``, ``unet``, v1's ``image_encoder``): local paths as they
+    are, Hub ids through the cache or a download, each checked for the sub-folders used before anything
+    loads. Raises :class:`geowizard.loading.CheckpointNotFoundError` saying how to fetch a missing one."""
+    from geowizard.loading import resolve_checkpoint
+
+    use = "name that folder in the run file"
+    base_parts = ["vae", "scheduler"] + (["unet"] if config.init == "sd2" else [])
+    base_parts += ["text_encoder", "tokenizer"] if config.version == "v2" else []
+    sources = {"base": resolve_checkpoint(config.base, base_parts, what="Stable Diffusion 2 base", use=use)}
+    sources["unet"] = sources["base"]
+    if config.init == "geowizard":
+        unet_folder = [RELEASED_UNET[config.version]]
+        sources["unet"] = resolve_checkpoint(config.checkpoint, unet_folder, what="GeoWizard checkpoint", use=use)
+    if config.version == "v1":
+        parts = ["image_encoder", "feature_extractor"]
+        sources["image_encoder"] = resolve_checkpoint(config.image_encoder, parts, what="image encoder", use=use)
+    return sources

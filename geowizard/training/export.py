@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from geowizard.loading import write_model_index
-from geowizard.training.model import RELEASED_UNET
+from geowizard.training.config import RELEASED_UNET
 from recon.errors import InputError
 from recon.io.outputs import atomic_folder
 

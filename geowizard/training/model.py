@@ -24,6 +24,7 @@ import os
 import torch
 
 from geowizard.attention import install_joint_attention
+from geowizard.training.config import RELEASED_UNET
 
 __all__ = ["LORA_TARGETS", "add_lora", "build_unet", "merge_lora"]
 
@@ -31,8 +32,6 @@ log = logging.getLogger(__name__)
 
 #: The class label width of each version (geowizard.conditioning).
 CLASS_DIMS = {"v1": 10, "v2": 4}
-#: The UNet folder of each version in a released checkpoint.
-RELEASED_UNET = {"v1": "unet", "v2": "unet_v2"}
 #: The attention projections that get LoRA adapters (self-, joint and cross-attention alike).
 LORA_TARGETS = ("to_q", "to_k", "to_v", "to_out.0")
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from geowizard.conditioning import batch_class_labels
-from geowizard.training.config import TrainConfig
+from geowizard.training.config import TrainConfig, model_sources
 from geowizard.training.data.sample import Sample
 from geowizard.training.data.transforms import depth_target, fill_invalid, normal_target
 from geowizard.training.noise import pyramid_noise
@@ -28,7 +28,6 @@ __all__ = [
     "encode_batch",
     "make_optimizer",
     "micro_batch_generator",
-    "model_sources",
     "train_micro_batch",
     "training_pipeline",
 ]
@@ -81,27 +80,6 @@ def training_pipeline(config: TrainConfig):
         if name in parts:
             parts[name].requires_grad_(False).eval()
     return GeoWizardPipeline(unet, **parts, version=config.version)
-
-
-def model_sources(config: TrainConfig) -> dict:
-    """The local folders a run loads from (``base``, ``unet``, v1's ``image_encoder``): local paths as they
-    are, Hub ids through the cache or a download, each checked for the sub-folders used before anything
-    loads. Raises :class:`geowizard.loading.CheckpointNotFoundError` saying how to fetch a missing one."""
-    from geowizard.loading import resolve_checkpoint
-    from geowizard.training.model import RELEASED_UNET
-
-    use = "name that folder in the run file"
-    base_parts = ["vae", "scheduler"] + (["unet"] if config.init == "sd2" else [])
-    base_parts += ["text_encoder", "tokenizer"] if config.version == "v2" else []
-    sources = {"base": resolve_checkpoint(config.base, base_parts, what="Stable Diffusion 2 base", use=use)}
-    sources["unet"] = sources["base"]
-    if config.init == "geowizard":
-        unet_folder = [RELEASED_UNET[config.version]]
-        sources["unet"] = resolve_checkpoint(config.checkpoint, unet_folder, what="GeoWizard checkpoint", use=use)
-    if config.version == "v1":
-        parts = ["image_encoder", "feature_extractor"]
-        sources["image_encoder"] = resolve_checkpoint(config.image_encoder, parts, what="image encoder", use=use)
-    return sources
 
 
 def encode_batch(

@@ -162,8 +162,8 @@ def _write_transforms(scene: CueScene, folder: Path) -> tuple[Sequence[Path], fl
 
 def _points_ply(scene: CueScene) -> bytes:
     """Binary PLY of the scene points (world frame of the poses, the frame nerfstudio's parser expects) and colours."""
-    import trimesh
+    from recon.io.meshes import ply_bytes
 
     points = np.asarray(scene.points, dtype=np.float64)
     colors = scene.point_colors if scene.point_colors is not None else np.full((len(points), 3), 128, np.uint8)
-    return trimesh.PointCloud(points, colors=np.asarray(colors, dtype=np.uint8)).export(file_type="ply")
+    return ply_bytes(points, colors=np.asarray(colors, dtype=np.uint8))

@@ -78,25 +78,64 @@ def export_mesh(
 
 def export_points(mesh: "GridMesh", path: "str | os.PathLike[str]", *, metadata: Metadata | None = None) -> list[Path]:
     """Write the vertices as a coloured point cloud (with normals) to a binary ``.ply``."""
-    import numpy as np
-    import trimesh
-    from trimesh.exchange.ply import export_ply
-
     from recon.io.atomic import write_bytes_atomic
 
     path = Path(path)
     if path.suffix.lower() != ".ply":
         raise ValueError(f"{path.name}: point clouds are written as .ply")
-    cloud = trimesh.Trimesh(
-        mesh.vertices.copy(),
-        np.zeros((0, 3), dtype=np.int64),
-        vertex_normals=None if mesh.normals is None else mesh.normals.copy(),
-        vertex_colors=None if mesh.colors is None else mesh.colors.copy(),
-        process=False,
-    )
-    data = export_ply(cloud, encoding="binary", vertex_normal=mesh.normals is not None)
-    write_bytes_atomic(path, _ply_with_comments(data, metadata or {}))
+    data = ply_bytes(mesh.vertices, normals=mesh.normals, colors=mesh.colors, comments=_comment_lines(metadata or {}))
+    write_bytes_atomic(path, data)
     return [path]
+
+
+def ply_bytes(
+    vertices: "np.ndarray",
+    faces: "np.ndarray | None" = None,
+    *,
+    normals: "np.ndarray | None" = None,
+    colors: "np.ndarray | None" = None,
+    comments: "list[str] | tuple[str, ...]" = (),
+) -> bytes:
+    """A binary little-endian PLY: float32 positions (and normals), RGBA colours, faces as int32 triples.
+
+    Hand-written because the layout is a header and two packed numpy records: trimesh's exporter gives the
+    same bytes but costs its import (about 0.6 s) and per-array copies on the way of every ``recon-mesh``.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int, optional
+        Triangles; without them the file is a point cloud (no face element).
+    normals : (V, 3) float, optional
+    colors : (V, 3) or (V, 4) uint8, optional
+        Written as RGBA (alpha 255 when not given).
+    comments : sequence of str
+        ASCII header comments, one line each.
+    """
+    import numpy as np
+
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")] if normals is not None else []
+    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")] if colors is not None else []
+    records = np.empty(len(vertices), dtype=fields)
+    for axis, name in enumerate("xyz"):
+        records[name] = vertices[:, axis]
+        if normals is not None:
+            records[f"n{name}"] = normals[:, axis]
+    if colors is not None:
+        for channel, name in enumerate(("red", "green", "blue")):
+            records[name] = colors[:, channel]
+        records["alpha"] = colors[:, 3] if colors.shape[1] == 4 else 255
+    ply_types = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", *(f"comment {line}" for line in comments)]
+    header += [f"element vertex {len(vertices)}", *(f"property {ply_types[t]} {name}" for name, t in fields)]
+    body = [records.tobytes()]
+    if faces is not None:
+        triangles = np.empty(len(faces), dtype=[("count", "u1"), ("corners", "<i4", (3,))])
+        triangles["count"], triangles["corners"] = 3, faces
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+        body.append(triangles.tobytes())
+    return "\n".join([*header, "end_header", ""]).encode("ascii") + b"".join(body)
 
 
 def mesh_metadata(mesh: "GridMesh", *, units: str, gauge: str, intrinsics=None, **extra) -> Metadata:
@@ -158,10 +197,8 @@ def _to_trimesh(mesh: "GridMesh", texture: "np.ndarray | None" = None):
 
 
 def _ply(mesh: "GridMesh", path: Path, texture, metadata: Metadata) -> dict:
-    from trimesh.exchange.ply import export_ply
-
-    data = export_ply(_to_trimesh(mesh), encoding="binary", vertex_normal=mesh.normals is not None)
-    return {path: _ply_with_comments(data, metadata)}
+    comments = _comment_lines(metadata)
+    return {path: ply_bytes(mesh.vertices, mesh.faces, normals=mesh.normals, colors=mesh.colors, comments=comments)}
 
 
 def _stl(mesh: "GridMesh", path: Path, texture, metadata: Metadata) -> dict:
@@ -331,13 +368,3 @@ def _comment_lines(metadata: Metadata) -> list[str]:
         line = f"{key}: {text}".translate(_ASCII).encode("ascii", "backslashreplace").decode()
         lines.append(line.replace("\n", " "))
     return lines
-
-
-def _ply_with_comments(data: bytes, metadata: Metadata) -> bytes:
-    """Insert ``comment`` lines after the PLY format line."""
-    if not metadata:
-        return data
-    first = data.index(b"\n") + 1
-    second = data.index(b"\n", first) + 1
-    comments = "".join(f"comment {line}\n" for line in _comment_lines(metadata)).encode()
-    return data[:second] + comments + data[second:]

@@ -83,7 +83,9 @@ def test_cache_is_used_first_and_an_unreachable_hub_is_not_tried(tiny_v1_path, t
     assert resolve_checkpoint(DEFAULT_REPO_ID, ["unet"], revision=DEFAULT_REVISION, cache_dir=cache).is_dir()
     with pytest.raises(CheckpointNotFoundError, match="could not be downloaded"):
         resolve_checkpoint(DEFAULT_REPO_ID, ["unet"], revision=DEFAULT_REVISION, cache_dir=tmp_path / "empty")
-    assert calls == [True, True]  # the cache only: no download attempt (and its ~25 s of retries)
+    # The cache only: no download attempt (and its ~25 s of retries); a cache without the repository's folder
+    # is not even asked (the Hub client's import alone is about 0.4 s).
+    assert calls == [True]
 
 
 def test_behind_a_proxy_the_hub_client_is_tried_and_its_error_kept(tiny_v1_path, tmp_path, monkeypatch):

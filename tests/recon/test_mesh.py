@@ -4,7 +4,7 @@ import trimesh
 
 from recon.core.camera import Intrinsics, backproject
 from recon.core.mesh import MeshConfig, depth_to_mesh, poisson_mesh
-from recon.io.meshes import export_mesh, export_points
+from recon.io.meshes import export_mesh, export_points, ply_bytes
 from recon.testing.synthetic import Plane, Sphere, render
 
 
@@ -104,6 +104,30 @@ def test_points_and_poisson(tmp_path):
     surface = poisson_mesh(mesh, depth=6)
     radius = np.linalg.norm(surface.vertices - np.array([0.0, 0.0, -2.0]), axis=1)  # sphere centre, OpenGL frame
     assert len(surface.faces) > 100 and np.median(np.abs(radius - 0.6)) < 0.03
+
+
+@pytest.mark.parametrize("with_faces", [True, False])
+def test_the_ply_writer_is_read_back_by_trimesh_and_open3d(tmp_path, with_faces):
+    rng = np.random.default_rng(1)
+    vertices, normals = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    colors, faces = rng.integers(0, 256, (50, 3), dtype=np.uint8), rng.integers(0, 50, (40, 3))
+    path = tmp_path / "m.ply"
+    path.write_bytes(
+        ply_bytes(vertices, faces if with_faces else None, normals=normals, colors=colors, comments=["a: b"])
+    )
+    read = trimesh.load(path, process=False)
+    np.testing.assert_array_equal(read.vertices, vertices.astype(np.float32))  # float32 positions, exactly
+    visual = read.visual.vertex_colors if with_faces else read.colors
+    np.testing.assert_array_equal(visual, np.column_stack([colors, np.full(50, 255)]))
+    if with_faces:
+        np.testing.assert_array_equal(read.faces, faces)
+        np.testing.assert_allclose(read.vertex_normals, normals, atol=1e-6)
+    open3d = pytest.importorskip("open3d")
+    cloud = open3d.io.read_point_cloud(str(path))
+    np.testing.assert_allclose(np.asarray(cloud.normals), normals, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cloud.colors), colors / 255.0, atol=1e-9)
+    assert b"comment a: b\n" in path.read_bytes()[:200]
 
 
 def boundary_vertices(faces: np.ndarray) -> np.ndarray:

@@ -16,6 +16,21 @@ def geowizard(*argv, cwd=None):
     return subprocess.run([sys.executable, "-m", "geowizard", *map(str, argv)], capture_output=True, text=True, cwd=cwd)
 
 
+#: Runs ``geowizard`` with the arguments given, then prints which of the model libraries it imported.
+IMPORTS_PROBE = (
+    "import sys\nfrom geowizard.cli import main\ncode = main(sys.argv[1:])\n"
+    "print([m for m in ('torch', 'diffusers', 'transformers') if m in sys.modules])\nsys.exit(code)"
+)
+
+
+def refused_before_the_model_code(*argv) -> str:
+    """The one-line error of ``geowizard *argv``, checked to come before torch, diffusers or transformers load."""
+    done = subprocess.run([sys.executable, "-c", IMPORTS_PROBE, *map(str, argv)], capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert done.stdout.strip() == "[]"
+    return done.stderr
+
+
 def test_make_dataset_manifest_checks_the_folder_before_writing(tmp_path):
     write_folder(tmp_path / "data", normals=None)
     (tmp_path / "data" / "geowizard_dataset.json").unlink()
@@ -35,17 +50,25 @@ def test_make_dataset_manifest_checks_the_folder_before_writing(tmp_path):
 
 def test_a_run_file_with_a_typo_is_one_line(tmp_path):
     (tmp_path / "run.yaml").write_text("learning_rat: 1\n")
-    done = geowizard("train", "--config", tmp_path / "run.yaml")
-    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown settings 'learning_rat'" in done.stderr
+    refused = refused_before_the_model_code("train", "--config", tmp_path / "run.yaml")
+    assert "unknown settings 'learning_rat'" in refused
 
 
-def test_a_missing_base_model_is_one_line_before_anything_loads(tmp_path):
+def test_a_missing_base_model_or_dataset_is_one_line_before_anything_loads(tmp_path):
     write_folder(tmp_path / "data")
     (tmp_path / "run.yaml").write_text(f"base: {tmp_path / 'sd2'}\ndatasets: [{tmp_path / 'data'}]\n")
-    done = geowizard("train", "--config", tmp_path / "run.yaml")
-    assert done.returncode == 2 and done.stderr.count("\n") == 1
-    assert f"{tmp_path / 'sd2'}: no such Stable Diffusion 2 base folder" in done.stderr
+    refused = refused_before_the_model_code("train", "--config", tmp_path / "run.yaml")
+    assert f"{tmp_path / 'sd2'}: no such Stable Diffusion 2 base folder" in refused
     assert not (tmp_path / "geowizard-run").exists()
+    (tmp_path / "run.yaml").write_text(f"base: {tmp_path / 'sd2'}\ndatasets: [{tmp_path / 'nothing'}]\n")
+    assert "nothing" in refused_before_the_model_code("train", "--config", tmp_path / "run.yaml")
+
+
+def test_an_export_of_what_is_not_a_run_is_one_line_before_anything_loads(tmp_path):
+    refused = refused_before_the_model_code("export", tmp_path / "nowhere", tmp_path / "out")
+    assert "not a training run folder nor one of its checkpoints" in refused
+    (tmp_path / "out").mkdir()
+    assert "the export folder exists already" in refused_before_the_model_code("export", tmp_path, tmp_path / "out")
 
 
 def write_run_file(tiny_config, tmp_path, **settings) -> dict:
