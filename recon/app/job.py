@@ -90,7 +90,10 @@ NUMBERS = {
 PREDICTOR_HINT = f" (or give the {PAGE_LABELS['--depth']!r} and the {PAGE_LABELS['--normal']!r})"
 
 #: The files of a run folder, by what the page does with them.
-MESH_GLB, MESH_PLY, MESH_OBJ_ZIP = "mesh.glb", "mesh.ply", "mesh_obj.zip"
+MESH_GLB, MESH_PLY, MESH_OBJ_ZIP, MESH_VIEW = "mesh.glb", "mesh.ply", "mesh_obj.zip", "view.glb"
+#: The most faces the 3-D view loads. The example's mesh (877,639 faces, a 24.7 MB GLB) takes seconds to send,
+#: parse and render in a browser; a larger mesh is shown on every second (third, ...) pixel, and downloaded whole.
+VIEW_MAX_FACES = 250_000
 CUE_ZIPS = {"monosdf": "cues_monosdf.zip", "nerfstudio": "cues_nerfstudio.zip"}
 PICTURES = ("photo.png", "depth.png", "normals.png")
 
@@ -255,7 +258,8 @@ class AppResult:
     Attributes
     ----------
     mesh : Path
-        The textured GLB the 3-D view shows.
+        The GLB the 3-D view shows: the textured mesh, or where it has more than :data:`VIEW_MAX_FACES` faces
+        a lighter one (:func:`view_mesh`).
     downloads : tuple of Path
         GLB, PLY, the OBJ as a zip (with its material and texture), the cue folders as zips.
     pictures : tuple of Path
@@ -336,8 +340,8 @@ def run_request(
     folder = Path(folder)
     stage = stage or (lambda name: None)
     find_predictor = find_predictor or (lambda required: released(None, required=required, hint=PREDICTOR_HINT))
-    mesh_path = folder / MESH_GLB
-    check_outputs([mesh_path], request.uploads().values())
+    mesh_path, view_path = folder / MESH_GLB, folder / MESH_VIEW
+    check_outputs([mesh_path, view_path], request.uploads().values())
     config = request.config()
     with _collected_warnings() as notes:
         if request.photo is None:
@@ -352,16 +356,46 @@ def run_request(
     start = time.perf_counter()
     mesh, texture = result.surface(watertight=request.watertight)
     metadata = result.metadata()
-    export_mesh(mesh, mesh_path, texture=texture, metadata=metadata)
+    view, view_texture = view_mesh(result, mesh, texture)
+    shown_path = mesh_path if view is mesh else view_path
+    export_mesh(view, shown_path, texture=view_texture, metadata=metadata)
     pictures = write_pictures(result, folder)
     timings = (*result.timings.items(), ("write", time.perf_counter() - start))
-    partial = AppResult(mesh_path, (), pictures, report(result, mesh, notes), timings, input_view(mesh.vertices))
+    partial = AppResult(shown_path, (), pictures, report(result, mesh, notes, view), timings, input_view(view.vertices))
     if shown is not None:
         shown(partial)
     stage("downloads")
     start = time.perf_counter()
+    if view is not mesh:
+        export_mesh(mesh, mesh_path, texture=texture, metadata=metadata)
     downloads = (mesh_path, *write_other_formats(mesh, texture, metadata, folder), *write_cue_zips(result, folder))
     return replace(partial, downloads=downloads, timings=(*timings, ("downloads", time.perf_counter() - start)))
+
+
+def view_mesh(result, mesh, texture) -> tuple:
+    """The mesh the 3-D view shows and its texture: ``mesh`` itself when it has at most :data:`VIEW_MAX_FACES`
+    faces or is not the grid mesh (a watertight surface), else the grid mesh of every stride-th pixel.
+
+    Sampling the integrated depth is a hundred times faster than decimating the full mesh (0.01 s against
+    1 s for the example); its vertices are pixels of the full mesh (:meth:`Intrinsics.subsample`), coloured
+    by the photo, with the default cuts of :class:`~recon.core.config.MeshConfig` (the BiNI weights belong
+    to the full grid).
+    """
+    from recon.core.mesh import depth_to_mesh
+
+    if mesh is not result.mesh or len(mesh.faces) <= VIEW_MAX_FACES:
+        return mesh, texture
+    stride = math.ceil(math.sqrt(len(mesh.faces) / VIEW_MAX_FACES))
+    every = (slice(None, None, stride), slice(None, None, stride))
+    view = depth_to_mesh(
+        result.depth[every],
+        result.intrinsics.subsample(stride),
+        result.mask[every],
+        normals_cv=result.normals[every],
+        colors=result.image[every],
+        frame=mesh.frame,
+    )
+    return view, None
 
 
 class _collected_warnings:
@@ -425,8 +459,9 @@ def write_pictures(result, folder: Path) -> tuple[Path, ...]:
     return photo, depth, normals
 
 
-def report(result, mesh, notes: Sequence[str]) -> str:
-    """Markdown: the camera and where it came from, the fit error, the fusion, the mesh size and the run's notes."""
+def report(result, mesh, notes: Sequence[str], view) -> str:
+    """Markdown: the camera and where it came from, the fit error, the fusion, the mesh size (and the 3-D view's,
+    when it shows a lighter ``view``) and the run's notes."""
     K = result.intrinsics
     lines = [
         f"**Camera** ({result.camera_source}): fx = {K.fx:.1f} px, fy = {K.fy:.1f} px, "
@@ -444,5 +479,7 @@ def report(result, mesh, notes: Sequence[str]) -> str:
         f"fusion: {result.fusion.fusion}; pixels reconstructed: {int(result.mask.sum())}"
     )
     lines.append(f"**Mesh**: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (units: metres under the gauge)")
+    if view is not None and view is not mesh:
+        lines.append(f"**3-D view**: a lighter mesh of {len(view.faces)} faces; the downloads hold the whole one")
     lines += [f"**Note**: {note}" for note in notes]
     return "\n\n".join(lines)

@@ -133,6 +133,24 @@ def test_the_settings_reach_the_mesh(small_scene, tmp_path):
     assert "**Camera** (given)" in given.report and "horizontal field of view 60.0°" in given.report
 
 
+def test_a_large_mesh_is_shown_on_every_second_pixel_and_downloaded_whole(small_scene, tmp_path, monkeypatch):
+    from scipy.spatial import cKDTree
+
+    import recon.app.job as job
+
+    monkeypatch.setattr(job, "VIEW_MAX_FACES", 2000)  # the small scene's mesh has about 6000 faces
+    seen = []
+    result = run_request(scene_request(small_scene), tmp_path, shown=seen.append)
+    assert seen[0].mesh == result.mesh == tmp_path / "view.glb" and seen[0].downloads == ()
+    view, whole = load_mesh(result.mesh), load_mesh(tmp_path / "mesh.glb")
+    assert result.downloads[0] == tmp_path / "mesh.glb" and "3-D view" in result.report
+    assert len(view.faces) <= 2000 < len(whole.faces) and len(view.faces) > 0.2 * len(whole.faces) / 4
+    # Its vertices are vertices of the whole mesh (pixels (2i, 2j) of the same depth), in the photo's colours.
+    distance, nearest = cKDTree(whole.vertices).query(view.vertices)
+    assert distance.max() < 1e-9 * np.abs(whole.vertices).max()
+    np.testing.assert_array_equal(vertex_colors(view), vertex_colors(whole)[nearest])
+
+
 def test_bad_input_is_one_line_naming_the_upload_not_the_server_path(tmp_path):
     broken = tmp_path / "uploads" / "abc123" / "holiday.png"
     broken.parent.mkdir(parents=True)
