@@ -156,6 +156,22 @@ def _note_first_compile(prog: str, stream) -> None:
         )
 
 
+def start_kernel_warm_up() -> None:
+    """Start numba in a background thread, so that its start-up overlaps the reading of the inputs.
+
+    numba's first kernel of a process costs about 0.6 s whatever its size (its import, its CPU target,
+    and BLAS through scipy.linalg); a command waits for it once the work begins otherwise. One serial
+    kernel is loaded: the threading layers of the parallel ones are not all safe to enter from two threads.
+    """
+
+    def load() -> None:
+        from recon.core import _plane_kernels
+
+        _plane_kernels.warm_up()
+
+    threading.Thread(target=load, name="numba start-up", daemon=True).start()
+
+
 def kernels_need_compiling() -> bool:
     """Whether numba has no up-to-date cache of the toolkit's compiled kernels yet."""
     import os

@@ -38,6 +38,7 @@ from recon.cli.common import (
     add_normal_convention_argument,
     configure_logging,
     run_cli,
+    start_kernel_warm_up,
 )
 from recon.errors import InputError
 from recon.io.meshes import WRITERS
@@ -328,6 +329,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = make_jobs(args)
     _require_extras(args)
     config = reconstruction_config(args)
+    start_kernel_warm_up()  # the options are good: the work will begin
     folder = not args.example and Path(args.paths[0]).is_dir()  # make_jobs made one job per photo
     if folder:
         from recon.cli.mesh_folder import run_folder

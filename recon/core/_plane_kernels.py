@@ -542,3 +542,9 @@ def fit_errors(depth, mask, normals, radius, shift, fx, fy, cx, cy):
                     angle, _ = _angle(ax, ay, az, normals[i, j, 0], normals[i, j, 1], normals[i, j, 2])
                     errors[i, j] = math.degrees(angle)
     return errors
+
+
+@njit(cache=True)
+def warm_up():
+    """Nothing: a kernel to load (from the cache) to start numba, see ``recon.cli.common.start_kernel_warm_up``."""
+    return 0

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from recon.core.camera import Intrinsics, backproject, pixel_rays
-from recon.testing.synthetic import SCENES, render
+from recon.core.camera import Intrinsics, backproject
+from recon.testing.synthetic import SCENES, ray_cast
 
 if TYPE_CHECKING:  # pragma: no cover
     from recon.core.config import ReconstructionConfig
@@ -40,12 +40,12 @@ def example_scene(
 ) -> ExampleScene:
     """Render a :data:`recon.testing.synthetic.SCENES` scene and make GeoWizard-like cues for it."""
     K = Intrinsics.from_fov(width, height, fov_deg)
-    depth, normals, hit = render(K, SCENES[scene])
+    depth, normals, hit, surface = ray_cast(K, SCENES[scene])
     rng = np.random.default_rng(seed)
     distorted = rng.uniform(0.5, 2.0) * depth + rng.uniform(-0.5, 0.5)
     lo, hi = np.nanmin(distorted), np.nanmax(distorted)
     depth_affine = np.where(hit, (distorted - lo) / (hi - lo), 1.0).astype(np.float32)
-    image = _shade(depth, normals, hit, K, _nearest_surface(K, SCENES[scene]))
+    image = _shade(depth, normals, hit, K, surface)
     return ExampleScene(
         image, depth_affine, normals.astype(np.float32), depth, K, "object" if scene == "object" else "indoor"
     )
@@ -74,12 +74,6 @@ _PALETTE = np.array(
         [0.65, 0.50, 0.80],
     ]
 )
-
-
-def _nearest_surface(K: Intrinsics, surfaces) -> np.ndarray:
-    """(H, W) index of the surface each pixel sees."""
-    rays = pixel_rays(K)
-    return np.argmin(np.stack([surface.intersect(rays)[0] for surface in surfaces]), axis=0)
 
 
 def _shade(depth: np.ndarray, normals: np.ndarray, hit: np.ndarray, K: Intrinsics, surface: np.ndarray) -> np.ndarray:

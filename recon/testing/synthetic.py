@@ -120,20 +120,30 @@ def render(intrinsics: Intrinsics, surfaces: Sequence[Surface]) -> tuple[np.ndar
         Unit normals, OpenCV frame, facing the camera; 0 where no hit.
     hit : (H, W) bool
     """
+    depth, normals, hit, _ = ray_cast(intrinsics, surfaces)
+    return depth, normals, hit
+
+
+def ray_cast(
+    intrinsics: Intrinsics, surfaces: Sequence[Surface]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`render`, and the (H, W) index into ``surfaces`` of the surface each pixel sees (0 where none)."""
     rays = pixel_rays(intrinsics)
     depth = np.full(rays.shape[:2], np.inf)
     normals = np.zeros(rays.shape)
-    for surface in surfaces:
+    nearest = np.zeros(rays.shape[:2], dtype=np.int64)
+    for index, surface in enumerate(surfaces):
         t, n = surface.intersect(rays)
         closer = t < depth
         depth = np.where(closer, t, depth)
         normals = np.where(closer[..., None], n, normals)
+        nearest[closer] = index
     hit = np.isfinite(depth)
     norm = np.linalg.norm(normals, axis=-1, keepdims=True)
     normals = np.where(hit[..., None], normals / np.where(norm > 0, norm, 1.0), 0.0)
     facing_away = np.einsum("hwc,hwc->hw", normals, rays) > 0
     normals = np.where(facing_away[..., None], -normals, normals)
-    return np.where(hit, depth, np.nan), normals, hit
+    return np.where(hit, depth, np.nan), normals, hit, nearest
 
 
 #: Scenes used by the scale/shift tests and benchmark (OpenCV frame, metres):
