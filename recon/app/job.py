@@ -377,9 +377,10 @@ def view_mesh(result, mesh, texture) -> tuple:
     faces or is not the grid mesh (a watertight surface), else the grid mesh of every stride-th pixel.
 
     Sampling the integrated depth is a hundred times faster than decimating the full mesh (0.01 s against
-    1 s for the example); its vertices are pixels of the full mesh (:meth:`Intrinsics.subsample`), coloured
-    by the photo, with the default cuts of :class:`~recon.core.config.MeshConfig` (the BiNI weights belong
-    to the full grid).
+    1 s for the example); its vertices are pixels of the full mesh (:meth:`Intrinsics.subsample`), with the
+    default cuts of :class:`~recon.core.config.MeshConfig` (the BiNI weights belong to the full grid). It is
+    textured with the photo sampled at the same pixels, whose pixel centres its texture coordinates are:
+    vertex colours would look washed out (glTF reads them as linear, a texture as sRGB).
     """
     from recon.core.mesh import depth_to_mesh
 
@@ -395,7 +396,7 @@ def view_mesh(result, mesh, texture) -> tuple:
         colors=result.image[every],
         frame=mesh.frame,
     )
-    return view, None
+    return view, np.ascontiguousarray(result.image[every])
 
 
 class _collected_warnings:
