@@ -165,9 +165,12 @@ def start_kernel_warm_up() -> None:
     """
 
     def load() -> None:
-        from recon.core import _plane_kernels
+        try:
+            from recon.core import _plane_kernels
 
-        _plane_kernels.warm_up()
+            _plane_kernels.warm_up()
+        except Exception:  # a broken numba is reported by the work itself, in one line, not by this thread
+            return
 
     threading.Thread(target=load, name="numba start-up", daemon=True).start()
 
