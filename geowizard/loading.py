@@ -114,11 +114,15 @@ def _from_hub(repo_id: str, folders: Sequence[str], revision: str | None, cache_
     # (its layout, models--{org}--{name}): looking costs the Hub client's import (about 0.4 s), paid by every
     # `recon-mesh --example` that falls back to its rendered cues.
     cached = Path(cache_dir or constants.HF_HUB_CACHE) / f"models--{repo_id.replace('/', '--')}"
-    attempts = [True] if cached.is_dir() else []
-    if not constants.HF_HUB_OFFLINE and _may_reach(constants.ENDPOINT):
-        attempts.append(False)
     last_error: Exception | None = None
-    for local_only in attempts:
+    downloaded = False
+    for local_only in (True, False):
+        if local_only and not cached.is_dir():
+            continue
+        if not local_only:  # the Hub is probed only when the cache could not answer
+            downloaded = not constants.HF_HUB_OFFLINE and _may_reach(constants.ENDPOINT)
+            if not downloaded:
+                break
         from huggingface_hub import snapshot_download
 
         try:
@@ -134,7 +138,6 @@ def _from_hub(repo_id: str, folders: Sequence[str], revision: str | None, cache_
             )
         except Exception as error:  # not cached, unknown revision, network failure: try the next way, then explain
             last_error = error
-    downloaded = False in attempts
     reason = f" ({type(last_error).__name__}: {' '.join(str(last_error).split())[:200]})" if downloaded else ""
     raise CheckpointNotFoundError(_download_help(repo_id, revision, what, use) + reason) from last_error
 
