@@ -393,7 +393,6 @@ def view_mesh(result, mesh, texture) -> tuple:
         result.intrinsics.subsample(stride),
         result.mask[every],
         normals_cv=result.normals[every],
-        colors=result.image[every],
         frame=mesh.frame,
     )
     return view, np.ascontiguousarray(result.image[every])
@@ -480,7 +479,7 @@ def report(result, mesh, notes: Sequence[str], view) -> str:
         f"fusion: {result.fusion.fusion}; pixels reconstructed: {int(result.mask.sum())}"
     )
     lines.append(f"**Mesh**: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces (units: metres under the gauge)")
-    if view is not None and view is not mesh:
+    if view is not mesh:
         lines.append(f"**3-D view**: a lighter mesh of {len(view.faces)} faces; the downloads hold the whole one")
     lines += [f"**Note**: {note}" for note in notes]
     return "\n\n".join(lines)
